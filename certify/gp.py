@@ -1,0 +1,368 @@
+"""Gaussian-process regression with a squared-exponential ARD kernel (PAPER_NOTES §2).
+
+One independent GP per output i, zero prior mean,
+``k_i(x, x') = s_i² exp(−½ Σ_j (x_j − x'_j)² / l_ij²)``. The noise standard deviation σ_f is
+known (Assumption 2 of the paper) and never fitted. Hyperparameters θ = (log s, log l_1..l_n)
+are found by maximising the log marginal likelihood with L-BFGS-B in log space inside finite
+bounds, first from a data-driven start and then from log-uniform restarts; the best wins.
+
+Formulas cite Rasmussen & Williams, "Gaussian Processes for Machine Learning" (R&W).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+from numpy.typing import NDArray
+
+from certify.errors import ModelError
+
+Array = NDArray[np.float64]
+
+#: Points per block when evaluating the posterior at many points: at most one
+#: (N × BLOCK) cross-kernel block exists at a time.
+BLOCK = 2048
+#: Jitter added to the diagonal, in units of the signal variance, tried in this order.
+JITTER_LADDER = (0.0, 1e-12, 1e-10, 1e-8, 1e-6)
+
+
+@dataclass(frozen=True)
+class Hyperparameters:
+    """SE-ARD hyperparameters of one output: signal std ``s`` and one lengthscale per input."""
+
+    signal_std: float
+    lengthscales: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.signal_std) and self.signal_std > 0):
+            raise ValueError("signal_std must be a positive finite number")
+        if not all(np.isfinite(l) and l > 0 for l in self.lengthscales):
+            raise ValueError("lengthscales must be positive finite numbers")
+
+    @property
+    def theta(self) -> Array:
+        """Log-space parameter vector (log s, log l_1, ..., log l_n)."""
+        return np.log(np.array([self.signal_std, *self.lengthscales], dtype=float))
+
+    @classmethod
+    def from_theta(cls, theta: Array) -> Hyperparameters:
+        e = np.exp(np.asarray(theta, dtype=float))
+        return cls(float(e[0]), tuple(float(v) for v in e[1:]))
+
+    def to_dict(self) -> dict[str, object]:
+        return {"signal_std": self.signal_std, "lengthscales": list(self.lengthscales)}
+
+
+def se_ard(A: Array, B: Array, hyper: Hyperparameters) -> Array:
+    """Kernel matrix ``k(A, B)`` of the SE-ARD kernel (R&W eq. 5.1), shape (len A, len B)."""
+    l = np.asarray(hyper.lengthscales)
+    As, Bs = np.asarray(A) / l, np.asarray(B) / l
+    d2 = np.sum(As**2, axis=1)[:, None] + np.sum(Bs**2, axis=1)[None, :] - 2.0 * As @ Bs.T
+    np.maximum(d2, 0.0, out=d2)
+    return hyper.signal_std**2 * np.exp(-0.5 * d2)
+
+
+def _blocks(M: int, block: int = BLOCK) -> Iterator[slice]:
+    for start in range(0, M, block):
+        yield slice(start, min(start + block, M))
+
+
+def cholesky_with_jitter(K: Array, scale: float) -> tuple[Array, float]:
+    """Lower Cholesky factor of ``K + jitter I`` with the smallest jitter of the ladder that works.
+
+    ``scale`` is the signal variance, the unit of the jitter. Returns (L, jitter). Raises
+    ModelError when even the largest jitter fails.
+    """
+    for rel in JITTER_LADDER:
+        jitter = rel * scale
+        try:
+            L = scipy.linalg.cholesky(K + jitter * np.eye(len(K)), lower=True, check_finite=True)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+        return L, jitter
+    raise ModelError(
+        "the kernel matrix K + σ_f² I is not positive definite even with a jitter of "
+        f"{JITTER_LADDER[-1]:g}·s²: the data likely contain (near-)duplicate inputs with a very "
+        "small noise_std. Remove duplicate rows of data.x, or raise noise_std to the real "
+        "measurement noise."
+    )
+
+
+def log_marginal_likelihood(
+    theta: Array, X: Array, y: Array, noise_std: float
+) -> tuple[float, Array]:
+    """Log marginal likelihood and its gradient w.r.t. ``theta`` = (log s, log l).
+
+    R&W Alg. 2.1 for the value, R&W eq. 5.9 for the gradient. A failed Cholesky returns −inf
+    (the optimiser then steps back), as in scikit-learn.
+    """
+    hyper = Hyperparameters.from_theta(theta)
+    N = len(X)
+    K = se_ard(X, X, hyper)
+    Ky = K + noise_std**2 * np.eye(N)
+    try:
+        L = scipy.linalg.cholesky(Ky, lower=True)
+    except np.linalg.LinAlgError:
+        return -np.inf, np.zeros_like(theta)
+    alpha = scipy.linalg.cho_solve((L, True), y)  # R&W Alg. 2.1, line 3
+    lml = (
+        -0.5 * y @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * N * np.log(2 * np.pi)
+    )  # R&W Alg. 2.1, line 7 (eq. 2.30)
+    W = np.outer(alpha, alpha) - scipy.linalg.cho_solve((L, True), np.eye(N))
+    grad = np.empty_like(theta)
+    grad[0] = 0.5 * np.sum(W * (2.0 * K))  # ∂K/∂log s = 2K; R&W eq. 5.9
+    l = np.asarray(hyper.lengthscales)
+    for j in range(X.shape[1]):
+        D2 = (X[:, j, None] - X[None, :, j]) ** 2 / l[j] ** 2
+        grad[1 + j] = 0.5 * np.sum(W * (K * D2))  # ∂K/∂log l_j = K ∘ D²_j
+    return float(lml), grad
+
+
+@dataclass(frozen=True, eq=False)
+class GPPosterior:
+    """The posterior of one output given data (immutable)."""
+
+    X: Array
+    y: Array
+    hyper: Hyperparameters
+    noise_std: float
+    jitter: float
+    L: Array
+    alpha: Array
+    log_marginal_likelihood: float
+
+    @classmethod
+    def condition(cls, X: Array, y: Array, hyper: Hyperparameters, noise_std: float) -> GPPosterior:
+        X = np.ascontiguousarray(X, dtype=float)
+        y = np.ascontiguousarray(y, dtype=float)
+        N = len(X)
+        Ky = se_ard(X, X, hyper) + noise_std**2 * np.eye(N)
+        L, jitter = cholesky_with_jitter(Ky, hyper.signal_std**2)
+        alpha = scipy.linalg.cho_solve((L, True), y)  # R&W Alg. 2.1, line 3
+        lml = float(-0.5 * y @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * N * np.log(2 * np.pi))
+        for a in (X, y, L, alpha):
+            a.setflags(write=False)
+        return cls(X, y, hyper, float(noise_std), jitter, L, alpha, lml)
+
+    def _v(self, Xs: Array) -> tuple[Array, Array]:
+        Ks = se_ard(self.X, Xs, self.hyper)  # (N, M) block
+        v = scipy.linalg.solve_triangular(self.L, Ks, lower=True)  # R&W Alg. 2.1, line 5
+        return Ks, v
+
+    def mean(self, Xs: Array) -> Array:
+        """Posterior mean μ(x) = k̄ᵀ (K + σ_f² I)⁻¹ y (R&W eq. 2.25), batched."""
+        Xs = np.atleast_2d(np.asarray(Xs, dtype=float))
+        out = np.empty(len(Xs))
+        for s in _blocks(len(Xs)):
+            out[s] = se_ard(Xs[s], self.X, self.hyper) @ self.alpha
+        return out
+
+    def var(self, Xs: Array) -> Array:
+        """Posterior variance σ²(x) = k(x,x) − k̄ᵀ (K + σ_f² I)⁻¹ k̄ (R&W eq. 2.26), batched."""
+        Xs = np.atleast_2d(np.asarray(Xs, dtype=float))
+        out = np.empty(len(Xs))
+        for s in _blocks(len(Xs)):
+            _, v = self._v(Xs[s])
+            out[s] = self.hyper.signal_std**2 - np.sum(v * v, axis=0)
+        return np.maximum(out, 0.0)
+
+    def std(self, Xs: Array) -> Array:
+        return np.sqrt(self.var(Xs))
+
+    def mean_std(self, Xs: Array) -> tuple[Array, Array]:
+        """μ and σ together, one cross-kernel block at a time."""
+        Xs = np.atleast_2d(np.asarray(Xs, dtype=float))
+        mu, var = np.empty(len(Xs)), np.empty(len(Xs))
+        for s in _blocks(len(Xs)):
+            Ks, v = self._v(Xs[s])
+            mu[s] = Ks.T @ self.alpha
+            var[s] = self.hyper.signal_std**2 - np.sum(v * v, axis=0)
+        return mu, np.sqrt(np.maximum(var, 0.0))
+
+    def cov(self, A: Array, B: Array) -> Array:
+        """Posterior covariance k(A,B) − k̄_Aᵀ (K + σ_f² I)⁻¹ k̄_B (R&W eq. 2.24)."""
+        A = np.atleast_2d(np.asarray(A, dtype=float))
+        B = np.atleast_2d(np.asarray(B, dtype=float))
+        _, vA = self._v(A)
+        _, vB = self._v(B)
+        return se_ard(A, B, self.hyper) - vA.T @ vB
+
+    def var_grad(self, x: Array) -> tuple[float, Array]:
+        """σ²(x) and its gradient in x (used to polish the maximum of σ over the box)."""
+        x = np.asarray(x, dtype=float)
+        l2 = np.asarray(self.hyper.lengthscales) ** 2
+        k = se_ard(x[None, :], self.X, self.hyper)[0]  # (N,)
+        w = scipy.linalg.cho_solve((self.L, True), k)
+        var = self.hyper.signal_std**2 - k @ w
+        dk = -k[:, None] * (x[None, :] - self.X) / l2  # ∂k(x, X_j)/∂x
+        return float(var), -2.0 * dk.T @ w
+
+    def quad_y(self) -> float:
+        """yᵀ (K + σ_f² I)⁻¹ y, the data term of Lemma 5."""
+        return float(self.y @ self.alpha)
+
+
+@dataclass(frozen=True, eq=False)
+class GPModel:
+    """n independent output GPs of the unknown drift f (one per state dimension)."""
+
+    outputs: tuple[GPPosterior, ...]
+
+    @property
+    def n(self) -> int:
+        return len(self.outputs)
+
+    def mean_std(self, X: Array) -> tuple[Array, Array]:
+        """μ(x) and σ(x) for X of shape (M, n): two (M, n) arrays."""
+        X = np.atleast_2d(np.asarray(X, dtype=float))
+        pairs = [o.mean_std(X) for o in self.outputs]
+        return np.stack([p[0] for p in pairs], axis=1), np.stack([p[1] for p in pairs], axis=1)
+
+    def to_dict(self) -> dict[str, object]:
+        """Everything needed to evaluate μ and σ exactly anywhere (the certificate's `model`)."""
+        first = self.outputs[0]
+        return {
+            "kernel": "squared_exponential_ard",
+            "prior_mean": "zero",
+            "noise_std": first.noise_std,
+            "x": first.X.tolist(),
+            "outputs": [
+                {
+                    "y": o.y.tolist(),
+                    "signal_std": o.hyper.signal_std,
+                    "lengthscales": list(o.hyper.lengthscales),
+                    "jitter": o.jitter,
+                }
+                for o in self.outputs
+            ],
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, object]) -> GPModel:
+        """Rebuild the exact model from :meth:`to_dict` output (e.g. a certificate)."""
+        try:
+            X = np.asarray(d["x"], dtype=float)
+            noise = float(d["noise_std"])  # type: ignore[arg-type]
+            outs = []
+            for o in d["outputs"]:  # type: ignore[union-attr]
+                hyper = Hyperparameters(float(o["signal_std"]), tuple(o["lengthscales"]))
+                outs.append(GPPosterior.condition(X, np.asarray(o["y"], float), hyper, noise))
+        except (KeyError, TypeError, ValueError) as e:
+            raise ModelError(f"model section is incomplete or malformed: {e}") from e
+        return cls(tuple(outs))
+
+
+def initial_hyperparameters(X: Array, y: Array) -> Hyperparameters:
+    """Data-driven start: s = std of y, l_j = half the spread of inputs along j."""
+    s = float(np.std(y)) or 1.0
+    spread = np.ptp(X, axis=0)
+    spread = np.where(spread > 0, spread, 1.0)
+    return Hyperparameters(s, tuple(float(v) for v in 0.5 * spread))
+
+
+def theta_bounds(X: Array, y: Array, box_width: Array | None = None) -> list[tuple[float, float]]:
+    """Finite log-space bounds: s ∈ [1e-3, 1e4]·std(y); l_j ∈ [1e-3, 1e3]·width_j."""
+    sy = float(np.std(y)) or 1.0
+    w = np.ptp(X, axis=0) if box_width is None else np.asarray(box_width, float)
+    w = np.where(w > 0, w, 1.0)
+    return [(np.log(1e-3 * sy), np.log(1e4 * sy))] + [
+        (np.log(1e-3 * wj), np.log(1e3 * wj)) for wj in w
+    ]
+
+
+@dataclass(frozen=True)
+class FitReport:
+    """How one output's hyperparameters were obtained."""
+
+    hyper: Hyperparameters
+    log_marginal_likelihood: float
+    starts: int
+    at_bound: tuple[bool, ...]
+    fitted: bool
+
+
+def fit_hyperparameters(
+    X: Array,
+    y: Array,
+    noise_std: float,
+    *,
+    restarts: int = 0,
+    seed: int = 0,
+    box_width: Array | None = None,
+) -> FitReport:
+    """Maximise the LML over θ with L-BFGS-B in log space (data-driven start + restarts)."""
+    bounds = theta_bounds(X, y, box_width)
+    lo, hi = np.array(bounds).T
+    rng = np.random.default_rng(seed)
+    theta0 = np.clip(initial_hyperparameters(X, y).theta, lo, hi)
+    starts = [theta0] + [rng.uniform(lo, hi) for _ in range(restarts)]
+
+    def objective(theta: Array) -> tuple[float, Array]:
+        value, grad = log_marginal_likelihood(theta, X, y, noise_std)
+        if not np.isfinite(value):
+            return 1e300, np.zeros_like(theta)
+        return -value, -grad
+
+    best: tuple[float, Array] | None = None
+    for t0 in starts:
+        res = scipy.optimize.minimize(objective, t0, jac=True, method="L-BFGS-B", bounds=bounds)
+        if best is None or res.fun < best[0]:
+            best = (float(res.fun), res.x)
+    assert best is not None
+    if best[0] >= 1e300:
+        raise ModelError(
+            "the log marginal likelihood could not be evaluated at any start: the kernel matrix "
+            "is singular everywhere. Check data.x for duplicates and noise_std > 0."
+        )
+    theta = best[1]
+    at_bound = tuple(
+        bool(np.isclose(t, a) or np.isclose(t, b)) for t, a, b in zip(theta, lo, hi, strict=True)
+    )
+    return FitReport(Hyperparameters.from_theta(theta), -best[0], len(starts), at_bound, True)
+
+
+def fit_model(
+    X: Array,
+    Y: Array,
+    noise_std: float,
+    hyperparameters: Sequence[Hyperparameters] | None = None,
+    restarts: int = 0,
+    seed: int = 0,
+    box_width: Array | None = None,
+) -> GPModel:
+    """One GP per column of Y; fixed hyperparameters if given, else fitted."""
+    return fit_model_with_reports(X, Y, noise_std, hyperparameters, restarts, seed, box_width)[0]
+
+
+def fit_model_with_reports(
+    X: Array,
+    Y: Array,
+    noise_std: float,
+    hyperparameters: Sequence[Hyperparameters] | None = None,
+    restarts: int = 0,
+    seed: int = 0,
+    box_width: Array | None = None,
+) -> tuple[GPModel, tuple[FitReport, ...]]:
+    X = np.asarray(X, dtype=float)
+    Y = np.asarray(Y, dtype=float).reshape(len(X), -1)
+    if hyperparameters is not None and len(hyperparameters) != Y.shape[1]:
+        raise ValueError(f"need {Y.shape[1]} hyperparameter sets, got {len(hyperparameters)}")
+    reports, outputs = [], []
+    for i in range(Y.shape[1]):
+        if hyperparameters is None:
+            r = fit_hyperparameters(
+                X, Y[:, i], noise_std, restarts=restarts, seed=seed + i, box_width=box_width
+            )
+        else:
+            r = FitReport(hyperparameters[i], np.nan, 0, (False,) * (X.shape[1] + 1), False)
+        post = GPPosterior.condition(X, Y[:, i], r.hyper, noise_std)
+        # The reported LML is the one of the posterior actually used (with its jitter, if any).
+        reports.append(
+            FitReport(r.hyper, post.log_marginal_likelihood, r.starts, r.at_bound, r.fitted)
+        )
+        outputs.append(post)
+    return GPModel(tuple(outputs)), tuple(reports)

@@ -1,0 +1,178 @@
+"""σ̄ over the box and the deterministic RKHS bound of Lemmas 4–5 (PAPER_NOTES §2–3)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+from numpy.typing import NDArray
+
+from certify.gp import GPModel, GPPosterior
+
+Array = NDArray[np.float64]
+
+#: Points of the σ̄ scan grid (product over axes), before local polishing.
+SCAN_POINTS = 20_000
+#: Number of best scan points polished by bounded L-BFGS-B.
+POLISH_STARTS = 8
+
+
+@dataclass(frozen=True)
+class SigmaBar:
+    """σ̄_i = max_{x∈X} σ_i(x) of one output, with where it is attained."""
+
+    value: float
+    argmax: tuple[float, ...]
+    scan_max: float
+    scan_grid: tuple[int, ...]
+
+
+def box_grid(box: Array, counts: tuple[int, ...]) -> Array:
+    """Cartesian grid of ``numpy.linspace(lo, hi, G)`` per axis, shape (∏G, n)."""
+    axes = [np.linspace(lo, hi, G) for (lo, hi), G in zip(box, counts, strict=True)]
+    return np.stack([a.ravel() for a in np.meshgrid(*axes, indexing="ij")], axis=1)
+
+
+def sigma_bar(post: GPPosterior, box: Array, scan_points: int = SCAN_POINTS) -> SigmaBar:
+    """Maximise σ over the continuous box: grid scan, then polish the best candidates.
+
+    The scan alone is a lower bound; bounded L-BFGS-B on −σ²(x) with its analytic gradient
+    from the best scan points (and from the data-free corners) refines it. The result is the
+    largest value seen, so it is never below the scan's maximum.
+    """
+    box = np.asarray(box, dtype=float)
+    n = len(box)
+    G = max(3, math.floor(scan_points ** (1.0 / n) + 1e-9))
+    counts = (G,) * n
+    P = box_grid(box, counts)
+    var = post.var(P)
+    order = np.argsort(var)[::-1]
+    starts = [P[j] for j in order[:POLISH_STARTS]]
+    starts += [np.array(c) for c in itertools.islice(itertools.product(*box), 2 ** min(n, 4))]
+    best_v, best_x = float(var[order[0]]), P[order[0]]
+
+    def negvar(x: Array) -> tuple[float, Array]:
+        v, dv = post.var_grad(x)
+        return -v, -dv
+
+    for x0 in starts:
+        res = scipy.optimize.minimize(negvar, x0, jac=True, method="L-BFGS-B", bounds=box)
+        if -res.fun > best_v:
+            best_v, best_x = float(-res.fun), res.x
+    return SigmaBar(
+        value=math.sqrt(max(best_v, 0.0)),
+        argmax=tuple(float(v) for v in best_x),
+        scan_max=math.sqrt(max(float(var[order[0]]), 0.0)),
+        scan_grid=counts,
+    )
+
+
+def sigma_bars(model: GPModel, box: Array) -> tuple[SigmaBar, ...]:
+    return tuple(sigma_bar(o, box) for o in model.outputs)
+
+
+# --------------------------------------------------------------------------------------------
+# Lemmas 4–5
+
+
+def kernel_derivative_sup(post: GPPosterior) -> float:
+    """‖∂k/∂x‖_∞ for the SE kernel: sup_j |∂k/∂x_j| = s² e^{−1/2} / min_j l_j (PAPER_NOTES §3)."""
+    return post.hyper.signal_std**2 * math.exp(-0.5) / min(post.hyper.lengthscales)
+
+
+def rkhs_norm_bound(L: float, post: GPPosterior) -> float:
+    """Lemma 4: ‖f_i‖_k ≤ B_i = L_i / sqrt(2 ‖∂k_i/∂x‖_∞)."""
+    return L / math.sqrt(2.0 * kernel_derivative_sup(post))
+
+
+def beta_tilde_radicand(B: float, post: GPPosterior) -> float:
+    """Lemma 5 radicand: B_i² − y_iᵀ (K_i + σ_f² I)⁻¹ y_i + N."""
+    return B**2 - post.quad_y() + len(post.y)
+
+
+def estimate_lipschitz(X: Array, y: Array, noise_std: float) -> float:
+    """Estimate L with |f(x) − f(x')| ≤ L sqrt(‖x − x'‖_∞) from data pairs (noise-corrected).
+
+    L̂ = max over pairs of (|y − y'| − 4σ_f)₊ / sqrt(‖x − x'‖_∞): each difference is reduced by
+    a 2σ_f noise allowance per point. This is an empirical estimate (a sup over the sample, not
+    over X), so the resulting β̃ is a heuristic, marked ``estimated`` in the certificate.
+    """
+    X = np.asarray(X, float)
+    y = np.asarray(y, float)
+    i, j = np.triu_indices(len(X), k=1)
+    d = np.max(np.abs(X[i] - X[j]), axis=1)
+    keep = d > 0
+    dy = np.maximum(np.abs(y[i] - y[j])[keep] - 4.0 * noise_std, 0.0)
+    return float(np.max(dy / np.sqrt(d[keep]))) if keep.any() else 0.0
+
+
+@dataclass(frozen=True)
+class DeterministicBound:
+    """The RKHS bound |f_i − μ_i| ≤ β̃_i σ_i of Lemma 5, or why it does not exist."""
+
+    lipschitz: tuple[float, ...]
+    lipschitz_source: str
+    lipschitz_method: str | None
+    rkhs_norm_bound: tuple[float, ...]
+    radicand: tuple[float, ...]
+    beta_tilde: tuple[float, ...] | None
+    beta_tilde_sigma_bar: tuple[float, ...] | None
+    error: str | None
+
+    def to_dict(self) -> dict[str, object]:
+        d: dict[str, object] = {
+            "lipschitz": list(self.lipschitz),
+            "lipschitz_source": self.lipschitz_source,
+            "rkhs_norm_bound": list(self.rkhs_norm_bound),
+            "radicand": list(self.radicand),
+        }
+        if self.lipschitz_method:
+            d["lipschitz_method"] = self.lipschitz_method
+        if self.error is not None:
+            d["error"] = self.error
+        else:
+            d["beta_tilde"] = list(self.beta_tilde or ())
+            d["beta_tilde_sigma_bar"] = list(self.beta_tilde_sigma_bar or ())
+        return d
+
+
+ESTIMATE_METHOD = (
+    "max over pairs of data points of (|y_i - y_i'| - 4 noise_std)_+ / sqrt(||x - x'||_inf); "
+    "an empirical estimate from the sample, not a guaranteed constant"
+)
+
+
+def deterministic_bound(
+    model: GPModel, sigma_bar_values: tuple[float, ...], lipschitz: tuple[float, ...] | None
+) -> DeterministicBound:
+    """Lemmas 4–5 for every output; L_i given, or estimated from the data when absent."""
+    if lipschitz is None:
+        L = tuple(estimate_lipschitz(o.X, o.y, o.noise_std) for o in model.outputs)
+        source, method = "estimated", ESTIMATE_METHOD
+    else:
+        L, source, method = tuple(lipschitz), "given", None
+    B = tuple(rkhs_norm_bound(Li, o) for Li, o in zip(L, model.outputs, strict=True))
+    rad = tuple(beta_tilde_radicand(Bi, o) for Bi, o in zip(B, model.outputs, strict=True))
+    bad = [i for i, r in enumerate(rad) if not r > 0]
+    if bad:
+        error = "; ".join(
+            f"output {i}: radicand B² − yᵀ(K + σ_f² I)⁻¹y + N = {rad[i]:.6g} ≤ 0, so "
+            f"L = {L[i]:.6g} ({source}) is inconsistent with the data (Lemma 5); give a larger "
+            "rkhs.lipschitz"
+            for i in bad
+        )
+        return DeterministicBound(L, source, method, B, rad, None, None, error)
+    bt = tuple(math.sqrt(r) for r in rad)  # Lemma 5
+    return DeterministicBound(
+        L,
+        source,
+        method,
+        B,
+        rad,
+        bt,
+        tuple(b * s for b, s in zip(bt, sigma_bar_values, strict=True)),
+        None,
+    )

@@ -1,0 +1,490 @@
+"""``certify``: the command-line shell over :mod:`certify.pipeline` (see CONTRACT.md, CLI).
+
+Data goes to stdout (``--json`` for machine output), messages to stderr. Exit codes: 0 ok,
+1 below the requested probability, 2 bad input, 3 bad signature, 4 service unreachable.
+Library errors are mapped to exit codes in :func:`exit_code_for` and nowhere else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, TextIO
+
+from certify.errors import (
+    CanceledError,
+    CertifyError,
+    InfeasibleError,
+    KeyLoadError,
+    ModelError,
+    SignatureError,
+    SpecError,
+)
+
+EXIT_OK, EXIT_BELOW, EXIT_INPUT, EXIT_SIGNATURE, EXIT_UNREACHABLE = 0, 1, 2, 3, 4
+
+
+class BelowThresholdError(CertifyError):
+    """The certified lower bound is below ``--min-probability``."""
+
+
+class ServiceUnreachableError(CertifyError):
+    """The certification service cannot be reached."""
+
+
+def exit_code_for(err: BaseException) -> int:
+    """The one mapping from library errors to exit codes."""
+    if isinstance(err, BelowThresholdError):
+        return EXIT_BELOW
+    if isinstance(err, SignatureError):
+        return EXIT_SIGNATURE
+    if isinstance(err, ServiceUnreachableError):
+        return EXIT_UNREACHABLE
+    if isinstance(err, SpecError | InfeasibleError | ModelError | KeyLoadError | CanceledError):
+        return EXIT_INPUT
+    try:
+        from certify.client import ServiceUnavailableError
+
+        if isinstance(err, ServiceUnavailableError):
+            return EXIT_UNREACHABLE
+    except ImportError:  # pragma: no cover - the SDK ships with the package
+        pass
+    return EXIT_INPUT
+
+
+# --------------------------------------------------------------------------------------------
+# Output
+
+
+class Console:
+    """stderr messages with optional colour (NO_COLOR honoured) and GitHub annotations."""
+
+    def __init__(self, stream: TextIO = sys.stderr) -> None:
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.color = self.tty and "NO_COLOR" not in os.environ
+        self.github = os.environ.get("GITHUB_ACTIONS") == "true"
+        self._last = 0.0
+        self._open_line = False
+
+    def _paint(self, text: str, code: str) -> str:
+        return f"\033[{code}m{text}\033[0m" if self.color else text
+
+    def info(self, text: str) -> None:
+        self._end_line()
+        print(text, file=self.stream)
+
+    def warn(self, text: str) -> None:
+        self._end_line()
+        print(self._paint("warning: ", "33") + text, file=self.stream)
+
+    def error(self, text: str) -> None:
+        self._end_line()
+        print(self._paint("error: ", "31;1") + text, file=self.stream)
+        if self.github:
+            # GitHub workflow command; newlines must be escaped as %0A.
+            esc = text.replace("%", "%25").replace("\r", "%0D").replace("\n", "%0A")
+            print(f"::error title=certify::{esc}", file=self.stream)
+
+    def progress(self, stage: str, done: int, total: int) -> None:
+        now = time.monotonic()
+        if self.tty:
+            if now - self._last < 0.1 and done < total:
+                return
+            pct = 100.0 * done / total if total else 100.0
+            print(f"\r{stage:>10} {pct:5.1f}% ({done}/{total})", end="", file=self.stream)
+            self.stream.flush()
+            self._open_line = True
+        elif done == 0:
+            print(f"{stage} ...", file=self.stream)
+        self._last = now
+
+    def _end_line(self) -> None:
+        if self._open_line:
+            print(file=self.stream)
+            self._open_line = False
+
+
+def _dump(obj: Any) -> str:
+    return json.dumps(obj, indent=2, sort_keys=False)
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(_dump(obj) + "\n", encoding="utf-8")
+    tmp.replace(path)
+
+
+def summary_lines(statement: Mapping[str, Any], keyid: str | None = None) -> list[str]:
+    """A human summary of the guarantee of a statement."""
+    p = statement["predicate"]
+    pb, ctrl = p["probabilistic_bound"], p["controller"]
+    lo, hi = pb["interval"]
+    lines = []
+    if keyid:
+        lines.append(f"signature   valid (keyid {keyid[:16]}…)")
+    lines += [
+        "event       |f_i(x) - mu_i(x)| <= beta_i sigma_i(x) for all x on the grid, all i",
+        f"beta        {', '.join(f'{b:.6g}' for b in pb['beta'])}"
+        f"  (band {', '.join(f'{b:.6g}' for b in pb['band'])})",
+        f"probability [{lo:.6f}, {hi:.6f}]  ({pb['successes']}/{pb['realizations']} realizations)",
+        f"confidence  {pb['confidence']:.12g}",
+        f"grid        {'x'.join(map(str, pb['grid']))} over X, seed {pb['seed']}",
+        f"reach time  T = {ctrl['reach_time']:.6g} s  (every start in X_a is in X_b by T)",
+    ]
+    det = p.get("deterministic_bound", {})
+    if "beta_tilde_sigma_bar" in det:
+        lines.append(
+            "rkhs bound  beta_tilde*sigma_bar = "
+            + ", ".join(f"{v:.6g}" for v in det["beta_tilde_sigma_bar"])
+            + f" ({det['lipschitz_source']} L)"
+        )
+    elif "error" in det:
+        lines.append(f"rkhs bound  not available: {det['error']}")
+    v = p.get("validation")
+    if v:
+        lines.append(
+            f"simulation  {v['reached']}/{v['trajectories']} reached X_b, "
+            f"{v['funnel_violations']} funnel violations, max |u| {v['max_abs_u']:.4g}"
+        )
+    return lines
+
+
+# --------------------------------------------------------------------------------------------
+# Commands
+
+
+def _signer(key: str | None, console: Console) -> Any:
+    import warnings
+
+    from certify.config import Settings
+    from certify.keys import DevKeyWarning, dev_signing_key, load_private_key
+
+    settings = Settings()
+    path = key or (str(settings.signing_key) if settings.signing_key else None)
+    if path:
+        return load_private_key(path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DevKeyWarning)
+        signing = dev_signing_key(settings.data_dir)
+    if caught:
+        console.warn(
+            f"no signing key configured (--key or CERTIFY_SIGNING_KEY): using the development "
+            f"key in {settings.data_dir / 'keys'}; do not use it for real certificates"
+        )
+    return signing
+
+
+def _write_outputs(out: Path, result: Any) -> dict[str, str]:
+    from certify import attest
+
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"statement": str(out / "statement.json")}
+    _write_json(out / "statement.json", result.statement)
+    if result.envelope is not None:
+        (out / "certificate.dsse.json").write_text(
+            attest.envelope_to_json(result.envelope) + "\n", encoding="utf-8"
+        )
+        paths["certificate"] = str(out / "certificate.dsse.json")
+    return paths
+
+
+def _run_options(args: argparse.Namespace) -> Any:
+    from certify.pipeline import RunOptions
+
+    return RunOptions(n_jobs=getattr(args, "jobs", None))
+
+
+def cmd_run(args: argparse.Namespace, console: Console) -> int:
+    from certify.pipeline import certify
+    from certify.spec import load_spec_file
+
+    spec = load_spec_file(args.spec)
+    signer = _signer(args.key, console)
+    with _DaskBackend(getattr(args, "dask", None)):
+        result = certify(spec, signer=signer, progress=console.progress, options=_run_options(args))
+    paths = _write_outputs(Path(args.out), result)
+    if args.json:
+        print(_dump({"files": paths, "statement": result.statement}))
+    else:
+        print("\n".join(summary_lines(result.statement)))
+        console.info(f"wrote {', '.join(paths.values())}")
+    return EXIT_OK
+
+
+def cmd_demo(args: argparse.Namespace, console: Console) -> int:
+    from certify.demo import run_demo
+
+    summary = run_demo(
+        Path(args.out),
+        realizations=args.realizations,
+        signer=_signer(args.key, console),
+        progress=console.progress,
+        info=console.info,
+        options=_run_options(args),
+    )
+    if args.json:
+        print(_dump(summary))
+    return EXIT_OK
+
+
+def _verification_keys(key: str | None) -> Any:
+    from certify.config import Settings
+    from certify.keys import jwks_to_public_keys, load_public_key, load_retired_keys
+
+    if key:
+        path = Path(key)
+        if path.suffix.lower() == ".json":
+            try:
+                return jwks_to_public_keys(json.loads(path.read_text(encoding="utf-8")))
+            except (OSError, json.JSONDecodeError) as e:
+                raise KeyLoadError(f"--key {key}: not a readable JWKS file ({e})") from None
+        return (load_public_key(path),)
+    settings = Settings()
+    if settings.signing_key:
+        candidates = [settings.signing_key]
+    else:
+        candidates = [settings.data_dir / "keys" / "dev-signing.pem"]
+    existing = [p for p in candidates if Path(p).exists()]
+    if not existing:
+        raise KeyLoadError(
+            "no verification key: pass --key PUBLIC.pem (or a JWKS .json from GET /keys), or set "
+            "CERTIFY_SIGNING_KEY"
+        )
+    return (load_public_key(existing[0]), *load_retired_keys(settings.data_dir))
+
+
+def cmd_verify(args: argparse.Namespace, console: Console) -> int:
+    from certify import attest
+
+    try:
+        raw = Path(args.cert).read_bytes()
+    except OSError as e:
+        raise SpecError(f"cannot read {args.cert}: {e.strerror}", field="CERT") from None
+    verified = attest.verify_envelope(raw, _verification_keys(args.key))
+    statement = verified.statement
+    lo = float(statement["predicate"]["probabilistic_bound"]["interval"][0])
+    ok = args.min_probability is None or lo >= args.min_probability
+    if args.json:
+        print(
+            _dump(
+                {
+                    "valid": True,
+                    "keyid": verified.keyid,
+                    "meets_min_probability": ok,
+                    "min_probability": args.min_probability,
+                    "statement": statement,
+                }
+            )
+        )
+    else:
+        print("\n".join(summary_lines(statement, verified.keyid)))
+    if not ok:
+        raise BelowThresholdError(
+            f"certified lower bound {lo:.6f} is below --min-probability {args.min_probability}"
+        )
+    return EXIT_OK
+
+
+def cmd_keygen(args: argparse.Namespace, console: Console) -> int:
+    from certify.keys import generate_private_key, keyid, write_keypair
+
+    key = generate_private_key()
+    priv, pub = write_keypair(args.out, key, overwrite=args.force)
+    info = {"private_key": str(priv), "public_key": str(pub), "keyid": keyid(key)}
+    if args.json:
+        print(_dump(info))
+    else:
+        print(f"keyid {info['keyid']}")
+        console.info(f"wrote {priv} (private, 0600) and {pub} (public)")
+    return EXIT_OK
+
+
+def cmd_plot(args: argparse.Namespace, console: Console) -> int:
+    from certify import attest
+    from certify.demo import plot_statement
+
+    try:
+        raw = Path(args.cert).read_bytes()
+    except OSError as e:
+        raise SpecError(f"cannot read {args.cert}: {e.strerror}", field="CERT") from None
+    obj = json.loads(raw)
+    if "payload" in obj:
+        statement = (
+            attest.verify_envelope(raw, _verification_keys(args.key)).statement
+            if args.key
+            else attest.statement_from_envelope(raw)
+        )
+    else:
+        statement = obj
+    paths = plot_statement(statement, Path(args.out))
+    if args.json:
+        print(_dump({"figures": [str(p) for p in paths]}))
+    else:
+        console.info(f"wrote {len(paths)} figures to {args.out}")
+    return EXIT_OK
+
+
+def cmd_submit(args: argparse.Namespace, console: Console) -> int:
+    from certify.client import Client
+    from certify.spec import load_spec_file
+
+    spec = load_spec_file(args.spec)
+    with Client(args.server, token=args.token or os.environ.get("CERTIFY_TOKEN")) as client:
+        done = client.certify(spec, wait=True, progress=console.progress)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    from certify import attest
+
+    (out / "certificate.dsse.json").write_text(
+        attest.envelope_to_json(done.envelope) + "\n", encoding="utf-8"
+    )
+    _write_json(out / "statement.json", done.statement)
+    if args.json:
+        print(_dump({"job": done.job_id, "statement": done.statement}))
+    else:
+        print("\n".join(summary_lines(done.statement, done.keyid)))
+    return EXIT_OK
+
+
+def cmd_serve(args: argparse.Namespace, console: Console) -> int:
+    from service.main import serve
+
+    serve(host=args.host, port=args.port, no_auth=args.no_auth, workers=args.workers)
+    return EXIT_OK
+
+
+class _DaskBackend:
+    """Context: run the Monte-Carlo batches on a Dask cluster when an address is given."""
+
+    def __init__(self, address: str | None) -> None:
+        from certify.config import Settings
+
+        self.address = address or Settings().dask_scheduler
+        self._ctx: Any = None
+        self._client: Any = None
+
+    def __enter__(self) -> None:
+        if not self.address:
+            return
+        from certify.daskrun import dask_backend
+
+        self._ctx = dask_backend(self.address)
+        self._ctx.__enter__()
+
+    def __exit__(self, *exc: object) -> None:
+        if self._ctx is not None:
+            self._ctx.__exit__(*exc)
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="certify", description="Monte-Carlo certification of GP-learned funnel controllers."
+    )
+    from certify import __version__
+
+    p.add_argument("--version", action="version", version=f"certify {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def common(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+
+    s = sub.add_parser("demo", help="the paper's case study end to end")
+    s.add_argument("--out", default="demo-out")
+    s.add_argument("--realizations", type=int, default=100_000, help="paper: 1000000")
+    s.add_argument("--key", help="signing key PEM (default: CERTIFY_SIGNING_KEY or dev key)")
+    s.add_argument("--jobs", type=int, help="Monte-Carlo worker processes")
+    common(s)
+    s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("run", help="certify a spec locally")
+    s.add_argument("spec", help="spec file (JSON or YAML)")
+    s.add_argument("--out", default="out")
+    s.add_argument("--key", help="signing key PEM (default: CERTIFY_SIGNING_KEY or dev key)")
+    s.add_argument("--jobs", type=int, help="Monte-Carlo worker processes")
+    s.add_argument("--dask", help="Dask scheduler address (default: CERTIFY_DASK_SCHEDULER)")
+    common(s)
+    s.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("verify", help="verify a certificate")
+    s.add_argument("cert")
+    s.add_argument("--key", help="public key PEM or JWKS .json (default: configured key)")
+    s.add_argument("--min-probability", type=float, dest="min_probability")
+    common(s)
+    s.set_defaults(func=cmd_verify)
+
+    s = sub.add_parser("submit", help="certify through the service")
+    s.add_argument("spec")
+    s.add_argument("--server", required=True)
+    s.add_argument("--token", help="bearer token (default: CERTIFY_TOKEN)")
+    s.add_argument("--out", default="out")
+    common(s)
+    s.set_defaults(func=cmd_submit)
+
+    s = sub.add_parser("serve", help="start the service")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--workers", type=int, default=None, help="concurrent jobs")
+    s.add_argument("--no-auth", action="store_true", help="no tokens (loopback only)")
+    s.set_defaults(func=cmd_serve)
+
+    s = sub.add_parser("keygen", help="new ECDSA P-256 signing key")
+    s.add_argument("--out", required=True)
+    s.add_argument("--force", action="store_true", help="overwrite an existing key")
+    common(s)
+    s.set_defaults(func=cmd_keygen)
+
+    s = sub.add_parser("plot", help="figures from a certificate")
+    s.add_argument("cert")
+    s.add_argument("--out", default="figures")
+    s.add_argument("--key", help="verify with this public key first")
+    common(s)
+    s.set_defaults(func=cmd_plot)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    console = Console()
+    func: Callable[[argparse.Namespace, Console], int] = args.func
+    try:
+        return func(args, console)
+    except CertifyError as e:
+        code = exit_code_for(e)
+        problems = getattr(e, "problems", None)
+        if problems:
+            for prob in problems:
+                console.error(str(prob))
+        else:
+            console.error(str(e))
+        if getattr(args, "json", False):
+            print(
+                _dump(
+                    {
+                        "error": type(e).__name__,
+                        "exit_code": code,
+                        "message": str(e),
+                        "problems": [
+                            {"field": p.field, "message": p.message} for p in problems or ()
+                        ],
+                    }
+                )
+            )
+        return code
+    except KeyboardInterrupt:
+        console.error("interrupted")
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -55,3 +55,45 @@ class SignatureError(CertifyError):
 
 class KeyLoadError(CertifyError, ValueError):
     """A signing or verification key cannot be loaded."""
+
+
+# --- Certificate (DSSE envelope) errors: each rejection of `certify.attest` has its own class. ---
+
+
+class MalformedEnvelopeError(SignatureError, ValueError):
+    """The envelope is not a DSSE envelope: not JSON, a field missing, or a field of wrong type."""
+
+
+class PayloadTypeError(SignatureError):
+    """The envelope's `payloadType` is not the in-toto JSON type this project signs."""
+
+
+class InvalidStatementError(SignatureError, ValueError):
+    """The payload is not an in-toto Statement v1 of the funnel-certify reachability predicate."""
+
+
+class MissingSignatureError(SignatureError):
+    """The envelope carries no signature at all."""
+
+
+class MalformedSignatureError(SignatureError):
+    """A signature is not base64 or not a DER-encoded ECDSA signature."""
+
+
+class SignatureMismatchError(SignatureError):
+    """No signature of the envelope verifies with any of the given public keys."""
+
+
+class UnsignableValueError(SignatureError, ValueError):
+    """A value cannot be put in canonical JSON (RFC 8785), so it cannot be signed (e.g. NaN)."""
+
+
+# --- Key errors. ---
+
+
+class UnsupportedKeyError(KeyLoadError):
+    """The key is readable but is not an ECDSA P-256 key."""
+
+
+class KeyFileExistsError(KeyLoadError, FileExistsError):
+    """A key file would be overwritten; refusing unless asked to."""

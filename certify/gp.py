@@ -66,9 +66,9 @@ def se_ard(A: Array, B: Array, hyper: Hyperparameters) -> Array:
     return hyper.signal_std**2 * np.exp(-0.5 * d2)
 
 
-def _blocks(M: int, block: int = BLOCK) -> Iterator[slice]:
-    for start in range(0, M, block):
-        yield slice(start, min(start + block, M))
+def _blocks(M: int) -> Iterator[slice]:
+    for start in range(0, M, BLOCK):
+        yield slice(start, min(start + BLOCK, M))
 
 
 def cholesky_with_jitter(K: Array, scale: float) -> tuple[Array, float]:

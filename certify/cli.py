@@ -189,7 +189,7 @@ def _write_outputs(out: Path, result: Any) -> dict[str, str]:
     _write_json(out / "statement.json", result.statement)
     if result.envelope is not None:
         (out / "certificate.dsse.json").write_text(
-            attest.envelope_to_json(result.envelope) + "\n", encoding="utf-8"
+            attest.envelope_to_json(result.envelope), encoding="utf-8"
         )
         paths["certificate"] = str(out / "certificate.dsse.json")
     return paths
@@ -343,7 +343,7 @@ def cmd_submit(args: argparse.Namespace, console: Console) -> int:
     from certify import attest
 
     (out / "certificate.dsse.json").write_text(
-        attest.envelope_to_json(done.envelope) + "\n", encoding="utf-8"
+        attest.envelope_to_json(done.envelope), encoding="utf-8"
     )
     _write_json(out / "statement.json", done.statement)
     if args.json:

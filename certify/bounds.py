@@ -60,8 +60,10 @@ def sigma_bar(post: GPPosterior, box: Array, scan_points: int = SCAN_POINTS) -> 
 
     for x0 in starts:
         res = scipy.optimize.minimize(negvar, x0, jac=True, method="L-BFGS-B", bounds=box)
-        if -res.fun > best_v:
-            best_v, best_x = float(-res.fun), res.x
+        x = np.clip(res.x, box[:, 0], box[:, 1])
+        v = float(post.var(x[None, :])[0])  # re-evaluated the same way as everywhere else
+        if v > best_v:
+            best_v, best_x = v, x
     return SigmaBar(
         value=math.sqrt(max(best_v, 0.0)),
         argmax=tuple(float(v) for v in best_x),

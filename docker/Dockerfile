@@ -1,0 +1,31 @@
+# syntax=docker/dockerfile:1
+# Multi-stage build of the funnel-certify service (also used for the Dask scheduler/workers,
+# which must import the same `certify` code). Build from the repository root:
+#   docker build -f docker/Dockerfile -t funnel-certify .
+
+# ---- build stage: wheels for the package and its runtime dependencies -----------------------
+FROM python:3.11-slim AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY certify ./certify
+COPY service ./service
+RUN python -m pip wheel --wheel-dir /wheels ".[dask]"
+
+# ---- final stage: runtime only, no compilers, no dev/test tools -----------------------------
+FROM python:3.11-slim
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
+    CERTIFY_DATA_DIR=/data
+RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
+    python -m pip install --no-index --find-links=/wheels "funnel-certify[dask]" \
+ && useradd --system --uid 10001 --create-home --home-dir /home/certify certify \
+ && mkdir -p /data && chown certify:certify /data && chmod 0700 /data
+USER certify
+WORKDIR /home/certify
+VOLUME ["/data"]
+EXPOSE 8000
+HEALTHCHECK --interval=15s --timeout=5s --start-period=20s --retries=3 \
+  CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).status == 200 else 1)"]
+ENTRYPOINT ["certify"]
+CMD ["serve", "--host", "0.0.0.0", "--port", "8000"]

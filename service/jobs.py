@@ -1,0 +1,365 @@
+"""Jobs: the worker that runs one certification, the executors it runs on, and the dispatcher.
+
+The event loop never computes. :class:`JobManager` takes queued jobs from the store (oldest
+first, at most ``workers`` at a time), hands each to a :class:`JobExecutor` as a picklable
+:class:`JobTask`, and :func:`run_job` — in a worker process — reads the spec from the store,
+calls :func:`certify.pipeline.certify`, writes progress while it runs, checks the cancel flag
+between Monte-Carlo batches, and writes the signed certificate. Every write is fenced by the
+run's attempt number (see :mod:`service.store`). On start-up, jobs a crash left running are
+queued again and re-run from their spec; the seed in the spec makes the re-run's numbers
+identical.
+
+An executor is anything with ``submit(task) -> Future`` and ``shutdown()``: a spawn process pool
+(default), a thread pool (tests, small deployments), or a cluster executor later.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import multiprocessing
+import os
+import threading
+import time
+from collections.abc import Callable, Mapping
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from certify.errors import CanceledError
+from service.problems import problem_for
+from service.store import JobRecord, Store
+
+logger = logging.getLogger("service.jobs")
+
+DEFAULT_CERTIFY_FN = "certify.pipeline:certify"
+CertifyFn = Callable[..., Any]
+
+
+@dataclass(frozen=True)
+class JobTask:
+    """Everything a worker needs to run one attempt of one job (picklable)."""
+
+    job_id: str
+    attempt: int
+    db_path: str
+    data_dir: str
+    signing_key: str | None
+    n_jobs: int | None = None
+    progress_interval_s: float = 0.2
+    limits: Mapping[str, int] = field(default_factory=dict)
+    certify_fn: str | CertifyFn = DEFAULT_CERTIFY_FN
+
+
+@dataclass(frozen=True)
+class JobOutcome:
+    """What one run ended with. ``superseded``: another attempt owns the job; nothing written."""
+
+    job_id: str
+    attempt: int
+    status: str
+    realizations: int = 0
+    duration_s: float | None = None
+    montecarlo_s: float | None = None
+
+
+# --------------------------------------------------------------------------------------------
+# Worker side (runs in a worker process or thread)
+
+_KEYRINGS: dict[tuple[str | None, str], Any] = {}
+_WORKER_STOP: Any = None  # a multiprocessing.Event in process workers (set by _init_worker)
+
+
+def _init_worker(stop_event: Any, log_level: str, log_json: bool) -> None:
+    global _WORKER_STOP
+    _WORKER_STOP = stop_event
+    from service import logs
+
+    logs.configure(log_level, log_json)
+
+
+def _resolve(fn: str | CertifyFn) -> CertifyFn:
+    if callable(fn):
+        return fn
+    module, _, attr = fn.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def _keyring(signing_key: str | None, data_dir: str) -> Any:
+    from certify.keys import load_keyring
+
+    key = (signing_key, data_dir)
+    if key not in _KEYRINGS:
+        _KEYRINGS[key] = load_keyring(signing_key, data_dir)
+    return _KEYRINGS[key]
+
+
+class _Watch:
+    """The progress and cancel callbacks of one run; both read and write the store, throttled."""
+
+    def __init__(self, store: Store, task: JobTask, stop_event: Any) -> None:
+        self.store, self.task, self.stop_event = store, task, stop_event
+        self.parent = os.getppid()
+        self.reason: str | None = None
+        self._last_write = 0.0
+        self._last_check = 0.0
+        self._stage: str | None = None
+
+    def _check(self, force: bool = False) -> bool:
+        now = time.monotonic()
+        if self.reason is None and (
+            force or now - self._last_check >= self.task.progress_interval_s
+        ):
+            self._last_check = now
+            if self.stop_event is not None and self.stop_event.is_set():
+                self.reason = "shutdown"
+            elif os.getppid() != self.parent:
+                self.reason = "orphaned"  # the service died; the re-run owns the job now
+            else:
+                self.reason = self.store.should_stop(self.task.job_id, self.task.attempt)
+        return self.reason is not None
+
+    def cancel(self) -> bool:
+        return self._check()
+
+    def progress(self, stage: str, done: int, total: int) -> None:
+        now = time.monotonic()
+        changed = stage != self._stage or done >= total
+        if changed or now - self._last_write >= self.task.progress_interval_s:
+            self._stage, self._last_write = stage, now
+            if not self.store.set_progress(self.task.job_id, self.task.attempt, stage, done, total):
+                self._check(force=True)
+                self.reason = self.reason or "superseded"
+        if self._check():
+            raise CanceledError(f"stopped: {self.reason}")
+
+
+def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
+    """Run one attempt of one job and write its outcome to the store (the worker's body)."""
+    from certify.pipeline import RunOptions
+    from certify.spec import Limits
+
+    t0 = time.monotonic()
+    log = {"job_id": task.job_id, "attempt": task.attempt}
+    store = Store(task.db_path)
+    job = store.get_job(task.job_id)
+    if job is None or job.attempt != task.attempt or job.status != "running":
+        return JobOutcome(task.job_id, task.attempt, "superseded")
+    watch = _Watch(store, task, stop_event if stop_event is not None else _WORKER_STOP)
+    logger.info("job started", extra={**log, "realizations": job.realizations})
+
+    def unsuccessful(status: str, exc: BaseException) -> JobOutcome:
+        problem = problem_for(exc).to_dict(f"/jobs/{task.job_id}")
+        if status == "canceled":
+            problem["detail"] = "canceled on request"
+        written = store.finish_unsuccessful(task.job_id, task.attempt, status, problem)  # type: ignore[arg-type]
+        logger.info(f"job {status}", extra={**log, "error": problem.get("error", "")})
+        return JobOutcome(
+            task.job_id,
+            task.attempt,
+            status if written else "superseded",
+            duration_s=time.monotonic() - t0,
+        )
+
+    try:
+        watch.progress("start", 0, 1)
+        result = _resolve(task.certify_fn)(
+            job.spec,
+            signer=_keyring(task.signing_key, task.data_dir),
+            progress=watch.progress,
+            cancel=watch.cancel,
+            options=RunOptions(n_jobs=task.n_jobs),
+            limits=Limits(**task.limits),
+        )
+    except CanceledError as exc:
+        if watch.reason in (None, "canceled"):
+            return unsuccessful("canceled", exc)
+        logger.info("job run stopped", extra={**log, "reason": watch.reason})
+        return JobOutcome(task.job_id, task.attempt, "superseded")
+    except Exception as exc:
+        if problem_for(exc).status >= 500:
+            logger.exception("job failed unexpectedly", extra=log)
+        return unsuccessful("failed", exc)
+    envelope = result.envelope
+    timings = dict(getattr(result, "timings", {}) or {})
+    written = store.finish_succeeded(
+        task.job_id,
+        task.attempt,
+        envelope=envelope,
+        keyid=envelope["signatures"][0]["keyid"],
+        timings=timings,
+    )
+    duration = time.monotonic() - t0
+    logger.info(
+        "job succeeded" if written else "job result discarded (superseded)",
+        extra={**log, "duration_s": round(duration, 3)},
+    )
+    return JobOutcome(
+        task.job_id,
+        task.attempt,
+        "succeeded" if written else "superseded",
+        realizations=job.realizations,
+        duration_s=duration,
+        montecarlo_s=timings.get("montecarlo"),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Executors
+
+
+class JobExecutor(Protocol):
+    """Where job runs execute. ``submit`` must not block; ``shutdown`` stops runs between
+    batches (they stay ``running`` in the store and are re-run on the next start)."""
+
+    def submit(self, task: JobTask) -> Future[JobOutcome]: ...
+
+    def shutdown(self, grace_s: float = 5.0) -> None: ...
+
+
+class ThreadJobExecutor:
+    """Runs jobs in threads of this process (numpy releases the GIL in the heavy parts)."""
+
+    def __init__(self, workers: int) -> None:
+        self._stop = threading.Event()
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="certify-job")
+
+    def submit(self, task: JobTask) -> Future[JobOutcome]:
+        return self._pool.submit(run_job, task, self._stop)
+
+    def shutdown(self, grace_s: float = 5.0) -> None:
+        self._stop.set()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class ProcessJobExecutor:
+    """A pool of spawned worker processes (no state shared with the server but the store)."""
+
+    def __init__(self, workers: int, log_level: str = "info", log_json: bool = True) -> None:
+        self._ctx = multiprocessing.get_context("spawn")
+        self._workers = workers
+        self._stop = self._ctx.Event()
+        self._log = (log_level, log_json)
+        self._lock = threading.Lock()
+        self._pool = self._new_pool()
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(
+            max_workers=self._workers,
+            mp_context=self._ctx,
+            initializer=_init_worker,
+            initargs=(self._stop, *self._log),
+        )
+
+    def submit(self, task: JobTask) -> Future[JobOutcome]:
+        with self._lock:
+            try:
+                return self._pool.submit(run_job, task)
+            except BrokenProcessPool:
+                logger.warning("worker pool broken; starting a new one")
+                self._pool = self._new_pool()
+                return self._pool.submit(run_job, task)
+
+    def shutdown(self, grace_s: float = 5.0) -> None:
+        self._stop.set()
+        with self._lock:
+            pool = self._pool
+        processes = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        deadline = time.monotonic() + grace_s
+        for p in processes:
+            p.join(max(0.0, deadline - time.monotonic()))
+            if p.is_alive():
+                p.terminate()  # stuck outside a batch boundary; its job re-runs on restart
+                p.join(1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Dispatcher (runs in the server process)
+
+
+class JobManager:
+    """Feeds queued jobs to the executor, at most ``workers`` at a time.
+
+    Woken by :meth:`kick` (after a job is created or a run finishes) and by a sweeper thread
+    every ``sweep_s`` as a safety net.
+    """
+
+    def __init__(
+        self,
+        store: Store,
+        executor: JobExecutor,
+        task_for: Callable[[JobRecord], JobTask],
+        workers: int,
+        on_finished: Callable[[JobOutcome], None] | None = None,
+        sweep_s: float = 1.0,
+    ) -> None:
+        self.store, self.executor, self.task_for, self.workers = store, executor, task_for, workers
+        self.on_finished = on_finished or (lambda outcome: None)
+        self.sweep_s = sweep_s
+        self._lock = threading.RLock()
+        self._in_flight: dict[str, Future[JobOutcome]] = {}
+        self._stopping = threading.Event()
+        self._sweeper: threading.Thread | None = None
+
+    @property
+    def in_flight(self) -> int:
+        with self._lock:
+            return len(self._in_flight)
+
+    def start(self) -> None:
+        requeued, canceled = self.store.recover()
+        for job_id in requeued:
+            logger.warning("re-running a job interrupted by a restart", extra={"job_id": job_id})
+        for job_id in canceled:
+            logger.info(
+                "job canceled (cancel requested before a restart)", extra={"job_id": job_id}
+            )
+        self._sweeper = threading.Thread(target=self._sweep, name="certify-sweeper", daemon=True)
+        self._sweeper.start()
+        self.kick()
+
+    def _sweep(self) -> None:
+        while not self._stopping.wait(self.sweep_s):
+            try:
+                self.kick()
+            except Exception:  # keep sweeping; the error is in the log
+                logger.exception("dispatch failed")
+
+    def kick(self) -> None:
+        """Start queued jobs while there is a free worker."""
+        with self._lock:
+            while not self._stopping.is_set() and len(self._in_flight) < self.workers:
+                job = self.store.claim_next()
+                if job is None:
+                    return
+                logger.info("job dispatched", extra={"job_id": job.id, "attempt": job.attempt})
+                future = self.executor.submit(self.task_for(job))
+                self._in_flight[job.id] = future
+                future.add_done_callback(lambda f, job=job: self._finished(job, f))
+
+    def _finished(self, job: JobRecord, future: Future[JobOutcome]) -> None:
+        with self._lock:
+            self._in_flight.pop(job.id, None)
+        if future.cancelled() or self._stopping.is_set():
+            return
+        exc = future.exception()
+        if exc is not None:
+            logger.error("job run crashed", extra={"job_id": job.id, "error": type(exc).__name__})
+            problem = problem_for(RuntimeError()).to_dict(f"/jobs/{job.id}")
+            problem["detail"] = "the worker running this job exited unexpectedly"
+            self.store.finish_unsuccessful(job.id, job.attempt, "failed", problem)
+            outcome = JobOutcome(job.id, job.attempt, "failed")
+        else:
+            outcome = future.result()
+        try:
+            self.on_finished(outcome)
+        finally:
+            self.kick()
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        self._stopping.set()
+        if self._sweeper is not None:
+            self._sweeper.join(timeout=self.sweep_s + 1)
+        self.executor.shutdown(grace_s)

@@ -1,0 +1,187 @@
+"""The certification service: ``create_app(settings)`` and ``serve(...)`` for ``certify serve``.
+
+Routes are thin: they validate, read or write the store, and hand work to the job manager
+(:mod:`service.jobs`); nothing is computed on the event loop.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+
+from certify import __version__
+from certify.spec import Limits, Spec
+from service import problems
+from service.auth import Authenticator
+from service.deps import AppState
+from service.jobs import (
+    DEFAULT_CERTIFY_FN,
+    CertifyFn,
+    JobExecutor,
+    JobManager,
+    JobOutcome,
+    JobTask,
+    ProcessJobExecutor,
+    ThreadJobExecutor,
+)
+from service.metrics import ServiceMetrics
+from service.middleware import BodyLimitMiddleware, RequestContextMiddleware
+from service.routes import certificates, jobs, meta, verify
+from service.routes import certify as certify_routes
+from service.schemas import EnvelopePublic
+from service.settings import ServiceSettings
+from service.store import JobRecord, Store
+
+logger = logging.getLogger("service")
+
+DESCRIPTION = """
+Monte-Carlo certification of GP-learned funnel controllers, as a service.
+
+`POST /certify` a spec; poll `GET /jobs/{id}` (or send `Prefer: wait=N`); fetch the signed
+certificate (a DSSE envelope) at `GET /certificates/{id}`; check it with `POST /verify` or
+offline against `GET /keys`. Job and certificate endpoints need `Authorization: Bearer <token>`.
+Every error is `application/problem+json` (RFC 9457).
+"""
+
+
+def _executor(settings: ServiceSettings) -> JobExecutor:
+    if settings.executor == "thread":
+        return ThreadJobExecutor(settings.workers)
+    return ProcessJobExecutor(settings.workers, settings.log_level, settings.log_json)
+
+
+def _openapi(app: FastAPI) -> Any:
+    """The generated document plus the spec's schema (with its definitions) as components."""
+
+    def build() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        from fastapi.openapi.utils import get_openapi
+
+        doc = get_openapi(
+            title=app.title, version=app.version, description=app.description, routes=app.routes
+        )
+        spec = Spec.model_json_schema(ref_template="#/components/schemas/{model}")
+        schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+        schemas.update(spec.pop("$defs", {}))
+        schemas["Spec"] = spec
+        env = EnvelopePublic.model_json_schema(ref_template="#/components/schemas/{model}")
+        schemas.update(env.pop("$defs", {}))
+        schemas.setdefault("EnvelopePublic", env)
+        app.openapi_schema = doc
+        return doc
+
+    return build
+
+
+def create_app(
+    settings: ServiceSettings | None = None,
+    *,
+    executor: JobExecutor | None = None,
+    certify_fn: str | CertifyFn = DEFAULT_CERTIFY_FN,
+) -> FastAPI:
+    """The app. ``executor``/``certify_fn`` replace the process pool / the pipeline (tests)."""
+    settings = settings or ServiceSettings()
+    settings.check()
+    from certify.keys import load_keyring
+
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    keyring = load_keyring(settings.signing_key, settings.data_dir)
+    store = Store(settings.database_path())
+    limits = Limits()
+    metrics = ServiceMetrics(store.counts)
+
+    def task_for(job: JobRecord) -> JobTask:
+        return JobTask(
+            job_id=job.id,
+            attempt=job.attempt,
+            db_path=str(store.path),
+            data_dir=str(settings.data_dir),
+            signing_key=str(settings.signing_key) if settings.signing_key else None,
+            n_jobs=settings.n_jobs,
+            progress_interval_s=settings.progress_interval_s,
+            limits=limits.model_dump(),
+            certify_fn=certify_fn,
+        )
+
+    def on_finished(outcome: JobOutcome) -> None:
+        if outcome.status != "superseded":
+            metrics.job_finished(
+                outcome.status, outcome.duration_s, outcome.realizations, outcome.montecarlo_s
+            )
+
+    manager = JobManager(
+        store, executor or _executor(settings), task_for, settings.workers, on_finished
+    )
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        manager.start()
+        logger.info(
+            "service started",
+            extra={
+                "keyid": keyring.keyid,
+                "workers": settings.workers,
+                "executor": settings.executor,
+                "auth": not settings.no_auth,
+            },
+        )
+        try:
+            yield
+        finally:
+            manager.stop()
+            logger.info("service stopped")
+
+    app = FastAPI(
+        title="funnel-certify",
+        version=__version__,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        debug=False,
+    )
+    app.state.certify = AppState(
+        settings=settings,
+        store=store,
+        manager=manager,
+        keyring=keyring,
+        metrics=metrics,
+        auth=Authenticator(settings.tokens(), settings.no_auth),
+        limits=limits,
+    )
+    problems.install(app)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(RequestContextMiddleware, metrics=metrics)
+    for module in (certify_routes, jobs, certificates, verify, meta):
+        app.include_router(module.router)
+    app.openapi = _openapi(app)  # type: ignore[method-assign]
+    return app
+
+
+def serve(
+    host: str | None = None,
+    port: int | None = None,
+    no_auth: bool | None = None,
+    workers: int | None = None,
+) -> None:
+    """Run the service with uvicorn (one server process; ``workers`` = concurrent jobs)."""
+    import uvicorn
+
+    from service import logs
+
+    overrides = {"host": host, "port": port, "no_auth": no_auth or None, "workers": workers}
+    settings = ServiceSettings(**{k: v for k, v in overrides.items() if v is not None})
+    settings.check()
+    logs.configure(settings.log_level, settings.log_json)
+    app = create_app(settings)
+    uvicorn.run(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_config=logs.logging_config(settings.log_level, settings.log_json),
+        server_header=False,
+        timeout_graceful_shutdown=10,
+    )

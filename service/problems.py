@@ -1,0 +1,258 @@
+"""Every error of the service as ``application/problem+json`` (RFC 9457), mapped in one place.
+
+:func:`problem_for` turns any exception — the library's named errors, the service's own, HTTP
+and request-validation errors, and anything unexpected — into a :class:`Problem`;
+:func:`install` registers the one handler that renders it. A failed job stores the same
+problem in its ``error`` field. Bodies never carry stack traces or file paths: unexpected
+errors answer a generic 500 with a request id that the log line carries as well.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from certify.errors import (
+    CanceledError,
+    CertifyError,
+    FieldProblem,
+    InfeasibleError,
+    KeyLoadError,
+    ModelError,
+    SignatureError,
+    SpecError,
+)
+
+logger = logging.getLogger("service.problems")
+
+PROBLEM_JSON = "application/problem+json"
+TYPE_BASE = "https://funnel-certify.dev/problems/"
+
+
+# --------------------------------------------------------------------------------------------
+# The service's own named errors (the library's live in certify/errors.py)
+
+
+class ServiceError(Exception):
+    """Base of the errors the service raises on purpose."""
+
+
+class MalformedBodyError(ServiceError):
+    """The request body is not JSON (or not a JSON object)."""
+
+
+class UnsupportedMediaTypeError(ServiceError):
+    """The request body has a Content-Type the endpoint does not read."""
+
+
+class PayloadTooLargeError(ServiceError):
+    """The request body exceeds ``max_body_bytes``."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        super().__init__(f"the request body exceeds {limit} bytes; send a smaller spec")
+
+
+class AuthRequiredError(ServiceError):
+    """No bearer token, or one that is not configured."""
+
+
+class ForbiddenError(ServiceError):
+    """The token's role may not do this."""
+
+
+class NotFoundError(ServiceError):
+    """No such job or certificate (or not one this client may see)."""
+
+
+class QueueFullError(ServiceError):
+    """Too many unfinished jobs; try again after ``retry_after`` seconds."""
+
+    def __init__(self, pending: int, limit: int, retry_after: int) -> None:
+        self.pending, self.limit, self.retry_after = pending, limit, retry_after
+        super().__init__(
+            f"{pending} jobs are queued or running (limit {limit}); retry after {retry_after} s"
+        )
+
+
+class IdempotencyConflictError(ServiceError):
+    """An Idempotency-Key was reused with a different body."""
+
+
+class JobFinishedError(ServiceError):
+    """The job has already finished; it cannot be canceled any more."""
+
+
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Problem:
+    """An RFC 9457 problem: ``type``, ``title``, ``status``, ``detail`` (+ field errors)."""
+
+    status: int
+    slug: str
+    title: str
+    detail: str
+    errors: tuple[FieldProblem, ...] = ()
+    headers: Mapping[str, str] = field(default_factory=dict)
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def type(self) -> str:
+        return "about:blank" if self.slug == "about:blank" else TYPE_BASE + self.slug
+
+    def to_dict(self, instance: str | None = None) -> dict[str, Any]:
+        body: dict[str, Any] = {
+            "type": self.type,
+            "title": self.title,
+            "status": self.status,
+            "detail": self.detail,
+        }
+        if instance is not None:
+            body["instance"] = instance
+        if self.errors:
+            body["errors"] = [{"field": e.field, "message": e.message} for e in self.errors]
+        body.update(self.extra)
+        return body
+
+
+# (exception class, status, slug, title); the first matching class wins, so subclasses first.
+_TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
+    (SpecError, 422, "spec-invalid", "The spec is invalid"),
+    (InfeasibleError, 422, "infeasible", "No funnel controller exists for this task"),
+    (ModelError, 422, "model-error", "The GP cannot be built from this data"),
+    (CanceledError, 409, "canceled", "The job was canceled"),
+    (SignatureError, 422, "signature-invalid", "The certificate is not valid"),
+    (MalformedBodyError, 400, "malformed-body", "The request body is not valid JSON"),
+    (UnsupportedMediaTypeError, 415, "unsupported-media-type", "Unsupported media type"),
+    (PayloadTooLargeError, 413, "payload-too-large", "The request body is too large"),
+    (AuthRequiredError, 401, "unauthorized", "A valid bearer token is required"),
+    (ForbiddenError, 403, "forbidden", "This token's role may not do this"),
+    (NotFoundError, 404, "not-found", "Not found"),
+    (QueueFullError, 429, "queue-full", "Too many jobs are waiting"),
+    (IdempotencyConflictError, 422, "idempotency-conflict", "Idempotency-Key reused"),
+    (JobFinishedError, 409, "job-finished", "The job has already finished"),
+)
+
+# Messages of these may carry server paths or internals: the body gets a fixed text instead.
+_OPAQUE: tuple[type[BaseException], ...] = (KeyLoadError,)
+
+
+def _http_problem(exc: StarletteHTTPException) -> Problem:
+    from http import HTTPStatus
+
+    try:
+        title = HTTPStatus(exc.status_code).phrase
+    except ValueError:
+        title = "Error"
+    detail = exc.detail if isinstance(exc.detail, str) else title
+    return Problem(exc.status_code, "about:blank", title, detail, headers=dict(exc.headers or {}))
+
+
+def _validation_problem(exc: RequestValidationError) -> Problem:
+    errors = tuple(
+        FieldProblem(
+            ".".join(str(p) for p in e.get("loc", ()) if p != "body") or "request",
+            str(e.get("msg", "invalid")),
+        )
+        for e in exc.errors()
+    )
+    return Problem(
+        422,
+        "request-invalid",
+        "The request is invalid",
+        f"{len(errors)} problem(s) in the request",
+        errors,
+    )
+
+
+def problem_for(exc: BaseException) -> Problem:
+    """The one mapping from exceptions to HTTP problems."""
+    if isinstance(exc, StarletteHTTPException):
+        return _http_problem(exc)
+    if isinstance(exc, RequestValidationError):
+        return _validation_problem(exc)
+    headers: dict[str, str] = {}
+    extra: dict[str, Any] = {}
+    if isinstance(exc, AuthRequiredError):
+        headers["WWW-Authenticate"] = 'Bearer realm="funnel-certify"'
+    if isinstance(exc, QueueFullError):
+        headers["Retry-After"] = str(exc.retry_after)
+        extra = {"retry_after": exc.retry_after, "pending": exc.pending, "limit": exc.limit}
+    for cls, status, slug, title in _TABLE:
+        if isinstance(exc, cls):
+            errors = exc.problems if isinstance(exc, SpecError) else ()
+            detail = str(exc) or title
+            if isinstance(exc, SpecError):
+                detail = f"{len(errors)} problem(s) in the spec; each names its field and the fix"
+            return Problem(
+                status, slug, title, detail, errors, headers, {**extra, "error": cls.__name__}
+            )
+    if isinstance(exc, _OPAQUE):
+        return Problem(
+            500,
+            "server-misconfigured",
+            "The service is misconfigured",
+            "the signing key could not be loaded; the operator must fix the key configuration",
+        )
+    if isinstance(exc, CertifyError):
+        return Problem(
+            422,
+            "certify-error",
+            "The certification failed",
+            str(exc) or "failed",
+            extra={"error": type(exc).__name__},
+        )
+    return Problem(
+        500,
+        "internal",
+        "Internal error",
+        "an unexpected error occurred; the server log has the details",
+    )
+
+
+def response_for(problem: Problem, instance: str | None, request_id: str | None) -> JSONResponse:
+    body = problem.to_dict(instance)
+    if request_id:
+        body["request_id"] = request_id
+    return JSONResponse(
+        body, status_code=problem.status, media_type=PROBLEM_JSON, headers=dict(problem.headers)
+    )
+
+
+def _request_id(request: Request) -> str | None:
+    return getattr(request.state, "request_id", None)
+
+
+async def _handle(request: Request, exc: Exception) -> JSONResponse:
+    problem = problem_for(exc)
+    if problem.status >= 500:
+        logger.error(
+            "unhandled error",
+            exc_info=(type(exc), exc, exc.__traceback__),
+            extra={"request_id": _request_id(request), "path": request.url.path},
+        )
+    return response_for(problem, request.url.path, _request_id(request))
+
+
+def install(app: FastAPI) -> None:
+    """Register the one problem+json handler for every exception type."""
+    app.add_exception_handler(StarletteHTTPException, _handle)  # type: ignore[arg-type]
+    app.add_exception_handler(RequestValidationError, _handle)  # type: ignore[arg-type]
+    app.add_exception_handler(CertifyError, _handle)
+    app.add_exception_handler(ServiceError, _handle)
+    app.add_exception_handler(Exception, _handle)  # the rest: a generic 500 (then re-raised)
+
+
+def problem_json_bytes(problem: Problem, instance: str | None = None) -> bytes:
+    """The body of a problem, for code outside FastAPI (the body-size middleware)."""
+    return json.dumps(problem.to_dict(instance)).encode("utf-8")

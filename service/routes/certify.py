@@ -1,0 +1,173 @@
+"""``POST /certify``: validate a spec, persist a job, answer 202 (or 201 after ``Prefer: wait``)."""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import logging
+import math
+import re
+import statistics
+import time
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Header, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+
+from certify.attest import canonical_json
+from certify.spec import parse_spec
+from service.deps import AppState, Caller, State, json_body
+from service.problems import PROBLEM_JSON, QueueFullError
+from service.schemas import EnvelopePublic, JobPublic, ProblemPublic, job_public
+from service.store import JobRecord
+
+logger = logging.getLogger("service.routes.certify")
+router = APIRouter(tags=["certification"])
+
+_WAIT = re.compile(r"(?:^|[,;\s])wait\s*=\s*\"?(\d+(?:\.\d+)?)\"?", re.IGNORECASE)
+
+EXAMPLE_SPEC: dict[str, Any] = {
+    "version": 1,
+    "data": {
+        "x": [[-4.1, 2.0], [-1.0, 0.5], [0.3, -2.2], [2.5, 1.0], [4.0, -3.5]],
+        "y": [[-3.9, 2.1], [-0.9, 0.7], [0.2, -2.3], [2.6, 0.6], [3.4, -3.9]],
+    },
+    "system": {"g": [[1, 0], [0, 1]]},
+    "noise_std": 0.01,
+    "sets": {
+        "state": [[-5, 5], [-5, 5]],
+        "initial": [[-3, -2], [-3, -2]],
+        "target": [[1, 3], [1, 3]],
+    },
+    "gp": {"hyperparameters": None, "restarts": 2},
+    "bound": {"band": [0.04, 0.04]},
+    "montecarlo": {"realizations": 2000, "confidence": 0.9999999999, "grid": [21, 21], "seed": 0},
+    "funnel": {"decay": [0.5, 0.5], "rho_inf_fraction": 0.5, "eta": None},
+}
+
+
+def prefer_wait(prefer: str | None, cap: float) -> float | None:
+    """Seconds from ``Prefer: wait=N`` (RFC 7240), capped; None when absent."""
+    if not prefer:
+        return None
+    m = _WAIT.search(prefer)
+    return None if m is None else min(float(m.group(1)), cap)
+
+
+def retry_after(state: AppState, pending: int) -> int:
+    """Seconds until a slot is likely free: median recent job time × jobs ahead per worker."""
+    durations = state.store.recent_durations()
+    if not durations:
+        return state.settings.retry_after_s
+    workers = state.settings.workers
+    ahead = max(1, pending - workers + 1)
+    return max(1, min(600, math.ceil(statistics.median(durations) * ahead / workers)))
+
+
+async def _wait_until_done(state: AppState, job: JobRecord, seconds: float) -> JobRecord:
+    deadline = time.monotonic() + seconds
+    delay = 0.05
+    while not job.terminal and time.monotonic() < deadline:
+        await asyncio.sleep(min(delay, max(0.0, deadline - time.monotonic())))
+        delay = min(delay * 1.5, 0.5)
+        found = await run_in_threadpool(state.store.get_job, job.id)
+        if found is None:
+            break
+        job = found
+    return job
+
+
+_PROBLEM = {"model": ProblemPublic, "content": {PROBLEM_JSON: {}}}
+
+
+@router.post(
+    "/certify",
+    status_code=202,
+    summary="Submit a spec for certification",
+    response_model=JobPublic,
+    responses={
+        201: {
+            "model": EnvelopePublic,
+            "description": "done within `Prefer: wait`: the certificate",
+        },
+        400: {**_PROBLEM, "description": "the body is not JSON"},
+        401: {**_PROBLEM, "description": "no or unknown bearer token"},
+        413: {**_PROBLEM, "description": "the body is too large"},
+        415: {**_PROBLEM, "description": "the body is not application/json"},
+        422: {
+            **_PROBLEM,
+            "description": "spec problems, each naming its field; or an "
+            "Idempotency-Key reused with another body",
+        },
+        429: {**_PROBLEM, "description": "the queue is full; see Retry-After"},
+    },
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {
+                    "schema": {"$ref": "#/components/schemas/Spec"},
+                    "examples": {"small": {"summary": "a small 2-D task", "value": EXAMPLE_SPEC}},
+                }
+            },
+        }
+    },
+)
+async def create_certification(
+    request: Request,
+    state: State,
+    caller: Caller,
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            alias="Idempotency-Key",
+            max_length=255,
+            description="same key and body → the same job; same key, other body → 422",
+        ),
+    ] = None,
+    prefer: Annotated[
+        str | None, Header(description="`wait=N`: wait up to N s and answer 201 when done")
+    ] = None,
+) -> JSONResponse:
+    """Validate the spec (every problem listed at once, 422), store a job, answer 202 with
+    ``Location: /jobs/{id}``. The job is on disk before the answer is sent."""
+    body = await json_body(request)
+    problem = await run_in_threadpool(parse_spec, body, state.limits)
+    digest = hashlib.sha256(canonical_json(body)).hexdigest()
+    try:
+        job, created = await run_in_threadpool(
+            lambda: state.store.create_job(
+                owner=caller.identity,
+                spec=body,
+                body_digest=digest,
+                realizations=problem.realizations,
+                idempotency_key=idempotency_key,
+                max_pending=state.settings.queue_size,
+                retry_after=state.settings.retry_after_s,
+            )
+        )
+    except QueueFullError as e:
+        wait_s = await run_in_threadpool(retry_after, state, e.pending)
+        logger.warning("queue full", extra={"pending": e.pending, "retry_after": wait_s})
+        raise QueueFullError(e.pending, e.limit, wait_s) from None
+    headers = {"Location": f"/jobs/{job.id}"}
+    if created:
+        logger.info(
+            "job queued",
+            extra={"job_id": job.id, "owner": caller.identity, "realizations": job.realizations},
+        )
+        await run_in_threadpool(state.manager.kick)
+    else:
+        headers["Idempotent-Replayed"] = "true"
+    wait_s = prefer_wait(prefer, state.settings.max_wait_s)
+    if wait_s is not None:
+        headers["Preference-Applied"] = f"wait={wait_s:g}"
+        job = await _wait_until_done(state, job, wait_s)
+        if job.status == "succeeded" and job.certificate_id:
+            cert = await run_in_threadpool(state.store.get_certificate, job.certificate_id)
+            if cert is not None:
+                headers["Location"] = f"/certificates/{cert.id}"
+                headers["Link"] = f'</jobs/{job.id}>; rel="related"'
+                return JSONResponse(cert.envelope, status_code=201, headers=headers)
+    return JSONResponse(job_public(job), status_code=202, headers=headers)

@@ -1,0 +1,110 @@
+"""Response bodies of the API (``XPublic``), as pydantic models for the OpenAPI document."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.store import JobRecord
+
+
+class FieldErrorPublic(BaseModel):
+    field: str = Field(examples=["sets.initial[0]"])
+    message: str = Field(examples=["X_a must lie inside the state box X; enlarge sets.state"])
+
+
+class ProblemPublic(BaseModel):
+    """RFC 9457 problem details (``application/problem+json``)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    type: str = Field(examples=["https://funnel-certify.dev/problems/spec-invalid"])
+    title: str = Field(examples=["The spec is invalid"])
+    status: int = Field(examples=[422])
+    detail: str = Field(examples=["1 problem(s) in the spec; each names its field and the fix"])
+    instance: str | None = Field(None, examples=["/certify"])
+    errors: list[FieldErrorPublic] | None = None
+    request_id: str | None = None
+
+
+class ProgressPublic(BaseModel):
+    stage: str | None = Field(
+        None, description="validate, fit, sigma_bar, montecarlo, controller, simulate, sign"
+    )
+    done: int = Field(examples=[40000])
+    total: int = Field(examples=[100000])
+
+
+class JobPublic(BaseModel):
+    id: str
+    status: Literal["queued", "running", "succeeded", "failed", "canceled"]
+    progress: ProgressPublic
+    error: ProblemPublic | None = None
+    certificate_url: str | None = Field(None, examples=["/certificates/0f4c..."])
+    created: str
+    started: str | None = None
+    finished: str | None = None
+    attempts: int = Field(description="runs started (more than 1 after a restart)")
+    cancel_requested: bool = False
+
+
+class JobListPublic(BaseModel):
+    jobs: list[JobPublic]
+    count: int
+
+
+class SignaturePublic(BaseModel):
+    keyid: str
+    sig: str
+
+
+class EnvelopePublic(BaseModel):
+    """A DSSE envelope whose payload is the base64 in-toto Statement v1."""
+
+    model_config = ConfigDict(extra="allow")
+
+    payloadType: str = Field(examples=["application/vnd.in-toto+json"])  # noqa: N815 (DSSE)
+    payload: str
+    signatures: list[SignaturePublic]
+
+
+class VerifyPublic(BaseModel):
+    valid: bool
+    keyid: str | None = None
+    statement: dict[str, Any] | None = None
+    error: str | None = Field(None, examples=["SignatureMismatchError"])
+    detail: str | None = None
+
+
+class JWKSPublic(BaseModel):
+    keys: list[dict[str, str]]
+
+
+class HealthPublic(BaseModel):
+    status: Literal["ok"]
+    version: str
+    workers: int
+    running: int
+
+
+def rfc3339(t: float | None) -> str | None:
+    if t is None:
+        return None
+    return datetime.fromtimestamp(t, UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def job_public(job: JobRecord) -> dict[str, Any]:
+    return {
+        "id": job.id,
+        "status": job.status,
+        "progress": {"stage": job.stage, "done": job.done, "total": job.total},
+        "error": job.error,
+        "certificate_url": f"/certificates/{job.certificate_id}" if job.certificate_id else None,
+        "created": rfc3339(job.created),
+        "started": rfc3339(job.started),
+        "finished": rfc3339(job.finished),
+        "attempts": job.attempt,
+        "cancel_requested": job.cancel_requested,
+    }

@@ -1,0 +1,163 @@
+"""The service's one Settings: the shared library settings plus what only the service needs.
+
+Environment variables carry the prefix ``CERTIFY_`` (``CERTIFY_HOST``, ``CERTIFY_QUEUE_SIZE``,
+...); ``certify serve`` flags override them. :meth:`ServiceSettings.check` refuses insecure
+combinations before anything listens: no tokens off loopback, ``no_auth`` off loopback, and
+outside development a development signing key or short tokens.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import ipaddress
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+
+from certify.config import Settings
+from certify.errors import CertifyError
+
+ROLES = ("submit", "admin")
+Role = Literal["submit", "admin"]
+MIN_TOKEN_CHARS_PRODUCTION = 24
+
+
+class InsecureSettingsError(CertifyError, ValueError):
+    """The settings would start the service in an insecure or unusable way; it refuses to."""
+
+
+@dataclass(frozen=True)
+class TokenEntry:
+    """One configured bearer token, kept only as its SHA-256 digest."""
+
+    role: Role
+    digest: bytes
+
+    @property
+    def identity(self) -> str:
+        """A stable, non-secret name of the client: role and a prefix of the token's digest."""
+        return f"{self.role}:{self.digest.hex()[:16]}"
+
+
+def token_digest(token: str) -> bytes:
+    return hashlib.sha256(token.encode("utf-8")).digest()
+
+
+def parse_tokens(text: str) -> tuple[TokenEntry, ...]:
+    """``"submit:abc,admin:def"`` → token entries (hashes only). Raises InsecureSettingsError."""
+    entries: list[TokenEntry] = []
+    seen: set[bytes] = set()
+    for i, raw in enumerate(part.strip() for part in text.split(",")):
+        if not raw:
+            continue
+        role, sep, token = raw.partition(":")
+        role = role.strip()
+        token = token.strip()
+        if not sep or not token:
+            raise InsecureSettingsError(
+                f"CERTIFY_API_TOKENS entry {i + 1} is not 'role:token' (roles: {', '.join(ROLES)})"
+            )
+        if role not in ROLES:
+            raise InsecureSettingsError(
+                f"CERTIFY_API_TOKENS entry {i + 1} has role {role!r}; use one of {', '.join(ROLES)}"
+            )
+        digest = token_digest(token)
+        if digest in seen:
+            raise InsecureSettingsError(
+                f"CERTIFY_API_TOKENS entry {i + 1} repeats a token; give each client its own"
+            )
+        seen.add(digest)
+        entries.append(TokenEntry(role, digest))  # type: ignore[arg-type]
+    return tuple(entries)
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost``; False for 0.0.0.0, :: and everything else."""
+    if host.strip().lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class ServiceSettings(Settings):
+    """Deployment settings of the service (env ``CERTIFY_*``); see :meth:`check`."""
+
+    environment: Literal["development", "production"] = Field(
+        "development", description="production refuses the dev signing key and short tokens"
+    )
+    host: str = Field("127.0.0.1", description="address to bind")
+    port: int = Field(8000, ge=0, le=65535)
+    no_auth: bool = Field(False, description="no bearer tokens; allowed only on loopback")
+    max_body_bytes: int = Field(8 * 1024 * 1024, gt=0, description="larger bodies → 413")
+    queue_size: int = Field(
+        64, gt=0, description="most unfinished (queued + running) jobs; one more → 429"
+    )
+    max_wait_s: float = Field(60.0, ge=0, description="cap of `Prefer: wait=N`")
+    retry_after_s: int = Field(5, gt=0, description="Retry-After when no job duration is known")
+    executor: Literal["process", "thread"] = Field(
+        "process", description="process: a spawn process pool (default); thread: in-process"
+    )
+    progress_interval_s: float = Field(0.2, gt=0, description="least time between progress writes")
+    log_level: str = Field("info")
+    log_json: bool = Field(True, description="one JSON object per log line")
+
+    def database_path(self) -> Path:
+        """The SQLite file: ``CERTIFY_DATABASE_URL`` (``sqlite:///path``) or the data dir's."""
+        url = self.database_url
+        if not url:
+            return self.sqlite_path
+        prefix = "sqlite:///"
+        if not url.startswith(prefix) or len(url) == len(prefix):
+            raise InsecureSettingsError(
+                "CERTIFY_DATABASE_URL must be sqlite:///PATH (the only store supported); "
+                "leave it unset for a SQLite file in CERTIFY_DATA_DIR"
+            )
+        return Path(url[len(prefix) :])
+
+    def tokens(self) -> tuple[TokenEntry, ...]:
+        return parse_tokens(self.api_tokens)
+
+    def check(self) -> None:
+        """Refuse to start insecurely. Raises InsecureSettingsError naming the fix."""
+        loopback = is_loopback(self.host)
+        tokens = self.tokens()
+        production = self.environment == "production"
+        self.database_path()
+        if self.no_auth:
+            if production:
+                raise InsecureSettingsError(
+                    "no_auth is refused when CERTIFY_ENVIRONMENT=production"
+                )
+            if not loopback:
+                raise InsecureSettingsError(
+                    f"--no-auth is allowed only on a loopback address, not {self.host!r}; bind "
+                    "127.0.0.1 or configure CERTIFY_API_TOKENS"
+                )
+            return
+        if not tokens:
+            raise InsecureSettingsError(
+                "no API tokens: set CERTIFY_API_TOKENS='submit:TOKEN,admin:TOKEN' (or, on "
+                "127.0.0.1 only, start with --no-auth)"
+            )
+        if production:
+            if self.signing_key is None:
+                raise InsecureSettingsError(
+                    "CERTIFY_ENVIRONMENT=production needs CERTIFY_SIGNING_KEY (a PEM from "
+                    "`certify keygen`); the development key is refused"
+                )
+            check_token_lengths(self.api_tokens)
+
+
+def check_token_lengths(api_tokens: str) -> None:
+    """Outside development every token needs MIN_TOKEN_CHARS_PRODUCTION characters."""
+    for i, raw in enumerate(p.strip() for p in api_tokens.split(",")):
+        token = raw.partition(":")[2].strip()
+        if raw and len(token) < MIN_TOKEN_CHARS_PRODUCTION:
+            raise InsecureSettingsError(
+                f"CERTIFY_API_TOKENS entry {i + 1} is shorter than {MIN_TOKEN_CHARS_PRODUCTION} "
+                "characters; use e.g. `python -c 'import secrets; print(secrets.token_urlsafe())'`"
+            )

@@ -15,6 +15,7 @@ An executor is anything with ``submit(task) -> Future`` and ``shutdown()``: a sp
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 import multiprocessing
@@ -50,6 +51,7 @@ class JobTask:
     progress_interval_s: float = 0.2
     limits: Mapping[str, int] = field(default_factory=dict)
     certify_fn: str | CertifyFn = DEFAULT_CERTIFY_FN
+    dask_scheduler: str | None = None
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,15 @@ def _keyring(signing_key: str | None, data_dir: str) -> Any:
     if key not in _KEYRINGS:
         _KEYRINGS[key] = load_keyring(signing_key, data_dir)
     return _KEYRINGS[key]
+
+
+def _backend(address: str | None) -> contextlib.AbstractContextManager[Any]:
+    """With a Dask scheduler configured, the job's Monte-Carlo batches run on the cluster."""
+    if not address:
+        return contextlib.nullcontext()
+    from certify.daskrun import dask_backend
+
+    return dask_backend(address)
 
 
 class _Watch:
@@ -164,14 +175,15 @@ def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
 
     try:
         watch.progress("start", 0, 1)
-        result = _resolve(task.certify_fn)(
-            job.spec,
-            signer=_keyring(task.signing_key, task.data_dir),
-            progress=watch.progress,
-            cancel=watch.cancel,
-            options=RunOptions(n_jobs=task.n_jobs),
-            limits=Limits(**task.limits),
-        )
+        with _backend(task.dask_scheduler):
+            result = _resolve(task.certify_fn)(
+                job.spec,
+                signer=_keyring(task.signing_key, task.data_dir),
+                progress=watch.progress,
+                cancel=watch.cancel,
+                options=RunOptions(n_jobs=task.n_jobs),
+                limits=Limits(**task.limits),
+            )
     except CanceledError as exc:
         if watch.reason in (None, "canceled"):
             return unsuccessful("canceled", exc)

@@ -106,6 +106,7 @@ def create_app(
             progress_interval_s=settings.progress_interval_s,
             limits=limits.model_dump(),
             certify_fn=certify_fn,
+            dask_scheduler=settings.dask_scheduler,
         )
 
     def on_finished(outcome: JobOutcome) -> None:

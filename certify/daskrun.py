@@ -1,0 +1,50 @@
+"""Run the Monte-Carlo batches on a Dask cluster through joblib's Dask backend.
+
+``with dask_backend("tcp://scheduler:8786"): certify(spec)`` sends every batch of
+:func:`certify.montecarlo.sample_sup_statistics` to the cluster unchanged: the sampler only
+speaks joblib. The sampling payload (the correlation factors, the large arrays) is one object
+passed to every task; joblib's Dask backend scatters an argument once per ``Parallel`` call
+when Dask's ``sizeof`` says it is large, so we register the payload's real size — otherwise it
+would look like a 56-byte object and be pickled into every task. Streams are defined per fixed
+chunk of realizations, so a cluster gives the same ``T`` as a local run; a task lost with a
+killed worker is recomputed by the scheduler from the same seeds, and its rows are written
+exactly once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import joblib
+
+
+def _register_payload_size() -> None:
+    from dask.sizeof import sizeof
+
+    from certify.montecarlo import _Payload
+
+    @sizeof.register(_Payload)
+    def _payload_nbytes(p: _Payload) -> int:
+        return int(sum(a.nbytes for a in p.Ft) + sum(a.nbytes for a in p.s))
+
+
+@contextmanager
+def dask_backend(address: str | Any, *, timeout: float = 60.0) -> Iterator[Any]:
+    """Context in which joblib (hence the Monte-Carlo engine) runs on the Dask cluster.
+
+    ``address``: a scheduler address (``tcp://host:8786``) or an existing
+    ``distributed.Client``. Yields the client.
+    """
+    from distributed import Client
+
+    _register_payload_size()
+    owned = not isinstance(address, Client)
+    client = Client(address, timeout=timeout) if owned else address
+    try:
+        with joblib.parallel_config(backend="dask", wait_for_workers_timeout=timeout):
+            yield client
+    finally:
+        if owned:
+            client.close()

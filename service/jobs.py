@@ -16,6 +16,7 @@ An executor is anything with ``submit(task) -> Future`` and ``shutdown()``: a sp
 from __future__ import annotations
 
 import contextlib
+import gc
 import importlib
 import logging
 import multiprocessing
@@ -70,7 +71,20 @@ class JobOutcome:
 # Worker side (runs in a worker process or thread)
 
 _KEYRINGS: dict[tuple[str | None, str], Any] = {}
-_WORKER_STOP: Any = None  # a multiprocessing.Event in process workers (set by _init_worker)
+_WORKER_STOP: Any = None  # the shutdown flag of process workers (set by _init_worker)
+
+
+class _SharedFlag:
+    """A set-once flag in shared memory (no semaphores to leak), with Event's two methods."""
+
+    def __init__(self, ctx: Any) -> None:
+        self._value = ctx.RawValue("b", 0)
+
+    def set(self) -> None:
+        self._value.value = 1
+
+    def is_set(self) -> bool:
+        return bool(self._value.value)
 
 
 def _init_worker(stop_event: Any, log_level: str, log_json: bool) -> None:
@@ -251,10 +265,10 @@ class ProcessJobExecutor:
     def __init__(self, workers: int, log_level: str = "info", log_json: bool = True) -> None:
         self._ctx = multiprocessing.get_context("spawn")
         self._workers = workers
-        self._stop = self._ctx.Event()
+        self._stop = _SharedFlag(self._ctx)
         self._log = (log_level, log_json)
         self._lock = threading.Lock()
-        self._pool = self._new_pool()
+        self._pool: ProcessPoolExecutor | None = self._new_pool()
 
     def _new_pool(self) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(
@@ -266,6 +280,8 @@ class ProcessJobExecutor:
 
     def submit(self, task: JobTask) -> Future[JobOutcome]:
         with self._lock:
+            if self._pool is None:
+                raise RuntimeError("the executor is shut down")
             try:
                 return self._pool.submit(run_job, task)
             except BrokenProcessPool:
@@ -276,8 +292,10 @@ class ProcessJobExecutor:
     def shutdown(self, grace_s: float = 5.0) -> None:
         self._stop.set()
         with self._lock:
-            pool = self._pool
-        processes = list(getattr(pool, "_processes", {}).values())
+            pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        processes = list((getattr(pool, "_processes", None) or {}).values())
         pool.shutdown(wait=False, cancel_futures=True)
         deadline = time.monotonic() + grace_s
         for p in processes:
@@ -285,6 +303,11 @@ class ProcessJobExecutor:
             if p.is_alive():
                 p.terminate()  # stuck outside a batch boundary; its job re-runs on restart
                 p.join(1.0)
+        pool.shutdown(wait=True)
+        # uvicorn re-raises SIGTERM after its shutdown, so exit-time finalizers never run:
+        # release the pool's queues (named semaphores) now.
+        del pool
+        gc.collect()
 
 
 # --------------------------------------------------------------------------------------------

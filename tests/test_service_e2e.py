@@ -1,0 +1,173 @@
+"""End to end: a real ``certify serve`` (uvicorn, spawn process pool) on 127.0.0.1, the real
+pipeline, the SDK and the CLI as clients, and a crash (SIGKILL) in the middle of a job."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from certify import attest
+from certify.client import Client
+from certify.keys import generate_private_key, jwks_to_public_keys, write_keypair
+from service.process import ServiceProcess, free_port
+
+pytestmark = pytest.mark.slow
+
+SUBMIT, ADMIN = "e2e-submit-token", "e2e-admin-token"
+TOKENS = f"submit:{SUBMIT},admin:{ADMIN}"
+ENV = {"CERTIFY_N_JOBS": "1", "CERTIFY_PROGRESS_INTERVAL_S": "0.05"}
+
+
+def small_spec(realizations: int, seed: int = 0) -> dict:
+    rng = np.random.default_rng(11)
+    x = rng.uniform(-5, 5, (30, 2))
+    s = 1.0 / (1.0 + np.exp(-2.0 * x[:, 0])) - 0.5
+    f = np.stack([x[:, 0] + (np.cos(x[:, 0]) - 1.0) * x[:, 1], -s + x[:, 1]], axis=1)
+    y = f + 0.01 * rng.standard_normal(f.shape)
+    return {
+        "version": 1,
+        "data": {"x": x.tolist(), "y": y.tolist()},
+        "noise_std": 0.01,
+        "sets": {
+            "state": [[-5, 5], [-5, 5]],
+            "initial": [[-3, -2], [-3, -2]],
+            "target": [[1, 3], [1, 3]],
+        },
+        "gp": {"restarts": 1},
+        "bound": {"beta": [3.5, 3.5]},
+        "montecarlo": {"realizations": realizations, "grid": [21, 21], "seed": seed},
+        "validation": {"starts": 0},
+    }
+
+
+@pytest.fixture(scope="module")
+def signing_key(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("keys") / "signing.pem"
+    write_keypair(path, generate_private_key())
+    return path
+
+
+def _bound(statement: dict) -> dict:
+    pb = statement["predicate"]["probabilistic_bound"]
+    return {k: pb[k] for k in ("successes", "interval", "per_dimension", "scenario_beta", "beta")}
+
+
+def test_submit_poll_fetch_verify(tmp_path, signing_key) -> None:
+    env = {**ENV, "CERTIFY_SIGNING_KEY": str(signing_key)}
+    with ServiceProcess(tmp_path / "data", tokens=TOKENS, env=env) as svc:
+        seen: list[tuple[str, int, int]] = []
+        with Client(svc.url, token=SUBMIT) as client:
+            done = client.certify(
+                small_spec(20_000), poll_interval=0.1, progress=lambda *a: seen.append(a)
+            )
+        stages = [s for s, _, _ in seen]
+        assert "montecarlo" in stages and stages[-1] == "done"
+        mc = [(d, t) for s, d, t in seen if s == "montecarlo"]
+        assert all(0 <= d <= t == 20_000 for d, t in mc)
+
+        # fetch the certificate over plain HTTP and verify it with the public key of /keys
+        h = {"Authorization": f"Bearer {SUBMIT}"}
+        env_json = httpx.get(f"{svc.url}/certificates/{done.job_id}", headers=h).json()
+        jwks = httpx.get(f"{svc.url}/keys").json()
+        verified = attest.verify_envelope(env_json, jwks_to_public_keys(jwks))
+        assert verified.statement == done.statement and verified.keyid == done.keyid
+        pb = verified.statement["predicate"]["probabilistic_bound"]
+        assert pb["realizations"] == 20_000 and 0 < pb["successes"] <= 20_000
+        lo, hi = pb["interval"]
+        assert lo <= pb["successes"] / 20_000 <= hi
+        assert verified.statement["subject"][0]["digest"]["sha256"] == attest.dataset_digest(
+            small_spec(20_000)["data"]
+        )
+        assert httpx.post(f"{svc.url}/verify", json=env_json).json()["valid"] is True
+
+        job = httpx.get(f"{svc.url}/jobs/{done.job_id}", headers=h).json()
+        assert job["status"] == "succeeded" and job["attempts"] == 1
+
+        # the CLI's `certify submit` against the same server
+        out = tmp_path / "out"
+        spec_path = tmp_path / "spec.json"
+        spec_path.write_text(json.dumps(small_spec(2_000, seed=1)))
+        cli_env = {k: v for k, v in os.environ.items() if not k.startswith("CERTIFY_")}
+        r = subprocess.run(
+            [sys.executable, "-m", "certify.cli", "submit", str(spec_path), "--server", svc.url,
+             "--token", SUBMIT, "--out", str(out), "--json"],
+            capture_output=True, text=True, env=cli_env, timeout=180,
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        cert = (out / "certificate.dsse.json").read_text()
+        assert (
+            attest.verify_envelope(cert, jwks_to_public_keys(jwks)).statement["predicate"][
+                "probabilistic_bound"
+            ]["realizations"]
+            == 2_000
+        )
+
+        # structured logs: JSON lines carrying the job id
+        lines = [json.loads(s) for s in svc.log().splitlines() if s.startswith("{")]
+        assert any(
+            e.get("job_id") == done.job_id and e["message"] == "job succeeded" for e in lines
+        )
+        metrics = httpx.get(f"{svc.url}/metrics").text
+        assert 'certify_jobs{state="succeeded"} 2.0' in metrics
+
+    # nothing listens any more: the CLI says "unreachable" with exit code 4
+    r = subprocess.run(
+        [sys.executable, "-m", "certify.cli", "submit", str(spec_path), "--server",
+         f"http://127.0.0.1:{free_port()}", "--token", SUBMIT, "--out", str(out)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 4, r.stderr
+
+
+def test_crash_mid_job_then_restart_gives_the_same_result(tmp_path, signing_key) -> None:
+    from certify.pipeline import RunOptions, certify
+
+    spec = small_spec(400_000, seed=3)
+    env = {**ENV, "CERTIFY_SIGNING_KEY": str(signing_key)}
+    h = {"Authorization": f"Bearer {SUBMIT}", "Idempotency-Key": "crash-test"}
+    svc = ServiceProcess(tmp_path / "data", tokens=TOKENS, env=env)
+    try:
+        svc.start()
+        r = httpx.post(f"{svc.url}/certify", json=spec, headers=h, timeout=30)
+        assert r.status_code == 202
+        job_id = r.json()["id"]
+        deadline = time.monotonic() + 120
+        while True:  # wait until the Monte-Carlo stage is under way
+            job = httpx.get(f"{svc.url}/jobs/{job_id}", headers=h).json()
+            p = job["progress"]
+            if p["stage"] == "montecarlo" and 0 < p["done"] < p["total"]:
+                break
+            assert job["status"] in ("queued", "running"), job
+            assert time.monotonic() < deadline, job
+            time.sleep(0.02)
+        svc.kill()  # SIGKILL: no shutdown, no cleanup
+
+        svc.start()  # same data dir, same port
+        # the 202 was kept: the same Idempotency-Key finds the same job
+        again = httpx.post(f"{svc.url}/certify", json=spec, headers=h, timeout=30)
+        assert again.json()["id"] == job_id
+        deadline = time.monotonic() + 240
+        while True:
+            job = httpx.get(f"{svc.url}/jobs/{job_id}", headers=h).json()
+            if job["status"] not in ("queued", "running"):
+                break
+            assert time.monotonic() < deadline, job
+            time.sleep(0.1)
+        assert job["status"] == "succeeded", job
+        assert job["attempts"] == 2  # it was re-run, not resumed by the orphan
+        envelope = httpx.get(f"{svc.url}{job['certificate_url']}", headers=h).json()
+        jwks = httpx.get(f"{svc.url}/keys").json()
+    finally:
+        svc.stop()
+    rerun = attest.verify_envelope(envelope, jwks_to_public_keys(jwks)).statement
+    uninterrupted = certify(spec, options=RunOptions(n_jobs=1)).statement
+    assert _bound(rerun) == _bound(uninterrupted)
+    assert rerun["predicate"]["spec_digest"] == uninterrupted["predicate"]["spec_digest"]

@@ -69,12 +69,16 @@ DEFAULT_TOLERANCE = 1e-8
 DEFAULT_MAX_RANK = 2048
 #: |e_j| > TAIL_CUT happens with probability 2Φ(−6) ≈ 2·10⁻⁹ per point (exact rare path).
 TAIL_CUT = 6.0
-#: Iterative-refinement steps of the extended-precision solves.
-REFINEMENT_STEPS = 2
+#: Iterative-refinement steps of the extended-precision solves (one step already reaches the
+#: long-double rounding level of the posterior covariance for the paper's case study).
+REFINEMENT_STEPS = 1
 #: Extended precision is used while M·N² (long-double multiply-adds) stays below this.
 EXTENDED_WORK_LIMIT = 2e9
 #: Points per (interleaved) tile whose maxima locate the candidates of the residual step.
 TILE = 16
+#: Below this many flops in the products, n_jobs=None runs in-process (starting workers would
+#: cost more than the sampling itself); T does not depend on it.
+SMALL_WORK_FLOPS = 3e10
 #: Chunks per task cap (granularity of progress and cancellation).
 MAX_CHUNKS_PER_TASK = 64
 
@@ -118,12 +122,34 @@ def _kernel_ld(A: NDArray[np.longdouble], B: NDArray[np.longdouble], s2: np.long
     return s2 * np.exp(-0.5 * np.sum(D * D, axis=-1))
 
 
+class _AxisKernel:
+    """``k(P, B)`` for a point set P with few distinct coordinates per axis (a grid), in long
+    double: the SE-ARD kernel is a product over axes (R&W eq. 5.1), so each axis needs the
+    exponential only at its distinct coordinates."""
+
+    def __init__(self, Pl: NDArray[np.longdouble], s2: np.longdouble):
+        self.s2 = s2
+        axes = [np.unique(Pl[:, d], return_inverse=True) for d in range(Pl.shape[1])]
+        self.u = [u for u, _ in axes]
+        self.idx = [inv.ravel() for _, inv in axes]
+
+    def __call__(self, Bl: NDArray[np.longdouble]) -> NDArray[np.longdouble]:
+        """(M, len B) kernel matrix against points ``Bl`` (scaled by the lengthscales)."""
+        out = None
+        for u, idx, b in zip(self.u, self.idx, Bl.T, strict=True):
+            E = np.exp(-0.5 * (u[:, None] - b[None, :]) ** 2)[idx]
+            out = E if out is None else out * E
+        assert out is not None
+        return self.s2 * out
+
+
 class _ExtendedCovariance:
     """Posterior variance and covariance columns on a point set, in long double.
 
-    ``K_y = K + (σ_f² + jitter) I`` is formed in long double; solves use the model's float64
-    Cholesky factor with ``REFINEMENT_STEPS`` steps of iterative refinement whose residuals
-    are computed in long double (R&W eq. 2.24, 2.26).
+    ``K_y = K + (σ_f² + jitter) I`` is formed in long double; ``V = K_y⁻¹ k(X, P)`` uses the
+    model's float64 Cholesky factor with ``REFINEMENT_STEPS`` steps of iterative refinement
+    whose residuals are computed in long double. Then ``C[:, p] = k(P, x_p) − k(P, X) V[:, p]``
+    (R&W eq. 2.24) and ``σ²(x_j) = s² − k(x_j, X) V[:, j]`` (R&W eq. 2.26).
     """
 
     precision = "extended"
@@ -131,28 +157,28 @@ class _ExtendedCovariance:
     def __init__(self, post: GPPosterior, points: Array):
         l = np.asarray(post.hyper.lengthscales, dtype=LD)
         self.s2 = LD(post.hyper.signal_std) ** 2
-        self.Xl = np.asarray(post.X, dtype=LD) / l
+        Xl = np.asarray(post.X, dtype=LD) / l
         self.Pl = np.asarray(points, dtype=LD) / l
-        N = len(self.Xl)
-        self.Ky = _kernel_ld(self.Xl, self.Xl, self.s2) + LD(
-            post.noise_std**2 + post.jitter
-        ) * np.eye(N, dtype=LD)
+        N = len(Xl)
+        self.Ky = _kernel_ld(Xl, Xl, self.s2) + LD(post.noise_std**2 + post.jitter) * np.eye(
+            N, dtype=LD
+        )
         self.L = post.L
-        self.W = _kernel_ld(self.Pl, self.Xl, self.s2)  # k(P, X), (M, N)
-        V = self._solve(self.W.T)  # (K + σ²I)⁻¹ k(X, P), (N, M)
-        self.var = self.s2 - np.einsum("mn,nm->m", self.W, V)  # R&W eq. 2.26
+        self.k = _AxisKernel(self.Pl, self.s2)
+        self.W = self.k(Xl)  # k(P, X), (M, N)
+        self.VT = np.ascontiguousarray(self._solve(self.W.T).T)  # (K_y⁻¹ k(X, P))ᵀ, (M, N)
+        self.var = self.s2 - np.einsum("mn,mn->m", self.W, self.VT)
 
     def _solve(self, B: NDArray[np.longdouble]) -> NDArray[np.longdouble]:
         x = scipy.linalg.cho_solve((self.L, True), B.astype(np.float64)).astype(LD)
         for _ in range(REFINEMENT_STEPS):
-            r = B - self.Ky @ x
+            r = B - np.dot(self.Ky, x)
             x = x + scipy.linalg.cho_solve((self.L, True), r.astype(np.float64))
         return x
 
     def column(self, p: int) -> NDArray[np.longdouble]:
         """Posterior covariance C[:, p] between every point and point p (R&W eq. 2.24)."""
-        w = self._solve(self.W[p][:, None])[:, 0]
-        return _kernel_ld(self.Pl, self.Pl[p : p + 1], self.s2)[:, 0] - self.W @ w
+        return self.k(self.Pl[p : p + 1])[:, 0] - np.dot(self.W, self.VT[p])
 
 
 class _Float64Covariance:
@@ -517,11 +543,32 @@ RESIDUAL_NOTE = (
 )
 
 
-def _resolve_workers(n_jobs: int | None) -> tuple[int, int]:
-    """(n_jobs to pass to joblib, effective number of workers), honouring parallel_config."""
+def _outer_config() -> tuple[bool, int | None]:
+    """(an enclosing ``joblib.parallel_config`` names a backend, the n_jobs it sets or None)."""
+    _, n_jobs = joblib.parallel.get_active_backend()
+    try:  # joblib keeps the active configuration in a thread-local
+        default = joblib.parallel.default_parallel_config
+        config = getattr(joblib.parallel._backend, "config", default)
+        named = config["backend"] is not default["backend"]
+    except (AttributeError, KeyError, TypeError):
+        named = n_jobs is not None
+    return named, n_jobs
+
+
+def _resolve_workers(n_jobs: int | None, flops: float) -> tuple[int, int]:
+    """(n_jobs to pass to joblib, effective number of workers).
+
+    ``None`` means: what an enclosing ``joblib.parallel_config`` says; without one, all cores
+    — or one in-process worker for work below ``SMALL_WORK_FLOPS``, where starting worker
+    processes costs more than the sampling (threads do not help: the long-double and small
+    numpy steps hold the GIL). T does not depend on this choice.
+    """
     if n_jobs is None:
-        _, configured = joblib.parallel.get_active_backend()
-        n_jobs = configured if configured is not None else -1
+        named, configured = _outer_config()
+        if configured is not None:
+            n_jobs = configured
+        else:
+            n_jobs = -1 if named or flops >= SMALL_WORK_FLOPS else 1
     return n_jobs, max(1, int(joblib.effective_n_jobs(n_jobs)))
 
 
@@ -572,9 +619,11 @@ def sample_sup_statistics(
     check()
     P = grid_points(state_box, grid)
     factors = []
-    for i, post in enumerate(model.outputs):
-        factors.append(factor_correlation(post, P, tolerance, max_rank, output=i))
-        check()
+    with threadpool_limits(limits=1, user_api="blas"):  # the factor must not depend on threads
+        for i, post in enumerate(model.outputs):
+            factors.append(factor_correlation(post, P, tolerance, max_rank, output=i))
+            check()
+    check()
     t1 = time.perf_counter()
     payload = _payload(factors, dtype)
     infos = tuple(
@@ -583,7 +632,9 @@ def sample_sup_statistics(
     n_chunks = -(-S // CHUNK)
     sizes = [CHUNK] * (n_chunks - 1) + [S - CHUNK * (n_chunks - 1)]
     seeds = np.random.SeedSequence(int(seed)).spawn(n_chunks)
-    jobs, workers = _resolve_workers(n_jobs)
+    M = len(P)
+    flops = float(sum(2.0 * M * f.rank * S for f in factors))
+    jobs, workers = _resolve_workers(n_jobs, flops)
     if batch_size is None:
         per_task = max(1, min(MAX_CHUNKS_PER_TASK, -(-n_chunks // (4 * workers))))
     else:
@@ -610,8 +661,6 @@ def sample_sup_statistics(
     finally:
         results.close()
     t2 = time.perf_counter()
-    M = len(P)
-    flops = float(sum(2.0 * M * f.rank * S for f in factors))
     T.setflags(write=False)
     return MonteCarloResult(
         T=T,

@@ -288,3 +288,25 @@ def test_result_metadata(paper_model):
         mc.sample_sup_statistics(paper_model, BOX, [20, 20], 0, 1)
     with pytest.raises(SpecError):
         mc.sample_sup_statistics(paper_model, BOX, [20, 20], 10, -1)
+
+
+def test_worker_count_honours_an_outer_parallel_config():
+    assert mc._resolve_workers(None, 1.0) == (1, 1)  # small work, no config: in-process
+    assert mc._resolve_workers(None, 1e15)[1] == joblib.cpu_count()
+    with joblib.parallel_config(n_jobs=3):
+        assert mc._resolve_workers(None, 1.0) == (3, 3)
+    with joblib.parallel_config(backend="threading"):
+        assert mc._resolve_workers(None, 1.0) == (-1, joblib.cpu_count())
+    assert mc._resolve_workers(2, 1.0) == (2, 2)
+
+
+def test_runs_unchanged_on_a_dask_backend(paper_model):
+    distributed = pytest.importorskip("distributed")
+    ref = mc.sample_sup_statistics(paper_model, BOX, [20, 20], 600, 5, n_jobs=1).T
+    with (
+        distributed.Client(processes=False, n_workers=1, threads_per_worker=2,
+                           dashboard_address=None),
+        joblib.parallel_config(backend="dask"),
+    ):
+        got = mc.sample_sup_statistics(paper_model, BOX, [20, 20], 600, 5, batch_size=128)
+    np.testing.assert_array_equal(ref, got.T)

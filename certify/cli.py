@@ -160,7 +160,7 @@ def summary_lines(statement: Mapping[str, Any], keyid: str | None = None) -> lis
 # Commands
 
 
-def _signer(key: str | None, console: Console) -> Any:
+def _signer(key: str | None) -> Any:
     import warnings
 
     from certify.config import Settings
@@ -170,14 +170,10 @@ def _signer(key: str | None, console: Console) -> Any:
     path = key or (str(settings.signing_key) if settings.signing_key else None)
     if path:
         return load_private_key(path)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", DevKeyWarning)
+    # dev_signing_key logs (and warns) that a development key is in use
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DevKeyWarning)
         signing = dev_signing_key(settings.data_dir)
-    if caught:
-        console.warn(
-            f"no signing key configured (--key or CERTIFY_SIGNING_KEY): using the development "
-            f"key in {settings.data_dir / 'keys'}; do not use it for real certificates"
-        )
     return signing
 
 
@@ -206,7 +202,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     from certify.spec import load_spec_file
 
     spec = load_spec_file(args.spec)
-    signer = _signer(args.key, console)
+    signer = _signer(args.key)
     with _DaskBackend(getattr(args, "dask", None)):
         result = certify(spec, signer=signer, progress=console.progress, options=_run_options(args))
     paths = _write_outputs(Path(args.out), result)
@@ -224,7 +220,7 @@ def cmd_demo(args: argparse.Namespace, console: Console) -> int:
     summary = run_demo(
         Path(args.out),
         realizations=args.realizations,
-        signer=_signer(args.key, console),
+        signer=_signer(args.key),
         progress=console.progress,
         info=console.info,
         options=_run_options(args),
@@ -271,25 +267,29 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
     statement = verified.statement
     lo = float(statement["predicate"]["probabilistic_bound"]["interval"][0])
     ok = args.min_probability is None or lo >= args.min_probability
-    if args.json:
-        print(
-            _dump(
-                {
-                    "valid": True,
-                    "keyid": verified.keyid,
-                    "meets_min_probability": ok,
-                    "min_probability": args.min_probability,
-                    "statement": statement,
-                }
-            )
-        )
-    else:
-        print("\n".join(summary_lines(statement, verified.keyid)))
+    message = None
     if not ok:
-        raise BelowThresholdError(
+        message = (
             f"certified lower bound {lo:.6f} is below --min-probability {args.min_probability}"
         )
-    return EXIT_OK
+        console.error(message)
+    code = EXIT_OK if ok else exit_code_for(BelowThresholdError(message))
+    if args.json:
+        doc = {
+            "valid": True,
+            "keyid": verified.keyid,
+            "meets_min_probability": ok,
+            "min_probability": args.min_probability,
+            "lower_bound": lo,
+            "exit_code": code,
+            "statement": statement,
+        }
+        if message:
+            doc["error"], doc["message"] = "BelowThresholdError", message
+        print(_dump(doc))
+    else:
+        print("\n".join(summary_lines(statement, verified.keyid)))
+    return code
 
 
 def cmd_keygen(args: argparse.Namespace, console: Console) -> int:

@@ -1,0 +1,185 @@
+"""``certify demo``: the paper's case study end to end, and figures from any statement."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from certify import attest, stats
+from certify.funnel import Controller
+from certify.keys import public_pem
+from certify.pipeline import CertificationResult, Progress, RunOptions, certify
+from certify.simulate import validate
+from certify.systems import get_system
+
+#: The paper's reported σ̄ and band (PAPER_NOTES §3, §5), printed beside ours.
+PAPER_SIGMA_BAR = (0.022, 0.0616)
+PAPER_BAND = (0.04, 0.04)
+DEMO_PROBABILITY = 0.99
+
+
+def demo_spec(realizations: int, seed: int = 0) -> dict[str, Any]:
+    """The case study of §5: 50 points from simulated runs, fitted GP, 101×101 grid.
+
+    The bound asks for the smallest common β certified at probability ≥ 0.99 (the paper's
+    fixed band 0.04 is evaluated from the same realizations and reported beside it).
+    """
+    return get_system("paper").spec(
+        N=50,
+        seed=seed,
+        gp={"hyperparameters": None, "restarts": 5},
+        bound={"probability": DEMO_PROBABILITY},
+        montecarlo={
+            "realizations": realizations,
+            "confidence": 1.0 - 1e-10,
+            "grid": [101, 101],
+            "seed": seed,
+        },
+        validation={"starts": 16, "seed": seed},
+    )
+
+
+def _write(path: Path, obj: Any) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
+    return path
+
+
+def run_demo(
+    out: Path,
+    *,
+    realizations: int,
+    signer: Any,
+    progress: Progress | None = None,
+    info: Callable[[str], None] = print,
+    options: RunOptions | None = None,
+) -> dict[str, Any]:
+    """Run the case study into ``out`` and return a summary (also printed through ``info``)."""
+    system = get_system("paper")
+    spec = demo_spec(realizations)
+    _write(out / "spec.json", spec)
+    result = certify(spec, signer=signer, progress=progress, options=options)
+    _write(out / "statement.json", result.statement)
+    files = [out / "spec.json", out / "statement.json"]
+    if result.envelope is not None:
+        (out / "certificate.dsse.json").write_text(
+            attest.envelope_to_json(result.envelope), encoding="utf-8"
+        )
+        (out / "public-key.pem").write_bytes(public_pem(signer))
+        files += [out / "certificate.dsse.json", out / "public-key.pem"]
+
+    # The true plant is known here: simulate it too (the statement's validation uses μ and the
+    # adversarial in-band plant only, which is all a certificate can know).
+    truth = validate(
+        result.controller,
+        result.model,
+        initial=result.problem.initial,
+        target=result.problem.target,
+        truth=system.f,
+        k=16,
+        seed=1,
+    )
+    figures = figures_for(result, out / "figures", truth_run=truth, truth=system.f)
+    summary = demo_summary(result, truth.to_dict())
+    summary["files"] = [str(p) for p in files]
+    summary["figures"] = [str(p) for p in figures]
+    for line in summary_text(summary):
+        info(line)
+    return summary
+
+
+def figures_for(
+    result: CertificationResult, out: Path, *, truth_run: Any = None, truth: Any = None
+) -> list[Path]:
+    from certify.plots import write_figures
+
+    run = truth_run if truth_run is not None else result.validation
+    return write_figures(
+        out,
+        model=result.model,
+        params=result.controller.params,
+        state=result.problem.state,
+        trajectories=run.trajectories,
+        truth=truth,
+        sup_stats=result.montecarlo.T,
+    )
+
+
+def demo_summary(result: CertificationResult, truth_validation: Mapping[str, Any]) -> dict:
+    p = result.predicate
+    pb = p["probabilistic_bound"]
+    sbar = tuple(d["sigma_bar"] for d in p["gp"]["dimensions"])
+    paper_beta = np.array(PAPER_BAND) / np.array(sbar)
+    paper_band = stats.bound_for_beta(result.montecarlo.T, paper_beta, pb["confidence"])
+    return {
+        "sigma_bar": list(sbar),
+        "paper_sigma_bar": list(PAPER_SIGMA_BAR),
+        "beta": pb["beta"],
+        "band": pb["band"],
+        "interval": pb["interval"],
+        "successes": pb["successes"],
+        "realizations": pb["realizations"],
+        "confidence": pb["confidence"],
+        "paper_band_interval": paper_band.interval.to_list(),
+        "deterministic_bound": p["deterministic_bound"],
+        "reach_time": p["controller"]["reach_time"],
+        "validation": p["validation"],
+        "truth_validation": dict(truth_validation),
+        "timings": dict(result.timings),
+    }
+
+
+def summary_text(s: Mapping[str, Any]) -> list[str]:
+    det = s["deterministic_bound"]
+    det_line = (
+        f"beta_tilde*sigma_bar = {', '.join(f'{v:.4g}' for v in det['beta_tilde_sigma_bar'])}"
+        if "beta_tilde_sigma_bar" in det
+        else f"not available ({det['error']})"
+    )
+    lo, hi = s["interval"]
+    plo, phi = s["paper_band_interval"]
+    tv = s["truth_validation"]
+    return [
+        "",
+        "paper case study (PAPER_NOTES §5), 50 points from simulated runs, fitted GP",
+        f"  sigma_bar          {', '.join(f'{v:.4g}' for v in s['sigma_bar'])}"
+        f"   (paper: {', '.join(map(str, s['paper_sigma_bar']))}; its 50 points are unpublished)",
+        f"  certified band     {', '.join(f'{v:.4g}' for v in s['band'])}  (beta "
+        f"{', '.join(f'{v:.4g}' for v in s['beta'])}) with P in [{lo:.5f}, {hi:.5f}], "
+        f"{s['successes']}/{s['realizations']} realizations, confidence {s['confidence']:.10g}",
+        f"  paper's band 0.04  P in [{plo:.5f}, {phi:.5f}] on this model",
+        f"  RKHS bound         {det_line}",
+        f"  reach time T       {s['reach_time']:.4g} s",
+        f"  closed loop        {tv['reached']}/{tv['trajectories']} trajectories (true plant, "
+        f"mean, adversarial) reached X_b, {tv['funnel_violations']} funnel violations",
+        f"  time               {sum(s['timings'].values()):.1f} s "
+        f"(Monte-Carlo {s['timings'].get('montecarlo', 0.0):.1f} s)",
+    ]
+
+
+def plot_statement(statement: Mapping[str, Any], out: Path) -> list[Path]:
+    """Figures from a statement alone: rebuild μ, σ and the controller, re-simulate."""
+    from certify.plots import write_figures
+
+    pred = statement["predicate"]
+    controller = Controller.from_statement(pred)
+    sets = pred["sets"]
+    run = validate(
+        controller,
+        controller.model,
+        initial=np.asarray(sets["initial"]),
+        target=np.asarray(sets["target"]),
+        k=8,
+        seed=0,
+    )
+    return write_figures(
+        out,
+        model=controller.model,
+        params=controller.params,
+        state=np.asarray(sets["state"]),
+        trajectories=run.trajectories,
+    )

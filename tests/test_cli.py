@@ -1,0 +1,180 @@
+"""The real `certify` executable in a subprocess: stdout JSON, stderr messages, exit codes."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+#: dev signing keys of this test module live here, never in the working directory
+DATA_DIR = Path(tempfile.mkdtemp(prefix="certify-cli-"))
+EXE = shutil.which("certify", path=str(Path(sys.executable).parent)) or "certify"
+
+
+def small_spec() -> dict:
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-5, 5, (30, 2))
+    s = 1.0 / (1.0 + np.exp(-2.0 * x[:, 0])) - 0.5
+    f = np.stack([x[:, 0] + (np.cos(x[:, 0]) - 1.0) * x[:, 1], -s + x[:, 1]], axis=1)
+    y = f + 0.01 * rng.standard_normal(f.shape)
+    return {
+        "version": 1,
+        "data": {"x": x.tolist(), "y": y.tolist()},
+        "noise_std": 0.01,
+        "sets": {
+            "state": [[-5, 5], [-5, 5]],
+            "initial": [[-3, -2], [-3, -2]],
+            "target": [[1, 3], [1, 3]],
+        },
+        "gp": {"restarts": 1},
+        "bound": {"beta": [3.0, 3.0]},
+        "montecarlo": {"realizations": 2000, "grid": [21, 21], "seed": 1},
+        "validation": {"starts": 2},
+    }
+
+
+def run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    full = {
+        k: v for k, v in os.environ.items() if k not in ("GITHUB_ACTIONS", "CERTIFY_SIGNING_KEY")
+    }
+    full["CERTIFY_DATA_DIR"] = str(DATA_DIR)
+    full.update(env or {})
+    return subprocess.run([EXE, *args], capture_output=True, text=True, env=full, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("cli")
+    (d / "spec.json").write_text(json.dumps(small_spec()))
+    return d
+
+
+@pytest.fixture(scope="module")
+def keypair(workdir) -> tuple[Path, Path]:
+    r = run("keygen", "--out", str(workdir / "k.pem"), "--json")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert oct(os.stat(info["private_key"]).st_mode & 0o777) == "0o600"
+    return Path(info["private_key"]), Path(info["public_key"])
+
+
+@pytest.fixture(scope="module")
+def certified(workdir, keypair) -> Path:
+    out = workdir / "out"
+    r = run(
+        "run", str(workdir / "spec.json"), "--out", str(out), "--key", str(keypair[0]), "--json"
+    )
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    pred = doc["statement"]["predicate"]
+    for section in (
+        "gp",
+        "probabilistic_bound",
+        "deterministic_bound",
+        "controller",
+        "model",
+        "validation",
+    ):
+        assert section in pred
+    assert (out / "certificate.dsse.json").exists() and (out / "statement.json").exists()
+    return out
+
+
+def test_run_writes_certificate_and_statement(certified):
+    st = json.loads((certified / "statement.json").read_text())
+    env = json.loads((certified / "certificate.dsse.json").read_text())
+    assert json.loads(base64.b64decode(env["payload"])) == st
+    assert st["predicate"]["probabilistic_bound"]["realizations"] == 2000
+
+
+def test_keygen_refuses_to_overwrite(keypair):
+    r = run("keygen", "--out", str(keypair[0]))
+    assert r.returncode == 2 and "error" in r.stderr
+
+
+def test_verify_ok_and_threshold(certified, keypair):
+    cert = str(certified / "certificate.dsse.json")
+    r = run("verify", cert, "--key", str(keypair[1]))
+    assert r.returncode == 0, r.stderr
+    for word in ("probability", "confidence", "grid", "reach time", "event"):
+        assert word in r.stdout
+    r = run("verify", cert, "--key", str(keypair[1]), "--json")
+    doc = json.loads(r.stdout)
+    assert doc["valid"] is True and doc["meets_min_probability"] is True
+    lo = doc["statement"]["predicate"]["probabilistic_bound"]["interval"][0]
+    assert (
+        run("verify", cert, "--key", str(keypair[1]), "--min-probability", str(lo)).returncode == 0
+    )
+    r = run(
+        "verify",
+        cert,
+        "--key",
+        str(keypair[1]),
+        "--min-probability",
+        str(min(lo + 1e-3, 1.0)),
+        "--json",
+    )
+    assert r.returncode == 1
+    assert json.loads(r.stdout)["exit_code"] == 1 and "below" in r.stderr
+
+
+def test_verify_bad_signature_exit_3(certified, keypair, workdir):
+    env = json.loads((certified / "certificate.dsse.json").read_text())
+    st = json.loads(base64.b64decode(env["payload"]))
+    st["predicate"]["probabilistic_bound"]["interval"][0] = 0.999999
+    env["payload"] = base64.b64encode(json.dumps(st).encode()).decode()
+    bad = workdir / "tampered.json"
+    bad.write_text(json.dumps(env))
+    r = run("verify", str(bad), "--key", str(keypair[1]))
+    assert r.returncode == 3 and "error" in r.stderr
+    other = run("keygen", "--out", str(workdir / "other.pem"))
+    assert other.returncode == 0
+    r = run(
+        "verify", str(certified / "certificate.dsse.json"), "--key", str(workdir / "other.pub.pem")
+    )
+    assert r.returncode == 3
+
+
+def test_bad_input_exit_2_names_field(workdir):
+    spec = small_spec()
+    spec["sets"]["initial"] = [[-2, -3], [-3, -2]]
+    (workdir / "bad.json").write_text(json.dumps(spec))
+    r = run("run", str(workdir / "bad.json"), "--out", str(workdir / "bad-out"), "--json")
+    assert r.returncode == 2
+    assert "sets.initial[0]" in r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["problems"][0]["field"] == "sets.initial[0]"
+    r = run("run", str(workdir / "missing.json"))
+    assert r.returncode == 2
+
+
+def test_github_actions_annotation(workdir):
+    spec = small_spec()
+    spec["noise_std"] = -1
+    (workdir / "bad2.json").write_text(json.dumps(spec))
+    r = run("run", str(workdir / "bad2.json"), env={"GITHUB_ACTIONS": "true", "NO_COLOR": "1"})
+    assert r.returncode == 2
+    assert "::error title=certify::noise_std" in r.stderr
+    assert "\033[" not in r.stderr
+
+
+def test_submit_unreachable_exit_4(workdir):
+    r = run("submit", str(workdir / "spec.json"), "--server", "http://127.0.0.1:9", "--token", "x")
+    assert r.returncode == 4, r.stderr
+
+
+def test_plot_from_certificate(certified, workdir):
+    r = run(
+        "plot", str(certified / "certificate.dsse.json"), "--out", str(workdir / "fig"), "--json"
+    )
+    assert r.returncode == 0, r.stderr
+    figs = json.loads(r.stdout)["figures"]
+    assert figs and all(Path(f).stat().st_size > 1000 for f in figs)

@@ -53,7 +53,7 @@ import numpy as np
 import scipy.linalg
 import scipy.special
 from numpy.typing import ArrayLike, NDArray
-from threadpoolctl import threadpool_limits
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from certify.errors import CanceledError, ModelError, SpecError
 from certify.gp import GPModel, GPPosterior, se_ard
@@ -252,7 +252,8 @@ class FactorInfo:
     precision: str
     rank: int
     points: int
-    tolerance: float
+    tolerance_requested: float
+    tolerance: float  # the one used: the requested one, raised to the rounding floor if needed
     tolerance_reached: bool
     max_residual_variance: float
     max_diagonal_excess: float
@@ -348,6 +349,7 @@ def factor_correlation(
         precision=cov.precision,
         rank=F.shape[1],
         points=M,
+        tolerance_requested=float(tolerance),
         tolerance=tol,
         tolerance_reached=bool(residual.max(initial=0.0) <= tol),
         max_residual_variance=float(residual.max(initial=0.0)),
@@ -473,14 +475,25 @@ def _chunk(
     return out
 
 
+def _pin_one_blas_thread() -> None:
+    """Limit BLAS to one thread in this process, without restoring it afterwards.
+
+    The limit is process-wide. A context manager would restore the previous value when one
+    task ends while another task of a thread-based worker (threading backend, a Dask worker
+    with several threads) is still multiplying, whose GEMMs would then change their summation
+    order. Worker processes keep one BLAS thread; in the calling process the caller's limit
+    (see ``sample_sup_statistics``) is already 1 and restored by the caller.
+    """
+    if any(i["num_threads"] != 1 for i in threadpool_info() if i["user_api"] == "blas"):
+        threadpool_limits(limits=1, user_api="blas")
+
+
 def _task(
     payload: _Payload, sizes: list[int], seeds: list[np.random.SeedSequence], dtype: str
 ) -> Array:
+    _pin_one_blas_thread()  # fixed summation order: bitwise-reproducible T
     buffers = [np.empty((max(sizes), Ft.shape[1]), dtype) for Ft in payload.Ft]  # reused
-    with threadpool_limits(limits=1, user_api="blas"):  # fixed summation order: bitwise results
-        blocks = [
-            _chunk(payload, n, ss, dtype, buffers) for n, ss in zip(sizes, seeds, strict=True)
-        ]
+    blocks = [_chunk(payload, n, ss, dtype, buffers) for n, ss in zip(sizes, seeds, strict=True)]
     return np.concatenate(blocks)
 
 
@@ -647,19 +660,20 @@ def sample_sup_statistics(
     done = 0
     if progress is not None:
         progress(0, S)
-    results = joblib.Parallel(n_jobs=jobs, return_as="generator")(
-        joblib.delayed(_task)(payload, sizes[a:b], seeds[a:b], dtype) for a, b in bounds
-    )
-    try:
-        for block in results:
-            T[done : done + len(block)] = block
-            done += len(block)
-            if progress is not None:
-                progress(done, S)
-            if done < S:
-                check()
-    finally:
-        results.close()
+    with threadpool_limits(limits=1, user_api="blas"):  # tasks run in this process, too
+        results = joblib.Parallel(n_jobs=jobs, return_as="generator")(
+            joblib.delayed(_task)(payload, sizes[a:b], seeds[a:b], dtype) for a, b in bounds
+        )
+        try:
+            for block in results:
+                T[done : done + len(block)] = block
+                done += len(block)
+                if progress is not None:
+                    progress(done, S)
+                if done < S:
+                    check()
+        finally:
+            results.close()
     t2 = time.perf_counter()
     T.setflags(write=False)
     return MonteCarloResult(

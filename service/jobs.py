@@ -317,8 +317,9 @@ class ProcessJobExecutor:
 class JobManager:
     """Feeds queued jobs to the executor, at most ``workers`` at a time.
 
-    Woken by :meth:`kick` (after a job is created or a run finishes) and by a sweeper thread
-    every ``sweep_s`` as a safety net.
+    One dispatcher thread claims jobs; :meth:`wake` (after a job is created or a run
+    finishes) makes it look at once, and it looks every ``sweep_s`` anyway as a safety net, so
+    a request never waits for a dispatch.
     """
 
     def __init__(
@@ -336,6 +337,7 @@ class JobManager:
         self._lock = threading.RLock()
         self._in_flight: dict[str, Future[JobOutcome]] = {}
         self._stopping = threading.Event()
+        self._wakeup = threading.Event()
         self._sweeper: threading.Thread | None = None
 
     @property
@@ -351,16 +353,23 @@ class JobManager:
             logger.info(
                 "job canceled (cancel requested before a restart)", extra={"job_id": job_id}
             )
-        self._sweeper = threading.Thread(target=self._sweep, name="certify-sweeper", daemon=True)
+        self._sweeper = threading.Thread(
+            target=self._dispatch, name="certify-dispatch", daemon=True
+        )
         self._sweeper.start()
-        self.kick()
 
-    def _sweep(self) -> None:
-        while not self._stopping.wait(self.sweep_s):
+    def wake(self) -> None:
+        """Ask the dispatcher to look for queued jobs now (non-blocking)."""
+        self._wakeup.set()
+
+    def _dispatch(self) -> None:
+        while not self._stopping.is_set():
             try:
                 self.kick()
-            except Exception:  # keep sweeping; the error is in the log
+            except Exception:  # keep dispatching; the error is in the log
                 logger.exception("dispatch failed")
+            self._wakeup.wait(self.sweep_s)
+            self._wakeup.clear()
 
     def kick(self) -> None:
         """Start queued jobs while there is a free worker."""
@@ -391,10 +400,11 @@ class JobManager:
         try:
             self.on_finished(outcome)
         finally:
-            self.kick()
+            self.wake()
 
     def stop(self, grace_s: float = 5.0) -> None:
         self._stopping.set()
+        self._wakeup.set()
         if self._sweeper is not None:
             self._sweeper.join(timeout=self.sweep_s + 1)
         self.executor.shutdown(grace_s)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+import threading
 import time
 import uuid
 from collections.abc import Iterator, Mapping
@@ -146,6 +147,7 @@ class Store:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._write_lock = threading.Lock()
         with self._connect() as db:
             db.execute("PRAGMA journal_mode=WAL")
             version = db.execute("PRAGMA user_version").fetchone()[0]
@@ -158,10 +160,12 @@ class Store:
             db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
 
     @contextmanager
-    def _connect(self) -> Iterator[sqlite3.Connection]:
+    def _connect(self, durable: bool = True) -> Iterator[sqlite3.Connection]:
+        """A connection; ``durable=False`` (progress only) skips the fsync of the commit."""
         db = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
         try:
-            db.execute("PRAGMA synchronous=FULL")  # an answered 202 survives power loss too
+            # FULL: an answered 202 survives power loss too; NORMAL (WAL): survives a crash
+            db.execute(f"PRAGMA synchronous={'FULL' if durable else 'NORMAL'}")
             db.execute("PRAGMA busy_timeout=30000")
             yield db
         finally:
@@ -169,7 +173,9 @@ class Store:
 
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
-        with self._connect() as db:
+        # Threads of one process queue on a lock rather than in SQLite's busy handler, whose
+        # sleeps (up to 100 ms each) would make a long latency tail under concurrent submits.
+        with self._write_lock, self._connect() as db:
             db.execute("BEGIN IMMEDIATE")
             try:
                 yield db
@@ -316,7 +322,7 @@ class Store:
 
     def set_progress(self, job_id: str, attempt: int, stage: str, done: int, total: int) -> bool:
         """Record progress; False if this attempt no longer owns the job."""
-        with self._connect() as db:
+        with self._write_lock, self._connect(durable=False) as db:
             cur = db.execute(
                 "UPDATE jobs SET stage=?, done=?, total=? WHERE id=? AND attempt=? AND "
                 "status='running'",
@@ -373,7 +379,7 @@ class Store:
         status: Literal["failed", "canceled"],
         error: Mapping[str, Any] | None,
     ) -> bool:
-        with self._connect() as db:
+        with self._write_lock, self._connect() as db:
             cur = db.execute(
                 "UPDATE jobs SET status=?, finished=?, error=? WHERE id=? AND attempt=? AND "
                 "status='running'",
@@ -414,7 +420,7 @@ class Store:
         return CertificateRecord(row[0], row[1], row[2], row[3], json.loads(row[4]), row[5])
 
     def delete_certificate(self, cert_id: str) -> bool:
-        with self._connect() as db:
+        with self._write_lock, self._connect() as db:
             cur = db.execute("DELETE FROM certificates WHERE id=?", (cert_id,))
         return cur.rowcount == 1
 

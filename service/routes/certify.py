@@ -65,6 +65,23 @@ def retry_after(state: AppState, pending: int) -> int:
     return max(1, min(600, math.ceil(statistics.median(durations) * ahead / workers)))
 
 
+def accept(
+    state: AppState, body: Any, owner: str, idempotency_key: str | None
+) -> tuple[JobRecord, bool]:
+    """Validate (SpecError → 422) and store the job (one worker-thread hop per request)."""
+    problem = parse_spec(body, state.limits)
+    digest = hashlib.sha256(canonical_json(body)).hexdigest()
+    return state.store.create_job(
+        owner=owner,
+        spec=body,
+        body_digest=digest,
+        realizations=problem.realizations,
+        idempotency_key=idempotency_key,
+        max_pending=state.settings.queue_size,
+        retry_after=state.settings.retry_after_s,
+    )
+
+
 async def _wait_until_done(state: AppState, job: JobRecord, seconds: float) -> JobRecord:
     deadline = time.monotonic() + seconds
     delay = 0.05
@@ -133,19 +150,9 @@ async def create_certification(
     """Validate the spec (every problem listed at once, 422), store a job, answer 202 with
     ``Location: /jobs/{id}``. The job is on disk before the answer is sent."""
     body = await json_body(request)
-    problem = await run_in_threadpool(parse_spec, body, state.limits)
-    digest = hashlib.sha256(canonical_json(body)).hexdigest()
     try:
         job, created = await run_in_threadpool(
-            lambda: state.store.create_job(
-                owner=caller.identity,
-                spec=body,
-                body_digest=digest,
-                realizations=problem.realizations,
-                idempotency_key=idempotency_key,
-                max_pending=state.settings.queue_size,
-                retry_after=state.settings.retry_after_s,
-            )
+            accept, state, body, caller.identity, idempotency_key
         )
     except QueueFullError as e:
         wait_s = await run_in_threadpool(retry_after, state, e.pending)
@@ -157,7 +164,7 @@ async def create_certification(
             "job queued",
             extra={"job_id": job.id, "owner": caller.identity, "realizations": job.realizations},
         )
-        await run_in_threadpool(state.manager.kick)
+        state.manager.wake()
     else:
         headers["Idempotent-Replayed"] = "true"
     wait_s = prefer_wait(prefer, state.settings.max_wait_s)

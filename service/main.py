@@ -87,6 +87,11 @@ def create_app(
     """The app. ``executor``/``certify_fn`` replace the process pool / the pipeline (tests)."""
     settings = settings or ServiceSettings()
     settings.check()
+    auth = Authenticator(settings.tokens(), settings.no_auth)
+    # From here on only the tokens' digests exist in the app (the settings keep no copy).
+    settings = settings.model_copy(
+        update={"api_tokens": "<redacted>" if settings.api_tokens else ""}
+    )
     from certify.keys import load_keyring
 
     settings.data_dir.mkdir(parents=True, exist_ok=True)
@@ -150,7 +155,7 @@ def create_app(
         manager=manager,
         keyring=keyring,
         metrics=metrics,
-        auth=Authenticator(settings.tokens(), settings.no_auth),
+        auth=auth,
         limits=limits,
     )
     problems.install(app)

@@ -509,3 +509,10 @@ def test_openapi_documents_the_contract(client) -> None:
     parse_spec(example)  # the documented example is a valid spec
     assert "Spec" in doc["components"]["schemas"] and "BoundSpec" in doc["components"]["schemas"]
     assert "bearer" in json.dumps(doc["components"]["securitySchemes"]).lower()
+
+
+def test_the_app_keeps_no_raw_token(client) -> None:
+    state = client.app.state.certify
+    assert SUBMIT not in repr(state.settings) and ADMIN not in state.settings.api_tokens
+    assert SUBMIT not in repr(vars(state.auth))
+    assert client.get("/jobs", headers=auth(SUBMIT)).status_code == 200  # still authenticates

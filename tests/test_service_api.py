@@ -509,6 +509,7 @@ def test_openapi_documents_the_contract(client) -> None:
     parse_spec(example)  # the documented example is a valid spec
     assert "Spec" in doc["components"]["schemas"] and "BoundSpec" in doc["components"]["schemas"]
     assert "bearer" in json.dumps(doc["components"]["securitySchemes"]).lower()
+    assert client.get("/docs").status_code == 200
 
 
 def test_the_app_keeps_no_raw_token(client) -> None:

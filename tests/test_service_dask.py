@@ -20,7 +20,7 @@ distributed = pytest.importorskip("distributed")
 pytestmark = pytest.mark.slow
 
 
-def test_job_montecarlo_on_a_dask_cluster(tmp_path) -> None:
+def test_configured_dask_scheduler_is_used_and_agrees_with_local(tmp_path) -> None:
     key = tmp_path / "k.pem"
     write_keypair(key, generate_private_key())
     spec = small_spec(20_000, seed=5)

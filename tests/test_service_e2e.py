@@ -171,3 +171,23 @@ def test_crash_mid_job_then_restart_gives_the_same_result(tmp_path, signing_key)
     uninterrupted = certify(spec, options=RunOptions(n_jobs=1)).statement
     assert _bound(rerun) == _bound(uninterrupted)
     assert rerun["predicate"]["spec_digest"] == uninterrupted["predicate"]["spec_digest"]
+
+
+@pytest.mark.parametrize(
+    ("args", "tokens", "fragment"),
+    [
+        (["--host", "0.0.0.0"], "", "no API tokens"),
+        (["--host", "0.0.0.0", "--no-auth"], "", "loopback"),
+        (["--host", "127.0.0.1"], "", "no API tokens"),
+        (["--host", "127.0.0.1"], "root:abc", "role 'root'"),
+    ],
+)
+def test_certify_serve_refuses_insecure_settings(tmp_path, args, tokens, fragment) -> None:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CERTIFY_")}
+    env.update({"CERTIFY_DATA_DIR": str(tmp_path), "CERTIFY_API_TOKENS": tokens})
+    r = subprocess.run(
+        [sys.executable, "-m", "certify.cli", "serve", "--port", str(free_port()), *args],
+        capture_output=True, text=True, env=env, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2 and fragment in r.stderr, r.stderr
+    assert not (tmp_path / "certify.sqlite3").exists()  # refused before anything was created

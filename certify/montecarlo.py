@@ -42,6 +42,7 @@ honouring an outer ``joblib.parallel_config`` (loky locally, Dask on a cluster).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -556,6 +557,19 @@ RESIDUAL_NOTE = (
 )
 
 
+def _broadcast(payload: _Payload) -> contextlib.AbstractContextManager[object]:
+    """On a Dask backend, send the payload to every worker once, before the tasks.
+
+    joblib's Dask backend would otherwise scatter it lazily to *one* worker (see
+    ``certify.daskrun``); a replica on every worker means a killed worker loses no input, so
+    the scheduler can re-run its tasks elsewhere. Elsewhere a no-op.
+    """
+    backend, _ = joblib.parallel.get_active_backend()
+    if type(backend).__name__ != "DaskDistributedBackend":
+        return contextlib.nullcontext()
+    return joblib.parallel_config(backend="dask", scatter=[payload])
+
+
 def _outer_config() -> tuple[bool, int | None]:
     """(an enclosing ``joblib.parallel_config`` names a backend, the n_jobs it sets or None)."""
     _, n_jobs = joblib.parallel.get_active_backend()
@@ -660,7 +674,8 @@ def sample_sup_statistics(
     done = 0
     if progress is not None:
         progress(0, S)
-    with threadpool_limits(limits=1, user_api="blas"):  # tasks run in this process, too
+    with threadpool_limits(limits=1, user_api="blas"), _broadcast(payload):
+        # (BLAS limit: tasks may run in this process, too)
         results = joblib.Parallel(n_jobs=jobs, return_as="generator")(
             joblib.delayed(_task)(payload, sizes[a:b], seeds[a:b], dtype) for a, b in bounds
         )

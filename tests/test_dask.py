@@ -1,0 +1,123 @@
+"""Monte-Carlo on a real distributed.LocalCluster (loopback): same seed, same result."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from certify.daskrun import dask_backend
+from certify.gp import Hyperparameters, fit_model
+from certify.montecarlo import _payload, factor_correlation, grid_points, sample_sup_statistics
+from certify.pipeline import certify
+
+distributed = pytest.importorskip("distributed")
+
+BOX = np.array([[-5.0, 5.0], [-5.0, 5.0]])
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None
+    ) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def model(paper_data):
+    X, Y = paper_data
+    return fit_model(
+        X, Y, 0.01, [Hyperparameters(316.0, (2.9, 177.0)), Hyperparameters(25.3, (1.67, 50.5))]
+    )
+
+
+def small_spec(paper_data) -> dict:
+    X, Y = paper_data
+    return {
+        "version": 1,
+        "data": {"x": X.tolist(), "y": Y.tolist()},
+        "noise_std": 0.01,
+        "sets": {
+            "state": BOX.tolist(),
+            "initial": [[-3, -2], [-3, -2]],
+            "target": [[1, 3], [1, 3]],
+        },
+        "gp": {
+            "hyperparameters": [
+                {"signal_std": 316.0, "lengthscales": [2.9, 177.0]},
+                {"signal_std": 25.3, "lengthscales": [1.67, 50.5]},
+            ]
+        },
+        "bound": {"band": [0.04, 0.04]},
+        "montecarlo": {"realizations": 5000, "grid": [25, 25], "seed": 11},
+        "validation": {"starts": 1},
+    }
+
+
+def test_payload_is_scattered_not_pickled_per_task(model):
+    from dask.sizeof import sizeof
+
+    P = grid_points(BOX, (25, 25))
+    payload = _payload([factor_correlation(o, P) for o in model.outputs], "float32")
+    with dask_backend_registered():
+        nbytes = sum(a.nbytes for a in payload.Ft) + sum(a.nbytes for a in payload.s)
+        # joblib's Dask backend scatters an argument once when sizeof(arg) > 1e3
+        assert sizeof(payload) == nbytes > 1e3
+
+
+class dask_backend_registered:  # noqa: N801 - tiny context for the sizeof registration
+    def __enter__(self):
+        from certify.daskrun import _register_payload_size
+
+        _register_payload_size()
+
+    def __exit__(self, *exc):
+        return False
+
+
+def test_certification_on_cluster_equals_local(cluster, paper_data):
+    spec = small_spec(paper_data)
+    local = certify(spec)
+    with dask_backend(cluster.scheduler_address) as client:
+        worker_pids = set(client.run(os.getpid).values())
+        with distributed.get_task_stream(client) as stream:
+            remote = certify(spec)
+    # the batches really ran on the cluster's worker processes, not in this one
+    assert any("_task" in t["key"] or "batch_of" in t["key"] for t in stream.data), stream.data
+    assert os.getpid() not in worker_pids and len(worker_pids) == 2
+    np.testing.assert_array_equal(local.montecarlo.T, remote.montecarlo.T)
+    a, b = local.predicate["probabilistic_bound"], remote.predicate["probabilistic_bound"]
+    assert a["successes"] == b["successes"] and a["interval"] == b["interval"]
+    assert remote.montecarlo.workers == 2
+
+
+def test_killed_worker_loses_and_doubles_nothing(cluster, model):
+    reference = sample_sup_statistics(model, BOX, (25, 25), 20_000, 5, n_jobs=1)
+    with dask_backend(cluster.scheduler_address) as client:
+        victim = sorted(client.run(os.getpid).values())[0]  # a worker process's pid
+        killed = []
+
+        def progress(done: int, total: int) -> None:
+            if 0 < done < total and not killed:
+                killed.append(victim)
+                os.kill(victim, signal.SIGKILL)  # the nanny restarts it; its tasks are lost
+
+        seen = []
+        result = sample_sup_statistics(
+            model,
+            BOX,
+            (25, 25),
+            20_000,
+            5,
+            batch_size=1024,
+            progress=lambda d, t: (seen.append(d), progress(d, t)),
+        )
+    assert killed, "the worker was never killed: the test did not exercise anything"
+    assert result.workers == 2  # it ran on the cluster, not in-process
+    assert result.T.shape == reference.T.shape
+    assert seen[-1] == 20_000 and all(a < b for a, b in itertools.pairwise(seen))
+    np.testing.assert_array_equal(result.T, reference.T)

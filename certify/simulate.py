@@ -19,6 +19,9 @@ Integrator (measured on the paper's case study, 3 plants × 21 starts, 2 CPU cor
   control off (rtol = atol = huge): across a switch the local error is O(h · 2βσ), which is the
   numerical chattering amplitude (≈ 10⁻³ of the funnel's final width in the case study), and
   the funnel-exit event is still located by the solver's root finder.
+* Safety net: an adaptive run that needs far more right-hand-side calls than a run at its
+  ``max_step`` would (a discontinuous user plant, say) is redone at the fixed step, and the
+  trajectory's ``integrator`` says so.
 """
 
 from __future__ import annotations
@@ -78,6 +81,7 @@ class Trajectory:
     entry_time: float | None
     in_target_after_reach_time: bool | None
     max_abs_u: float
+    integrator: str = ""
 
     @property
     def reached(self) -> bool:
@@ -93,6 +97,7 @@ class Trajectory:
             "in_target_after_reach_time": self.in_target_after_reach_time,
             "max_abs_u": self.max_abs_u,
             "samples": len(self.t),
+            "integrator": self.integrator,
         }
 
 
@@ -137,11 +142,21 @@ def _options(controller: Controller, method: str | None, max_step: float | None)
     return {"method": "RK45", "rtol": RTOL, "atol": ATOL, "max_step": h}
 
 
+class _CrawlingError(Exception):
+    """An error-controlled integration used far more steps than expected."""
+
+
 def describe_integrator(controller: Controller, max_step: float | None = None) -> str:
-    o = _options(controller, None, max_step)
+    return _describe(_options(controller, None, max_step))
+
+
+def _describe(o: Mapping[str, Any]) -> str:
     if o["rtol"] > 1:
-        return f"RK45 (Dormand-Prince) at a fixed step {o['max_step']:g} (pure sign, phi = 0)"
-    return f"RK45 adaptive, rtol {o['rtol']:g}, atol {o['atol']:g}, max_step {o['max_step']:g}"
+        return f"RK45 (Dormand-Prince) at a fixed step {o['max_step']:g}"
+    return (
+        f"{o['method']} adaptive, rtol {o['rtol']:g}, atol {o['atol']:g}, "
+        f"max_step {o['max_step']:g}"
+    )
 
 
 def simulate_many(
@@ -192,7 +207,12 @@ def _integrate(
     M, n = X0.shape
     G = p.g
 
+    calls = [0, 0]  # right-hand-side calls in this segment, and the segment's budget
+
     def rhs(t: float, y: Array) -> Array:
+        calls[0] += 1
+        if calls[1] and calls[0] > calls[1]:
+            raise _CrawlingError
         X = y.reshape(M, n)
         U = controller._u(X, t, saturate=True)
         dX = plant(X) + U @ G.T
@@ -207,6 +227,7 @@ def _integrate(
     wall.terminal = True  # type: ignore[attr-defined]
     wall.direction = -1  # type: ignore[attr-defined]
 
+    used = [_describe(opts)]
     T = p.reach_time
     stops = sorted({float(t_final), *([T] if 0 < T < t_final else [])})
     ts: list[Array] = [np.array([0.0])]
@@ -214,7 +235,24 @@ def _integrate(
     t0, y0 = 0.0, X0.ravel().copy()
     for stop in stops:
         while t0 < stop and active.any():
-            sol = scipy.integrate.solve_ivp(rhs, (t0, stop), y0, events=wall, **opts)
+            adaptive = opts["rtol"] < 1
+            # an error-controlled run that needs 20× the calls of a run at max_step is crawling
+            # through a discontinuity (e.g. a discontinuous plant): redo it at a fixed step
+            steps = (stop - t0) / opts["max_step"] if np.isfinite(opts["max_step"]) else 1000
+            calls[:] = [0, int(20 * 12 * steps) + 2000 if adaptive else 0]
+            try:
+                sol = scipy.integrate.solve_ivp(rhs, (t0, stop), y0, events=wall, **opts)
+            except _CrawlingError:
+                h = fixed_step(controller)
+                opts = {
+                    "method": "RK45",
+                    "rtol": 1e10,
+                    "atol": 1e10,
+                    "max_step": h,
+                    "first_step": h,
+                }
+                used[0] = f"{used[0]}; switched to RK45 at a fixed step {h:g} at t = {t0:g}"
+                continue
             if sol.status == -1:
                 raise RuntimeError(f"closed-loop integration failed: {sol.message}")
             ts.append(sol.t[1:])
@@ -254,6 +292,7 @@ def _integrate(
                 entry_time=_entry_time(tj, xj, p.target),
                 in_target_after_reach_time=in_after,
                 max_abs_u=float(np.max(np.abs(uj))) if uj.size else 0.0,
+                integrator=used[0],
             )
         )
     return tuple(out)
@@ -432,7 +471,7 @@ def validate(
         trajectories=tuple(runs),
         reach_time=p.reach_time,
         t_final=tf,
-        integrator=describe_integrator(controller, max_step) if method is None else method,
+        integrator="; ".join(sorted({r.integrator for r in runs})),
         seconds=time.perf_counter() - began,
         per_plant=per,
     )

@@ -224,11 +224,11 @@ SYSTEMS: dict[str, System] = {
         name="duffing_redundant",
         description=(
             "Damped Duffing oscillator with three actuators (n = 2, m = 3, g non-identity): "
-            "g = [[1, 0, 0.7], [0, 1, -0.7]], X = [-4,4]^2, X_a = [-3,-2]x[1,2.5], "
+            "g = [[0.8, 0.3, 0.7], [-0.2, 1, -0.6]], X = [-4,4]^2, X_a = [-3,-2]x[1,2.5], "
             "X_b = [1.5,3]x[-1,0.5]"
         ),
         f=duffing_f,
-        g=_frozen([[1.0, 0.0, 0.7], [0.0, 1.0, -0.7]]),
+        g=_frozen([[0.8, 0.3, 0.7], [-0.2, 1.0, -0.6]]),
         state=_frozen([[-4, 4], [-4, 4]]),
         initial=_frozen([[-3, -2], [1, 2.5]]),
         target=_frozen([[1.5, 3], [-1, 0.5]]),

@@ -417,7 +417,6 @@ class ValidationResult:
                 "t_final": self.t_final,
                 "integrator": self.integrator,
                 "plants": {k: v.to_dict() for k, v in self.per_plant.items()},
-                "seconds": self.seconds,
                 "ok": self.ok,
             }
         )

@@ -180,6 +180,7 @@ def certify(
         if problem.boundary_layer is None
         else np.asarray(problem.boundary_layer),
     )
+    check_invariant_box(params.invariant_box, problem.state)
     controller = Controller(params, model)
     lap("controller")
     report("simulate", 0, 1)
@@ -225,6 +226,27 @@ def certify(
         envelope=envelope,
         timings=timings,
     )
+
+
+def check_invariant_box(box: np.ndarray, state: np.ndarray) -> None:
+    """Theorem 1 needs the band on every state a trajectory can visit: that box must lie in X.
+
+    ``box`` (from the synthesis) contains every trajectory from X_a on E(β); the band is only
+    sampled and bounded on X, so a box leaving X voids the guarantee.
+    """
+    bad = [
+        i
+        for i in range(len(state))
+        if box[i, 0] < state[i, 0] - 1e-12 or box[i, 1] > state[i, 1] + 1e-12
+    ]
+    if bad:
+        i = bad[0]
+        raise InfeasibleError(
+            f"sets.state[{i}]: the funnel's trajectories may visit [{box[i, 0]:.6g}, "
+            f"{box[i, 1]:.6g}] along axis {i}, outside X = [{state[i, 0]:g}, {state[i, 1]:g}] "
+            "where the error band is known; enlarge sets.state or lower "
+            "funnel.rho_inf_fraction / funnel.boundary_layer"
+        )
 
 
 def guarantee_text(problem: Problem, prob: Mapping[str, Any], controller: Mapping[str, Any]) -> str:

@@ -1,0 +1,135 @@
+"""The one entry point: bound modes, digests, refusals, and the sections of the contract."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import pytest
+import rfc8785
+
+from certify import attest, stats
+from certify.errors import InfeasibleError
+from certify.keys import generate_private_key
+from certify.pipeline import certify
+from certify.systems import get_system
+
+
+def spec(**overrides) -> dict:
+    base = {
+        "gp": {"restarts": 1},
+        "montecarlo": {"realizations": 3000, "grid": [21, 21], "seed": 2},
+        "validation": {"starts": 1},
+    }
+    return get_system("paper").spec(N=40, seed=3, **{**base, **overrides})
+
+
+KEY = generate_private_key()
+
+
+@pytest.fixture(scope="module")
+def band_result():
+    return certify(spec(bound={"band": [0.5, 0.5]}), signer=KEY)
+
+
+def test_contract_sections_and_digests(band_result):
+    st = band_result.statement
+    pred = st["predicate"]
+    for key in (
+        "spec_digest",
+        "software",
+        "created",
+        "gp",
+        "probabilistic_bound",
+        "deterministic_bound",
+        "controller",
+        "model",
+        "validation",
+    ):
+        assert key in pred
+    data = band_result.problem.data
+    digest = hashlib.sha256(rfc8785.dumps(data)).hexdigest()
+    assert st["subject"][0]["digest"]["sha256"] == digest
+    assert (
+        pred["spec_digest"] == hashlib.sha256(rfc8785.dumps(band_result.problem.spec)).hexdigest()
+    )
+    pb = pred["probabilistic_bound"]
+    for key in (
+        "beta",
+        "band",
+        "realizations",
+        "confidence",
+        "successes",
+        "estimate",
+        "interval",
+        "method",
+        "per_dimension",
+        "scenario_beta",
+        "grid",
+        "seed",
+    ):
+        assert key in pb
+    for key in (
+        "eta",
+        "rho0",
+        "rho_inf",
+        "decay",
+        "decay_max",
+        "c",
+        "d",
+        "beta",
+        "g",
+        "reach_time",
+        "boundary_layer",
+    ):
+        assert key in pred["controller"]
+
+
+def test_envelope_verifies_and_matches_statement(band_result):
+    verified = attest.verify_envelope(band_result.envelope, [KEY.public_key()])
+    assert verified.statement == band_result.statement
+
+
+def test_band_mode_beta_is_band_over_sigma_bar(band_result):
+    pb = band_result.predicate["probabilistic_bound"]
+    for i, dim in enumerate(band_result.predicate["gp"]["dimensions"]):
+        assert pb["beta"][i] == pytest.approx(0.5 / dim["sigma_bar"], rel=1e-12)
+    # the reported count is the count of realizations inside the band, recomputed from T
+    T = band_result.montecarlo.T
+    assert pb["successes"] == int(np.all(T <= np.array(pb["beta"]), axis=1).sum())
+    assert band_result.predicate["controller"]["beta"] == pb["beta"]
+
+
+def test_probability_mode_certifies_p():
+    r = certify(spec(bound={"probability": 0.9}))
+    pb = r.predicate["probabilistic_bound"]
+    assert len(set(pb["beta"])) == 1  # one common β
+    assert pb["interval"][0] >= 0.9
+    # smallest: one realization fewer inside would not certify 0.9
+    k = pb["successes"]
+    assert stats.clopper_pearson(k - 1, pb["realizations"], pb["confidence"]).lo < 0.9
+
+
+def test_unreachable_probability_is_an_error_naming_the_field():
+    with pytest.raises(InfeasibleError, match=r"bound\.probability"):
+        certify(spec(bound={"probability": 0.9999}))
+
+
+def test_invariant_box_outside_state_is_refused():
+    s = spec(bound={"beta": [3.0, 3.0]})
+    s["sets"]["state"] = [[-3.0, 3.0], [-3.0, 3.0]]
+    s["data"]["x"] = [[min(max(v, -3.0), 3.0) for v in row] for row in s["data"]["x"]]
+    with pytest.raises(InfeasibleError, match=r"sets\.state\[\d\]"):
+        certify(s)
+
+
+def test_same_seed_same_certificate_numbers(band_result):
+    again = certify(spec(bound={"band": [0.5, 0.5]}))
+    a, b = band_result.predicate, again.predicate
+    for key in ("gp", "probabilistic_bound", "deterministic_bound", "controller", "validation"):
+        if key == "probabilistic_bound":
+            a_, b_ = dict(a[key]), dict(b[key])
+            a_.pop("sampler"), b_.pop("sampler")
+            assert a_ == b_
+        else:
+            assert a[key] == b[key]

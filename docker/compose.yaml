@@ -18,6 +18,9 @@ services:
       CERTIFY_DATA_DIR: /data
       CERTIFY_SIGNING_KEY: /run/secrets/signing_key
       CERTIFY_DASK_SCHEDULER: tcp://scheduler:8786
+      # process (default): jobs in the service's own process pool, their Monte-Carlo batches
+      # on the cluster; dask: whole jobs as cluster tasks (the workers mount the data volume)
+      CERTIFY_EXECUTOR: ${CERTIFY_EXECUTOR:-process}
       CERTIFY_API_TOKENS: ${CERTIFY_API_TOKENS:?set CERTIFY_API_TOKENS=submit:<token>,admin:<token>}
     secrets: [signing_key]
     volumes: ["certify-data:/data"]
@@ -40,9 +43,13 @@ services:
     entrypoint: ["dask", "worker"]
     command: ["tcp://scheduler:8786", "--nworkers", "1", "--nthreads", "1", "--memory-limit", "4GiB"]
     environment:
+      CERTIFY_DATA_DIR: /data
+      CERTIFY_SIGNING_KEY: /run/secrets/signing_key
       OMP_NUM_THREADS: "1"
       OPENBLAS_NUM_THREADS: "1"
       MKL_NUM_THREADS: "1"
+    secrets: [signing_key]
+    volumes: ["certify-data:/data"]   # for CERTIFY_EXECUTOR=dask: the job store and key
     depends_on:
       scheduler: {condition: service_started}
     deploy:

@@ -26,7 +26,7 @@ import time
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 from certify.errors import CanceledError
@@ -308,6 +308,54 @@ class ProcessJobExecutor:
         # release the pool's queues (named semaphores) now.
         del pool
         gc.collect()
+
+
+class DaskJobExecutor:
+    """Whole jobs as tasks on a Dask cluster (``CERTIFY_EXECUTOR=dask``).
+
+    Each job runs :func:`run_job` on one cluster worker; that worker must see the same data
+    directory (the SQLite store, the signing key) — in ``docker/compose.yaml`` the data volume
+    is mounted on the workers too. Inside the job the Monte-Carlo runs in the worker's own
+    process (``n_jobs=1``, no nested cluster client: Dask workers are daemonic and may not
+    start process pools), so the cluster's parallelism is across jobs. Cancel and progress go
+    through the store as with the process pool; a job lost with its worker is retried by the
+    scheduler, and ``attempt`` fencing keeps a stale run from writing.
+    """
+
+    def __init__(self, address: str) -> None:
+        from distributed import Client
+
+        self._client = Client(address, set_as_default=False)
+        self._futures: set[Any] = set()
+        self._lock = threading.Lock()
+
+    def submit(self, task: JobTask) -> Future[JobOutcome]:
+        on_cluster = replace(task, dask_scheduler=None, n_jobs=1)
+        remote = self._client.submit(
+            run_job, on_cluster, pure=False, key=f"certify-job-{task.job_id}-{task.attempt}"
+        )
+        out: Future[JobOutcome] = Future()
+        out.set_running_or_notify_cancel()
+
+        def relay(f: Any) -> None:
+            with self._lock:
+                self._futures.discard(f)
+            try:
+                out.set_result(f.result())
+            except BaseException as exc:
+                out.set_exception(exc)
+
+        with self._lock:
+            self._futures.add(remote)
+        remote.add_done_callback(relay)
+        return out
+
+    def shutdown(self, grace_s: float = 5.0) -> None:
+        with self._lock:
+            pending = list(self._futures)
+        for f in pending:
+            f.cancel()  # the job stays `running` in the store and is re-run on the next start
+        self._client.close(timeout=grace_s)
 
 
 # --------------------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ from service.deps import AppState
 from service.jobs import (
     DEFAULT_CERTIFY_FN,
     CertifyFn,
+    DaskJobExecutor,
     JobExecutor,
     JobManager,
     JobOutcome,
@@ -33,7 +34,7 @@ from service.middleware import BodyLimitMiddleware, RequestContextMiddleware
 from service.routes import certificates, jobs, meta, verify
 from service.routes import certify as certify_routes
 from service.schemas import EnvelopePublic
-from service.settings import ServiceSettings
+from service.settings import InsecureSettingsError, ServiceSettings
 from service.store import JobRecord, Store
 
 logger = logging.getLogger("service")
@@ -51,6 +52,12 @@ Every error is `application/problem+json` (RFC 9457).
 def _executor(settings: ServiceSettings) -> JobExecutor:
     if settings.executor == "thread":
         return ThreadJobExecutor(settings.workers)
+    if settings.executor == "dask":
+        if not settings.dask_scheduler:
+            raise InsecureSettingsError(
+                "CERTIFY_EXECUTOR=dask needs CERTIFY_DASK_SCHEDULER (the scheduler's address)"
+            )
+        return DaskJobExecutor(settings.dask_scheduler)
     return ProcessJobExecutor(settings.workers, settings.log_level, settings.log_json)
 
 

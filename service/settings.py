@@ -98,8 +98,10 @@ class ServiceSettings(Settings):
     )
     max_wait_s: float = Field(60.0, ge=0, description="cap of `Prefer: wait=N`")
     retry_after_s: int = Field(5, gt=0, description="Retry-After when no job duration is known")
-    executor: Literal["process", "thread"] = Field(
-        "process", description="process: a spawn process pool (default); thread: in-process"
+    executor: Literal["process", "thread", "dask"] = Field(
+        "process",
+        description="process: a spawn process pool (default); thread: in-process; dask: whole "
+        "jobs on the CERTIFY_DASK_SCHEDULER cluster",
     )
     progress_interval_s: float = Field(0.2, gt=0, description="least time between progress writes")
     log_level: str = Field("info")

@@ -97,16 +97,18 @@ def log_marginal_likelihood(
 ) -> tuple[float, Array]:
     """Log marginal likelihood and its gradient w.r.t. ``theta`` = (log s, log l).
 
-    R&W Alg. 2.1 for the value, R&W eq. 5.9 for the gradient. A failed Cholesky returns −inf
-    (the optimiser then steps back), as in scikit-learn.
+    R&W Alg. 2.1 for the value, R&W eq. 5.9 for the gradient. Where K + σ_f² I is numerically
+    singular (far corners of the bounds: huge s, lengthscales at both ends) the jitter ladder
+    of :func:`cholesky_with_jitter` keeps the value finite, so a line search that probes there
+    backs off along a real slope instead of meeting a flat wall; −inf only if that fails too.
     """
     hyper = Hyperparameters.from_theta(theta)
     N = len(X)
     K = se_ard(X, X, hyper)
     Ky = K + noise_std**2 * np.eye(N)
     try:
-        L = scipy.linalg.cholesky(Ky, lower=True)
-    except np.linalg.LinAlgError:
+        L, _ = cholesky_with_jitter(Ky, hyper.signal_std**2)
+    except ModelError:
         return -np.inf, np.zeros_like(theta)
     alpha = scipy.linalg.cho_solve((L, True), y)  # R&W Alg. 2.1, line 3
     lml = (
@@ -301,17 +303,27 @@ def fit_hyperparameters(
     theta0 = np.clip(initial_hyperparameters(X, y).theta, lo, hi)
     starts = [theta0] + [rng.uniform(lo, hi) for _ in range(restarts)]
 
-    def objective(theta: Array) -> tuple[float, Array]:
+    def objective(theta: Array, scale: float) -> tuple[float, Array]:
         value, grad = log_marginal_likelihood(theta, X, y, noise_std)
         if not np.isfinite(value):
             return 1e300, np.zeros_like(theta)
-        return -value, -grad
+        return -value / scale, -grad / scale
 
     best: tuple[float, Array] | None = None
     for t0 in starts:
-        res = scipy.optimize.minimize(objective, t0, jac=True, method="L-BFGS-B", bounds=bounds)
-        if best is None or res.fun < best[0]:
-            best = (float(res.fun), res.x)
+        # L-BFGS-B's first step is the whole (projected) gradient: with |∂LML/∂θ| in the
+        # hundreds it jumps to a corner of the bounds and may stay in a bad local optimum
+        # there. Dividing the objective by its initial gradient size makes that first step at
+        # most 1 in log space; the optimum is unchanged.
+        _, g0 = log_marginal_likelihood(t0, X, y, noise_std)
+        scale = max(1.0, float(np.max(np.abs(g0)))) if np.all(np.isfinite(g0)) else 1.0
+        res = scipy.optimize.minimize(
+            objective, t0, args=(scale,), jac=True, method="L-BFGS-B", bounds=bounds
+        )
+        value, _ = log_marginal_likelihood(res.x, X, y, noise_std)
+        fun = -value if np.isfinite(value) else 1e300
+        if best is None or fun < best[0]:
+            best = (fun, res.x)
     assert best is not None
     if best[0] >= 1e300:
         raise ModelError(

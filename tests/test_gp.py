@@ -133,3 +133,19 @@ def test_fixed_hyperparameters_are_used_as_given(paper_data):
     m, reports = fit_model_with_reports(X, Y, 0.01, hs)
     assert [o.hyper for o in m.outputs] == hs
     assert not any(r.fitted for r in reports)
+
+
+def test_first_step_does_not_jump_to_a_corner_of_the_bounds():
+    """On a 7×7 grid of the case study the LML gradient at the data-driven start is in the
+    hundreds; unscaled, L-BFGS-B's first step lands on the bounds (l = 0.01, LML −152). The
+    fit from that single start must beat the paper's published θ on the same data."""
+    from certify.systems import paper_f
+
+    g = np.linspace(-5, 5, 7)
+    X = np.array([[a, b] for a in g for b in g])
+    Y = paper_f(X) + 0.01 * np.random.default_rng(0).standard_normal(X.shape)
+    published = [Hyperparameters(316.0, (2.9, 177.0)), Hyperparameters(25.3, (1.67, 50.5))]
+    _, reports = fit_model_with_reports(X, Y, 0.01, restarts=0, box_width=np.array([10.0, 10.0]))
+    for i, (r, h) in enumerate(zip(reports, published, strict=True)):
+        assert not any(r.at_bound)
+        assert r.log_marginal_likelihood > gp.log_marginal_likelihood(h.theta, X, Y[:, i], 0.01)[0]

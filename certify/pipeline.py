@@ -82,19 +82,41 @@ def gp_section(
     }
 
 
-def _beta(problem: Problem, sb: tuple[SigmaBar, ...], T: np.ndarray) -> np.ndarray:
-    """The β of the certified event, from the spec's bound mode."""
+def _beta(
+    problem: Problem, sb: tuple[SigmaBar, ...], T: np.ndarray
+) -> tuple[np.ndarray, dict[str, Any] | None]:
+    """The β of the certified event from the spec's bound mode (and, for `probability`, how
+    it was found)."""
     from certify import stats
 
     if problem.bound_mode == "beta":
-        return np.asarray(problem.bound_value, dtype=float)
+        return np.asarray(problem.bound_value, dtype=float), None
     if problem.bound_mode == "band":
         # The paper states the band β_i σ̄_i; β_i = band_i / σ̄_i (PAPER_NOTES §3).
-        return np.asarray(problem.bound_value, dtype=float) / np.array([s.value for s in sb])
+        band = np.asarray(problem.bound_value, dtype=float)
+        return band / np.array([s.value for s in sb]), None
     found = stats.beta_for_probability(T, float(problem.bound_value), problem.confidence)
     if not found.reachable:
         raise InfeasibleError(f"bound.probability: {found.message}")
-    return np.full(problem.n, float(found.beta))
+    return np.full(problem.n, float(found.beta)), found.to_dict()
+
+
+def _synthesize(problem: Problem, beta: np.ndarray) -> Any:
+    """Theorem 1 for the problem's sets and funnel options with the certified β."""
+    from certify.funnel import synthesize
+
+    return synthesize(
+        problem.initial,
+        problem.target,
+        beta=beta,
+        g=problem.g,
+        decay=np.asarray(problem.decay),
+        rho_inf_fraction=problem.rho_inf_fraction,
+        eta=None if problem.eta is None else np.asarray(problem.eta),
+        boundary_layer=(
+            None if problem.boundary_layer is None else np.asarray(problem.boundary_layer)
+        ),
+    )
 
 
 def certify(
@@ -108,7 +130,7 @@ def certify(
 ) -> CertificationResult:
     """Certify one spec end to end. ``signer``: a private key or KeyRing; None = unsigned."""
     from certify import montecarlo, stats
-    from certify.funnel import Controller, synthesize
+    from certify.funnel import Controller
     from certify.simulate import validate
 
     options = options or RunOptions()
@@ -124,6 +146,8 @@ def certify(
 
     report("validate", 0, 1)
     problem = spec if isinstance(spec, Problem) else parse_spec(spec, limits)
+    # The funnel's geometry does not depend on β: refuse an infeasible task before any work.
+    check_invariant_box(_synthesize(problem, np.ones(problem.n)).invariant_box, problem.state)
     lap("validate")
 
     report("fit", 0, problem.n)
@@ -133,7 +157,7 @@ def certify(
         problem.noise_std,
         problem.hyperparameters,
         restarts=problem.restarts,
-        seed=problem.seed,
+        seed=problem.gp_seed,
         box_width=problem.state[:, 1] - problem.state[:, 0],
     )
     lap("fit")
@@ -156,7 +180,7 @@ def certify(
         cancel=cancel,
     )
     lap("montecarlo")
-    beta = _beta(problem, sb, mc.T)
+    beta, search = _beta(problem, sb, mc.T)
     prob = stats.bound_for_beta(mc.T, beta, problem.confidence)
     prob_section = {
         **prob.to_dict(),
@@ -166,21 +190,11 @@ def certify(
         "bound_mode": problem.bound_mode,
         "sampler": mc.to_dict(),
     }
+    if search is not None:
+        prob_section["probability_search"] = search
 
     report("controller", 0, 1)
-    params = synthesize(
-        problem.initial,
-        problem.target,
-        beta=beta,
-        g=problem.g,
-        decay=np.asarray(problem.decay),
-        rho_inf_fraction=problem.rho_inf_fraction,
-        eta=None if problem.eta is None else np.asarray(problem.eta),
-        boundary_layer=None
-        if problem.boundary_layer is None
-        else np.asarray(problem.boundary_layer),
-    )
-    check_invariant_box(params.invariant_box, problem.state)
+    params = _synthesize(problem, beta)
     controller = Controller(params, model)
     lap("controller")
     report("simulate", 0, 1)

@@ -23,6 +23,7 @@ import yaml
 from numpy.typing import NDArray
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     ValidationError,
@@ -55,6 +56,7 @@ class Limits(BaseSettings):
     max_realizations: int = Field(10_000_000, gt=0, description="most Monte-Carlo draws")
     max_grid_points: int = Field(60_000, gt=0, description="most grid points (product over axes)")
     max_restarts: int = Field(50, ge=0, description="most L-BFGS-B restarts per output")
+    max_validation_starts: int = Field(1000, ge=0, description="most random validation starts")
 
 
 def default_grid(n: int, max_points: int = 20_000) -> tuple[int, ...]:
@@ -67,8 +69,18 @@ def default_grid(n: int, max_points: int = 20_000) -> tuple[int, ...]:
 # --------------------------------------------------------------------------------------------
 # Structure (pydantic)
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+def _no_bool(v: Any) -> Any:
+    if isinstance(v, bool):
+        raise ValueError("must be a number, not true/false")
+    return v
+
+
+NoBool = BeforeValidator(_no_bool)
+Finite = Annotated[float, NoBool, Field(allow_inf_nan=False)]
+Positive = Annotated[float, NoBool, Field(gt=0, allow_inf_nan=False)]
+#: Seeds must survive canonical JSON (RFC 8785: integers up to 2⁵³ − 1) in the certificate.
+Seed = Annotated[int, NoBool, Field(ge=0, le=2**53 - 1)]
 
 
 class _Model(BaseModel):
@@ -87,6 +99,8 @@ class DataSpec(_Model):
 
     @model_validator(mode="after")
     def _one_form(self) -> DataSpec:
+        if self.y is not None and (self.xdot is not None or self.u is not None):
+            raise ValueError("give `y`, or `xdot` and `u`, not both forms")
         has_xy = self.x is not None and self.y is not None and self.xdot is None
         has_xu = self.x is not None and self.xdot is not None and self.u is not None
         if self.csv is not None:
@@ -118,6 +132,7 @@ class HyperSpec(_Model):
 class GPSpec(_Model):
     hyperparameters: list[HyperSpec] | None = None
     restarts: int = Field(DEFAULT_RESTARTS, ge=0)
+    seed: Seed = Field(0, description="seed of the random restarts (independent of montecarlo)")
 
 
 class BoundSpec(_Model):
@@ -140,7 +155,7 @@ class MonteCarloSpec(_Model):
     realizations: int = Field(DEFAULT_REALIZATIONS, gt=0)
     confidence: float = Field(DEFAULT_CONFIDENCE, gt=0, lt=1, allow_inf_nan=False)
     grid: list[Annotated[int, Field(ge=2)]] | None = None
-    seed: int = Field(0, ge=0)
+    seed: Seed = 0
 
 
 class RKHSSpec(_Model):
@@ -156,7 +171,7 @@ class FunnelSpec(_Model):
 
 class ValidationSpec(_Model):
     starts: int = Field(DEFAULT_VALIDATION_STARTS, ge=0)
-    seed: int = Field(0, ge=0)
+    seed: Seed = 0
 
 
 class Spec(_Model):
@@ -199,6 +214,7 @@ class Problem:
     target: Array
     hyperparameters: tuple[Hyperparameters, ...] | None
     restarts: int
+    gp_seed: int
     bound_mode: Literal["beta", "band", "probability"]
     bound_value: tuple[float, ...] | float
     realizations: int
@@ -310,6 +326,21 @@ def parse_csv(text: str) -> dict[str, list[list[float]]]:
                 )
             )
         groups.setdefault(prefix, []).append(j)
+    for prefix, cols in groups.items():
+        # columns may come in any order; each group must be exactly <prefix>1..<prefix>k
+        index = {int(header[j][len(prefix) :]): j for j in cols}
+        if sorted(index) != list(range(1, len(cols) + 1)) or len(index) != len(cols):
+            names = ", ".join(header[j] for j in cols)
+            raise SpecError(
+                FieldProblem(
+                    "data.csv",
+                    f"columns {names} must be numbered {prefix}1..{prefix}{len(cols)} without "
+                    "gaps or repeats",
+                )
+            )
+        groups[prefix] = [index[i] for i in range(1, len(cols) + 1)]
+    if "y" in groups and ("xdot" in groups or "u" in groups):
+        raise SpecError(FieldProblem("data.csv", "give y columns, or xdot and u, not both"))
     out: dict[str, list[list[float]]] = {k: [] for k in groups}
     for line, row in enumerate(rows[1:], start=2):
         if not any(c.strip() for c in row):
@@ -335,6 +366,19 @@ def parse_csv(text: str) -> dict[str, list[list[float]]]:
     return out
 
 
+def _check_signable(obj: Mapping[str, Any]) -> None:
+    """The spec and its data are digested as RFC 8785 JSON in the certificate: check now."""
+    from certify.attest import canonical_json
+    from certify.errors import UnsignableValueError
+
+    try:
+        canonical_json(obj)
+    except UnsignableValueError as e:
+        raise SpecError(
+            FieldProblem("spec", f"cannot be written as canonical JSON (RFC 8785): {e}")
+        ) from None
+
+
 def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
     """Validate a spec object (already decoded JSON/YAML) into a :class:`Problem`."""
     limits = limits or Limits()
@@ -344,6 +388,7 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
         spec = Spec.model_validate(obj)
     except ValidationError as e:
         raise SpecError(_problems_from(e)) from None
+    _check_signable(obj)
     problems: list[FieldProblem] = []
 
     data = spec.data
@@ -370,7 +415,11 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
         raise SpecError(FieldProblem("data.x", "rows are empty; each row is one state x ∈ R^n"))
     if n > limits.max_dimension:
         problems.append(
-            FieldProblem("data.x", f"dimension n = {n} exceeds the limit {limits.max_dimension}")
+            FieldProblem(
+                "data.x",
+                f"dimension n = {n} exceeds the limit {limits.max_dimension} "
+                "(CERTIFY_MAX_DIMENSION)",
+            )
         )
     if N > limits.max_points:
         problems.append(
@@ -394,7 +443,11 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
             g = np.eye(n)
         elif g.shape[1] > limits.max_inputs:
             problems.append(
-                FieldProblem("system.g", f"m = {g.shape[1]} inputs exceed {limits.max_inputs}")
+                FieldProblem(
+                    "system.g",
+                    f"m = {g.shape[1]} inputs exceed the limit {limits.max_inputs} "
+                    "(CERTIFY_MAX_INPUTS)",
+                )
             )
         else:
             ev = np.linalg.eigvalsh(g @ g.T)
@@ -470,7 +523,11 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
                 )
     if spec.gp.restarts > limits.max_restarts:
         problems.append(
-            FieldProblem("gp.restarts", f"{spec.gp.restarts} exceeds {limits.max_restarts}")
+            FieldProblem(
+                "gp.restarts",
+                f"{spec.gp.restarts} exceeds the limit {limits.max_restarts}; use fewer "
+                "(or raise CERTIFY_MAX_RESTARTS)",
+            )
         )
 
     bound = spec.bound
@@ -503,7 +560,17 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
         problems.append(
             FieldProblem(
                 "montecarlo.realizations",
-                f"{mc.realizations} exceeds the limit {limits.max_realizations}",
+                f"{mc.realizations} exceeds the limit {limits.max_realizations}; use fewer "
+                "(or raise CERTIFY_MAX_REALIZATIONS)",
+            )
+        )
+
+    if spec.validation.starts > limits.max_validation_starts:
+        problems.append(
+            FieldProblem(
+                "validation.starts",
+                f"{spec.validation.starts} exceeds the limit {limits.max_validation_starts}; use "
+                "fewer (or raise CERTIFY_MAX_VALIDATION_STARTS)",
             )
         )
 
@@ -547,6 +614,7 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
         target=target,
         hyperparameters=hypers,
         restarts=spec.gp.restarts,
+        gp_seed=spec.gp.seed,
         bound_mode=mode,
         bound_value=value,
         realizations=mc.realizations,

@@ -133,3 +133,24 @@ def test_same_seed_same_certificate_numbers(band_result):
             assert a_ == b_
         else:
             assert a[key] == b[key]
+
+
+def test_infeasible_funnel_is_refused_before_any_work(monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("fitted before the funnel was checked")
+
+    monkeypatch.setattr("certify.pipeline.fit_model_with_reports", boom)
+    s = spec(bound={"beta": [3.0, 3.0]})
+    s["sets"]["state"] = [[-3.0, 3.0], [-3.0, 3.0]]
+    s["data"]["x"] = [[min(max(v, -3.0), 3.0) for v in row] for row in s["data"]["x"]]
+    with pytest.raises(InfeasibleError, match=r"sets\.state"):
+        certify(s)
+
+
+def test_montecarlo_seed_does_not_change_the_fit():
+    a = certify(spec(bound={"beta": [3.0, 3.0]}))
+    s = spec(bound={"beta": [3.0, 3.0]})
+    s["montecarlo"]["seed"] = 99
+    b = certify(s)
+    assert a.predicate["gp"] == b.predicate["gp"]
+    assert not np.array_equal(a.montecarlo.T, b.montecarlo.T)

@@ -123,6 +123,12 @@ def test_valid_spec_defaults():
         ("data.x", [[0.0, float("nan")], [1.0, 1.0], [2.0, 1.0]], "data.x[0][1]"),
         ("data.y", DELETE, "data"),
         ("typo_field", 1, "typo_field"),
+        ("noise_std", True, "noise_std"),  # a boolean is not a number
+        ("montecarlo.seed", 2**53, "montecarlo.seed"),  # would not survive canonical JSON
+        ("validation.seed", 2**60, "validation.seed"),
+        ("gp.seed", -3, "gp.seed"),
+        ("validation.starts", 10**9, "validation.starts"),
+        ("data.xdot", [[0.0, 0.0]] * 3, "data"),  # y and xdot together
     ],
 )
 def test_rule_names_field(path, value, field):
@@ -204,3 +210,23 @@ def test_bad_spec_file_is_spec_error(tmp_path):
         load_spec_file(tmp_path / "s.json")
     with pytest.raises(SpecError):
         load_spec_file(tmp_path / "missing.json")
+
+
+def test_csv_columns_in_any_order_but_numbered_exactly():
+    text = "x1,x2,y1,y2\n0,0,0,0\n1,1,1,1\n-1,2,2,1\n"
+    swapped = "y2,x2,y1,x1\n0,0,0,0\n1,1,1,1\n1,2,2,-1\n"
+    a = parse_spec(with_("data", {"csv": text}))
+    b = parse_spec(with_("data", {"csv": swapped}))
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.y, b.y)
+    for bad in ("x1,x3,y1,y2\n0,0,0,0\n", "x1,x1,y1,y2\n0,0,0,0\n", "x1,x2,y1,y2,u1\n0,0,0,0,0\n"):
+        with pytest.raises(SpecError) as e:
+            parse_spec(with_("data", {"csv": bad}))
+        assert e.value.problems[0].field == "data.csv"
+
+
+def test_limit_messages_name_the_setting():
+    with pytest.raises(SpecError, match="CERTIFY_MAX_REALIZATIONS"):
+        parse_spec(with_("montecarlo.realizations", 1000), Limits(max_realizations=999))
+    with pytest.raises(SpecError, match="CERTIFY_MAX_POINTS"):
+        parse_spec(base(), Limits(max_points=2))

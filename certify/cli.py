@@ -33,18 +33,12 @@ class BelowThresholdError(CertifyError):
     """The certified lower bound is below ``--min-probability``."""
 
 
-class ServiceUnreachableError(CertifyError):
-    """The certification service cannot be reached."""
-
-
 def exit_code_for(err: BaseException) -> int:
     """The one mapping from library errors to exit codes."""
     if isinstance(err, BelowThresholdError):
         return EXIT_BELOW
     if isinstance(err, SignatureError):
         return EXIT_SIGNATURE
-    if isinstance(err, ServiceUnreachableError):
-        return EXIT_UNREACHABLE
     if isinstance(err, SpecError | InfeasibleError | ModelError | KeyLoadError | CanceledError):
         return EXIT_INPUT
     try:
@@ -259,11 +253,9 @@ def _verification_keys(key: str | None) -> Any:
 def cmd_verify(args: argparse.Namespace, console: Console) -> int:
     from certify import attest
 
-    try:
-        raw = Path(args.cert).read_bytes()
-    except OSError as e:
-        raise SpecError(f"cannot read {args.cert}: {e.strerror}", field="CERT") from None
+    raw = _read_certificate(args.cert)
     verified = attest.verify_envelope(raw, _verification_keys(args.key))
+    _require_sections(verified.statement)
     statement = verified.statement
     lo = float(statement["predicate"]["probabilistic_bound"]["interval"][0])
     ok = args.min_probability is None or lo >= args.min_probability
@@ -292,6 +284,29 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
     return code
 
 
+def _read_certificate(path: str) -> bytes:
+    """The bytes of a certificate file; not a file or not JSON at all is bad input (exit 2)."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as e:
+        raise SpecError(f"cannot read {path}: {e.strerror}", field="CERT") from None
+    try:
+        json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise SpecError(f"{path} is not JSON; give a certificate.dsse.json", field="CERT") from None
+    return raw
+
+
+def _require_sections(statement: Mapping[str, Any]) -> None:
+    """A validly signed statement must still carry the contract's sections to be summarised."""
+    from certify.errors import InvalidStatementError
+
+    pred = statement.get("predicate", {})
+    missing = [k for k in ("probabilistic_bound", "controller") if k not in pred]
+    if missing:
+        raise InvalidStatementError(f"the statement has no {', '.join(missing)} section")
+
+
 def cmd_keygen(args: argparse.Namespace, console: Console) -> int:
     from certify.keys import generate_private_key, keyid, write_keypair
 
@@ -310,10 +325,7 @@ def cmd_plot(args: argparse.Namespace, console: Console) -> int:
     from certify import attest
     from certify.demo import plot_statement
 
-    try:
-        raw = Path(args.cert).read_bytes()
-    except OSError as e:
-        raise SpecError(f"cannot read {args.cert}: {e.strerror}", field="CERT") from None
+    raw = _read_certificate(args.cert)
     obj = json.loads(raw)
     if "payload" in obj:
         statement = (
@@ -484,6 +496,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         console.error("interrupted")
         return 130
+    except OSError as e:
+        console.error(f"{e.strerror or e}: {e.filename or ''}".rstrip(": "))
+        return EXIT_INPUT
+    except Exception as e:  # not a library error: report it plainly, never as exit 1
+        console.error(f"unexpected {type(e).__name__}: {e}")
+        return EXIT_INPUT
 
 
 if __name__ == "__main__":  # pragma: no cover

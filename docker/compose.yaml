@@ -32,7 +32,7 @@ services:
     <<: *image
     entrypoint: ["dask", "scheduler"]
     command: ["--host", "0.0.0.0", "--port", "8786", "--dashboard-address", ":8787"]
-    ports: ["8787:8787"]
+    ports: ["127.0.0.1:8787:8787"]   # dashboard on loopback only
     healthcheck:
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 8786), 3)"]
       interval: 15s

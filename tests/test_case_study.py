@@ -33,7 +33,8 @@ def run_case(tmp_path: Path, name: str, hyperparameters) -> dict:
     )
     path = tmp_path / f"{name}.json"
     path.write_text(json.dumps(spec))
-    env = {**os.environ, "CERTIFY_DATA_DIR": str(tmp_path / "data")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CERTIFY_")}
+    env["CERTIFY_DATA_DIR"] = str(tmp_path / "data")
     r = subprocess.run(
         [EXE, "run", str(path), "--out", str(tmp_path / name)],
         capture_output=True,
@@ -87,8 +88,25 @@ def test_sigma_bar_is_the_max_over_the_box(both, which):
         assert pb["band"][i] == pytest.approx(0.04, rel=1e-12)
 
 
-def test_deterministic_section_present(both):
+def test_deterministic_section_is_lemma_5_of_the_certified_model(both):
+    """Recompute Lemmas 4–5 by hand from the certificate's own model section."""
     for pred in both:
         det = pred["deterministic_bound"]
         assert det["lipschitz_source"] == "estimated"
-        assert ("beta_tilde" in det) != ("error" in det)
+        model = pred["model"]
+        X = np.asarray(model["x"])
+        for i, out in enumerate(model["outputs"]):
+            s, l = out["signal_std"], np.asarray(out["lengthscales"])
+            D = ((X[:, None, :] - X[None, :, :]) / l) ** 2
+            K = s**2 * np.exp(-0.5 * D.sum(axis=2)) + (
+                model["noise_std"] ** 2 + out["jitter"]
+            ) * np.eye(len(X))
+            y = np.asarray(out["y"])
+            B = det["lipschitz"][i] / np.sqrt(2 * s**2 * np.exp(-0.5) / l.min())
+            radicand = B**2 - y @ np.linalg.solve(K, y) + len(y)
+            assert det["rkhs_norm_bound"][i] == pytest.approx(B, rel=1e-10)
+            assert det["radicand"][i] == pytest.approx(radicand, rel=1e-5, abs=1e-5 * len(y))
+            if "beta_tilde" in det:
+                assert det["beta_tilde"][i] == pytest.approx(np.sqrt(radicand), rel=1e-5)
+            else:
+                assert "radicand" in det["error"] and min(det["radicand"]) <= 0

@@ -8,14 +8,11 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-#: dev signing keys of this test module live here, never in the working directory
-DATA_DIR = Path(tempfile.mkdtemp(prefix="certify-cli-"))
 EXE = shutil.which("certify", path=str(Path(sys.executable).parent)) or "certify"
 
 
@@ -41,12 +38,24 @@ def small_spec() -> dict:
     }
 
 
-def run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    full = {
-        k: v for k, v in os.environ.items() if k not in ("GITHUB_ACTIONS", "CERTIFY_SIGNING_KEY")
+@pytest.fixture(scope="module", autouse=True)
+def isolated_env(tmp_path_factory):
+    """No CERTIFY_* or GITHUB_ACTIONS of the caller leaks in; dev keys live in a tmp dir."""
+    global ENV
+    ENV = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith("CERTIFY_") and k != "GITHUB_ACTIONS"
     }
-    full["CERTIFY_DATA_DIR"] = str(DATA_DIR)
-    full.update(env or {})
+    ENV["CERTIFY_DATA_DIR"] = str(tmp_path_factory.mktemp("certify-data"))
+    yield
+
+
+ENV: dict[str, str] = {}
+
+
+def run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    full = {**ENV, **(env or {})}
     return subprocess.run([EXE, *args], capture_output=True, text=True, env=full, timeout=300)
 
 
@@ -152,7 +161,7 @@ def test_bad_input_exit_2_names_field(workdir):
     assert "sets.initial[0]" in r.stderr
     doc = json.loads(r.stdout)
     assert doc["problems"][0]["field"] == "sets.initial[0]"
-    r = run("run", str(workdir / "missing.json"))
+    r = run("run", str(workdir / "missing.json"), "--out", str(workdir / "missing-out"))
     assert r.returncode == 2
 
 
@@ -160,7 +169,13 @@ def test_github_actions_annotation(workdir):
     spec = small_spec()
     spec["noise_std"] = -1
     (workdir / "bad2.json").write_text(json.dumps(spec))
-    r = run("run", str(workdir / "bad2.json"), env={"GITHUB_ACTIONS": "true", "NO_COLOR": "1"})
+    r = run(
+        "run",
+        str(workdir / "bad2.json"),
+        "--out",
+        str(workdir / "bad2-out"),
+        env={"GITHUB_ACTIONS": "true", "NO_COLOR": "1"},
+    )
     assert r.returncode == 2
     assert "::error title=certify::noise_std" in r.stderr
     assert "\033[" not in r.stderr
@@ -178,3 +193,11 @@ def test_plot_from_certificate(certified, workdir):
     assert r.returncode == 0, r.stderr
     figs = json.loads(r.stdout)["figures"]
     assert figs and all(Path(f).stat().st_size > 1000 for f in figs)
+
+
+def test_not_json_certificate_is_bad_input(workdir, keypair):
+    (workdir / "garbage.json").write_text("not json at all")
+    r = run("verify", str(workdir / "garbage.json"), "--key", str(keypair[1]))
+    assert r.returncode == 2 and "not JSON" in r.stderr and "Traceback" not in r.stderr
+    r = run("plot", str(workdir / "garbage.json"), "--out", str(workdir / "g"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr

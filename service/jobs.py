@@ -427,7 +427,16 @@ class JobManager:
                 if job is None:
                     return
                 logger.info("job dispatched", extra={"job_id": job.id, "attempt": job.attempt})
-                future = self.executor.submit(self.task_for(job))
+                try:
+                    future = self.executor.submit(self.task_for(job))
+                except Exception as exc:
+                    # never leave a claimed job `running` with nothing running it
+                    logger.exception("job could not be started", extra={"job_id": job.id})
+                    problem = problem_for(exc).to_dict(f"/jobs/{job.id}")
+                    problem["detail"] = "the job could not be handed to a worker"
+                    self.store.finish_unsuccessful(job.id, job.attempt, "failed", problem)
+                    self.on_finished(JobOutcome(job.id, job.attempt, "failed"))
+                    continue
                 self._in_flight[job.id] = future
                 future.add_done_callback(lambda f, job=job: self._finished(job, f))
 

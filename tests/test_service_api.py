@@ -517,3 +517,20 @@ def test_the_app_keeps_no_raw_token(client) -> None:
     assert SUBMIT not in repr(state.settings) and ADMIN not in state.settings.api_tokens
     assert SUBMIT not in repr(vars(state.auth))
     assert client.get("/jobs", headers=auth(SUBMIT)).status_code == 200  # still authenticates
+
+
+class _RefusingExecutor(ThreadJobExecutor):
+    """An executor whose submit fails (e.g. a cluster that went away)."""
+
+    def submit(self, task):  # type: ignore[override]
+        raise ConnectionError("scheduler unreachable")
+
+
+def test_job_that_cannot_be_started_fails_instead_of_hanging(tmp_path, fake) -> None:
+    s = make_settings(tmp_path)
+    app = create_app(s, executor=_RefusingExecutor(1), certify_fn=fake)
+    with TestClient(app, raise_server_exceptions=False) as c:
+        job = c.post("/certify", json=spec(), headers=auth(SUBMIT)).json()
+        j = wait_for(c, job["id"], timeout=20)
+        assert j["status"] == "failed"
+        assert "scheduler" not in json.dumps(j["error"])  # no internals leak

@@ -11,7 +11,7 @@ import pytest
 
 from certify.daskrun import dask_backend
 from certify.gp import Hyperparameters, fit_model
-from certify.montecarlo import _payload, factor_correlation, grid_points, sample_sup_statistics
+from certify.montecarlo import sample_sup_statistics
 from certify.pipeline import certify
 
 distributed = pytest.importorskip("distributed")
@@ -58,25 +58,26 @@ def small_spec(paper_data) -> dict:
     }
 
 
-def test_payload_is_scattered_not_pickled_per_task(model):
-    from dask.sizeof import sizeof
+def test_payload_is_sent_once_per_worker_not_per_task(cluster, model, monkeypatch):
+    """The factor (the big arrays) is pickled once per worker (broadcast), never per task."""
+    from certify.montecarlo import _Payload
 
-    P = grid_points(BOX, (25, 25))
-    payload = _payload([factor_correlation(o, P) for o in model.outputs], "float32")
-    with dask_backend_registered():
-        nbytes = sum(a.nbytes for a in payload.Ft) + sum(a.nbytes for a in payload.s)
-        # joblib's Dask backend scatters an argument once when sizeof(arg) > 1e3
-        assert sizeof(payload) == nbytes > 1e3
+    pickled = []
+    original = _Payload.__reduce_ex__
 
+    def counting(self, protocol):
+        pickled.append(protocol)
+        return original(self, protocol)
 
-class dask_backend_registered:  # noqa: N801 - tiny context for the sizeof registration
-    def __enter__(self):
-        from certify.daskrun import _register_payload_size
-
-        _register_payload_size()
-
-    def __exit__(self, *exc):
-        return False
+    monkeypatch.setattr(_Payload, "__reduce_ex__", counting)
+    with (
+        dask_backend(cluster.scheduler_address) as client,
+        distributed.get_task_stream(client) as stream,
+    ):
+        sample_sup_statistics(model, BOX, (25, 25), 20_000, 5, batch_size=1024)
+    tasks = [t for t in stream.data if "batch_of" in t["key"] or "_task" in t["key"]]
+    assert len(tasks) >= 10  # many tasks ...
+    assert 1 <= len(pickled) <= 2  # ... one payload per worker (2), or one shared copy
 
 
 def test_certification_on_cluster_equals_local(cluster, paper_data):

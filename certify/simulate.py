@@ -26,6 +26,7 @@ Integrator (measured on the paper's case study, 3 plants × 21 starts, on 2 shar
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -321,6 +322,29 @@ def simulate(
 # Plants and validation
 
 
+class _LastCall:
+    """``mean_std`` that reuses its last answer when asked again for the same states.
+
+    In a closed-loop right-hand side the controller and the plant (μ, or μ ± βσ) ask the GP
+    for the same X; this halves the GP work of a validation. Results are read-only.
+    """
+
+    def __init__(self, model: Model) -> None:
+        self.model = model
+        self._key: tuple[tuple[int, ...], bytes] | None = None
+        self._value: tuple[Array, Array] | None = None
+
+    def mean_std(self, X: Array) -> tuple[Array, Array]:
+        X = np.ascontiguousarray(X, dtype=float)
+        key = (X.shape, X.tobytes())
+        if key != self._key or self._value is None:
+            mu, sigma = self.model.mean_std(X)
+            mu.setflags(write=False)
+            sigma.setflags(write=False)
+            self._key, self._value = key, (mu, sigma)
+        return self._value
+
+
 def mean_plant(model: Model) -> Plant:
     """f = μ, the posterior mean."""
 
@@ -453,6 +477,9 @@ def validate(
         raise SpecError("differs from the target the controller was built for", field="target")
     starts = start_states(initial, k, seed)
     tf = default_t_final(controller) if t_final is None else float(t_final)
+    # the law and a GP plant evaluate μ, σ at the same states in every right-hand-side call
+    model = _LastCall(model)
+    controller = dataclasses.replace(controller, model=model)
     plants: dict[str, Plant] = {
         "mean": mean_plant(model),
         "adversarial": adversarial_plant(model, np.asarray(p.eta), np.asarray(p.beta)),

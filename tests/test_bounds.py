@@ -112,6 +112,9 @@ def test_lipschitz_estimate_matches_loops(paper_data):
             d = np.max(np.abs(X[a] - X[b]))
             best = max(best, max(abs(Y[a, 0] - Y[b, 0]) - 0.04, 0) / np.sqrt(d))
     assert estimate_lipschitz(X, Y[:, 0], 0.01) == pytest.approx(best, rel=1e-12)
+    both = estimate_lipschitz(X, Y, 0.01, block=7)  # all outputs at once, any block size
+    assert both[0] == pytest.approx(best, rel=1e-12)
+    assert both[1] == pytest.approx(estimate_lipschitz(X, Y[:, 1], 0.01), rel=1e-12)
     model = fit_model(X, Y, 0.01, [Hyperparameters(316.0, (2.9, 177.0))] * 2)
     det = deterministic_bound(model, (0.1, 0.1), None)
     assert det.lipschitz_source == "estimated" and "estimate" in det.to_dict()["lipschitz_method"]

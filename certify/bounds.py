@@ -11,6 +11,7 @@ import scipy.optimize
 from numpy.typing import NDArray
 
 from certify.gp import GPModel, GPPosterior
+from certify.montecarlo import grid_points
 
 Array = NDArray[np.float64]
 
@@ -30,12 +31,6 @@ class SigmaBar:
     scan_grid: tuple[int, ...]
 
 
-def box_grid(box: Array, counts: tuple[int, ...]) -> Array:
-    """Cartesian grid of ``numpy.linspace(lo, hi, G)`` per axis, shape (∏G, n)."""
-    axes = [np.linspace(lo, hi, G) for (lo, hi), G in zip(box, counts, strict=True)]
-    return np.stack([a.ravel() for a in np.meshgrid(*axes, indexing="ij")], axis=1)
-
-
 def sigma_bar(post: GPPosterior, box: Array, scan_points: int = SCAN_POINTS) -> SigmaBar:
     """Maximise σ over the continuous box: grid scan, then polish the best candidates.
 
@@ -47,7 +42,7 @@ def sigma_bar(post: GPPosterior, box: Array, scan_points: int = SCAN_POINTS) -> 
     n = len(box)
     G = max(3, math.floor(scan_points ** (1.0 / n) + 1e-9))
     counts = (G,) * n
-    P = box_grid(box, counts)
+    P = grid_points(box, counts)
     var = post.var(P)
     order = np.argsort(var)[::-1]
     starts = [P[j] for j in order[:POLISH_STARTS]]

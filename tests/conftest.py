@@ -5,11 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-
-def paper_f(x: np.ndarray) -> np.ndarray:
-    """f of the paper's case study: f1 = x1 + (cos x1 − 1) x2, f2 = −s(x1) + x2."""
-    s = 1.0 / (1.0 + np.exp(-2.0 * x[:, 0])) - 0.5
-    return np.stack([x[:, 0] + (np.cos(x[:, 0]) - 1.0) * x[:, 1], -s + x[:, 1]], axis=1)
+from certify.systems import paper_f
 
 
 @pytest.fixture(scope="session")

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from certify.bounds import (
-    box_grid,
     deterministic_bound,
     estimate_lipschitz,
     kernel_derivative_sup,
     sigma_bar,
 )
 from certify.gp import GPPosterior, Hyperparameters, fit_model
+from certify.montecarlo import grid_points
 
 PAPER_BOX = np.array([[-5.0, 5.0], [-5.0, 5.0]])
 
@@ -26,7 +26,7 @@ def test_sigma_bar_matches_dense_search(paper_data, hyper):
     X, Y = paper_data
     post = GPPosterior.condition(X, Y[:, 0], hyper, 0.01)
     sb = sigma_bar(post, PAPER_BOX)
-    fine = box_grid(PAPER_BOX, (601, 601))
+    fine = grid_points(PAPER_BOX, (601, 601))
     v = post.var(fine)
     assert sb.value >= math.sqrt(v.max()) - 1e-12
     # brute force: refine a dense window around the best fine-grid point
@@ -34,7 +34,7 @@ def test_sigma_bar_matches_dense_search(paper_data, hyper):
     h = 10.0 / 600
     lo = np.maximum(c - h, PAPER_BOX[:, 0])
     hi = np.minimum(c + h, PAPER_BOX[:, 1])
-    dense = box_grid(np.stack([lo, hi], axis=1), (401, 401))
+    dense = grid_points(np.stack([lo, hi], axis=1), (401, 401))
     brute = math.sqrt(post.var(dense).max())
     assert sb.value == pytest.approx(max(brute, math.sqrt(v.max())), rel=1e-6)
     # same point, evaluated alone: agrees to the conditioning of K (s = 316 loses ~8 digits)
@@ -51,7 +51,7 @@ def test_sigma_bar_interior_maximum():
     post = GPPosterior.condition(X, np.sin(t), Hyperparameters(1.0, (0.9, 0.9)), 0.01)
     box = np.array([[-1.0, 1.3], [-0.9, 1.2]])
     sb = sigma_bar(post, box, scan_points=100)  # coarse scan: the polish must do the work
-    dense = box_grid(box, (801, 801))
+    dense = grid_points(box, (801, 801))
     assert sb.value >= math.sqrt(post.var(dense).max()) - 1e-9
 
 

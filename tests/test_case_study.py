@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from certify.bounds import box_grid
 from certify.gp import GPModel
+from certify.montecarlo import grid_points
 from certify.systems import get_system
 
 EXE = str(Path(sys.executable).parent / "certify")
@@ -78,7 +78,7 @@ def test_fit_beats_published_likelihood_on_our_data(both):
 def test_sigma_bar_is_the_max_over_the_box(both, which):
     pred = both[which]
     model = GPModel.from_dict(pred["model"])
-    _, sigma = model.mean_std(box_grid(np.array([[-5.0, 5.0], [-5.0, 5.0]]), (201, 201)))
+    _, sigma = model.mean_std(grid_points(np.array([[-5.0, 5.0], [-5.0, 5.0]]), (201, 201)))
     for i, dim in enumerate(pred["gp"]["dimensions"]):
         assert dim["sigma_bar"] >= sigma[:, i].max() * (1 - 1e-9)
         assert dim["sigma_bar"] <= sigma[:, i].max() * 1.05  # the grid is fine: close to it

@@ -162,17 +162,22 @@ def main(argv: list[str] | None = None) -> int:
 
     jobs = a.jobs if a.jobs is not None else joblib.cpu_count()
     blas = [(i["internal_api"], i.get("architecture"), i["num_threads"]) for i in threadpool_info()]
-    print(f"machine: {os.cpu_count()} CPUs, BLAS {blas}, python {sys.version.split()[0]}, "
-          f"numpy {np.__version__}; load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"machine: {os.cpu_count()} CPUs, BLAS {blas}, python {sys.version.split()[0]}, "
+        f"numpy {np.__version__}; load average {os.getloadavg()[0]:.2f}"
+    )
     model = case_study_model()
     P = mc.grid_points(BOX, [a.grid, a.grid])
-    print(f"case study: N = 50 uniform points, σ_f = {NOISE}, hyperparameters of the paper; "
-          f"grid {a.grid}×{a.grid} = {len(P)} points, S = {a.realizations}, dtype {a.dtype}, "
-          f"{jobs} workers × 1 BLAS thread")
+    print(
+        f"case study: N = 50 uniform points, σ_f = {NOISE}, hyperparameters of the paper; "
+        f"grid {a.grid}×{a.grid} = {len(P)} points, S = {a.realizations}, dtype {a.dtype}, "
+        f"{jobs} workers × 1 BLAS thread"
+    )
 
     # --- the machine's GEMM rate: same dtype, shapes and worker layout, before and after ---
-    factors = [mc.factor_correlation(o, P, a.tolerance, output=i)
-               for i, o in enumerate(model.outputs)]
+    factors = [
+        mc.factor_correlation(o, P, a.tolerance, output=i) for i, o in enumerate(model.outputs)
+    ]
     pids = worker_pids(jobs)  # start the pool first: its start-up is not the engine's cost
     load_before = os.getloadavg()[0]
     gemm_before, gemm_cpu_before = machine_gemm_rate(factors, a.dtype, jobs, a.gemm_seconds)
@@ -181,7 +186,13 @@ def main(argv: list[str] | None = None) -> int:
     cpu0, own0 = cpu_seconds(pids), time.process_time()
     tracemalloc.start()
     r = mc.sample_sup_statistics(
-        model, BOX, [a.grid, a.grid], a.realizations, seed=0, n_jobs=jobs, dtype=a.dtype,
+        model,
+        BOX,
+        [a.grid, a.grid],
+        a.realizations,
+        seed=0,
+        n_jobs=jobs,
+        dtype=a.dtype,
         tolerance=a.tolerance,
     )
     _, traced_peak = tracemalloc.get_traced_memory()
@@ -196,28 +207,40 @@ def main(argv: list[str] | None = None) -> int:
         peak = square_gemm_rate(a.dtype)
 
     ranks = [f.rank for f in r.factors]
-    print(f"\nfactor: ranks {ranks}, precision {[f.precision for f in r.factors]}, "
-          f"max residual variance {[f'{f.max_residual_variance:.1e}' for f in r.factors]}, "
-          f"{r.factor_seconds:.2f} s")
-    print(f"sampling: {r.sampling_seconds:.2f} s, {r.flops / 1e12:.3f} TFLOP in the products, "
-          f"{r.sampling_gflops:.1f} GFLOP/s")
+    print(
+        f"\nfactor: ranks {ranks}, precision {[f.precision for f in r.factors]}, "
+        f"max residual variance {[f'{f.max_residual_variance:.1e}' for f in r.factors]}, "
+        f"{r.factor_seconds:.2f} s"
+    )
+    print(
+        f"sampling: {r.sampling_seconds:.2f} s, {r.flops / 1e12:.3f} TFLOP in the products, "
+        f"{r.sampling_gflops:.1f} GFLOP/s"
+    )
     print(f"WALL TIME (factor + sampling): {r.elapsed:.2f} s")
     q = np.percentile(r.T, [50, 99, 100], axis=0).T.round(3).tolist()
     print(f"T quantiles per output (50 %, 99 %, max): {q}")
     ratio = r.sampling_gflops / gemm
-    print(f"\nmachine GEMM, same shapes ({mc.CHUNK}×r @ r×{len(P)}, {a.dtype}), {jobs} workers × "
-          f"1 thread: {gemm_before:.1f} GFLOP/s before, {gemm_after:.1f} after the run; "
-          f"square 2000³ GEMM with {jobs} threads: {peak:.1f} GFLOP/s")
-    print(f"EFFICIENCY sampling / same-shape GEMM (mean of before/after): {100 * ratio:.1f} %  "
-          f"(whole run incl. factor: {100 * r.flops / r.elapsed / 1e9 / gemm:.1f} %)")
+    print(
+        f"\nmachine GEMM, same shapes ({mc.CHUNK}×r @ r×{len(P)}, {a.dtype}), {jobs} workers × "
+        f"1 thread: {gemm_before:.1f} GFLOP/s before, {gemm_after:.1f} after the run; "
+        f"square 2000³ GEMM with {jobs} threads: {peak:.1f} GFLOP/s"
+    )
+    print(
+        f"EFFICIENCY sampling / same-shape GEMM (mean of before/after): {100 * ratio:.1f} %  "
+        f"(whole run incl. factor: {100 * r.flops / r.elapsed / 1e9 / gemm:.1f} %)"
+    )
     sampling_cpu = max(cpu_run - r.factor_seconds, 1e-9)
     cpu_ratio = r.flops / sampling_cpu / 1e9 / gemm_cpu
-    print(f"per CPU second (less sensitive to other load): sampling "
-          f"{r.flops / sampling_cpu / 1e9:.1f} GFLOP/s, same-shape GEMM {gemm_cpu:.1f} GFLOP/s "
-          f"-> {100 * cpu_ratio:.1f} %; CPU time of the run {cpu_run:.1f} s, i.e. "
-          f"{r.factor_seconds + sampling_cpu / jobs:.1f} s wall on {jobs} otherwise idle cores")
-    print(f"load average: {load_before:.2f} before, {load_during:.2f} at the end of the run "
-          f"(this machine's {os.cpu_count()} cores are shared)")
+    print(
+        f"per CPU second (less sensitive to other load): sampling "
+        f"{r.flops / sampling_cpu / 1e9:.1f} GFLOP/s, same-shape GEMM {gemm_cpu:.1f} GFLOP/s "
+        f"-> {100 * cpu_ratio:.1f} %; CPU time of the run {cpu_run:.1f} s, i.e. "
+        f"{r.factor_seconds + sampling_cpu / jobs:.1f} s wall on {jobs} otherwise idle cores"
+    )
+    print(
+        f"load average: {load_before:.2f} before, {load_during:.2f} at the end of the run "
+        f"(this machine's {os.cpu_count()} cores are shared)"
+    )
 
     # --- scikit-learn sample_y baseline ----------------------------------------------------
     sk = None
@@ -229,20 +252,31 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         T_sk = sklearn_sup(model, G2, S2, seed=0)
         t_sk = time.perf_counter() - t0
-        sk = {"grid": G2, "realizations": S2, "sklearn_s": t_sk, "ours_s": t_ours,
-              "speedup": t_sk / t_ours,
-              "median_T_ours": np.median(ours.T, axis=0).tolist(),
-              "median_T_sklearn": np.median(T_sk, axis=0).tolist()}
-        print(f"\nsample_y at {G2}×{G2}, S = {S2}, both outputs: scikit-learn {t_sk:.2f} s, "
-              f"ours {t_ours:.3f} s (factor included, {ours.workers} worker) "
-              f"-> SPEEDUP {t_sk / t_ours:.0f}×")
-        print(f"  median T: ours {np.round(sk['median_T_ours'], 3).tolist()}, "
-              f"sklearn {np.round(sk['median_T_sklearn'], 3).tolist()}")
+        sk = {
+            "grid": G2,
+            "realizations": S2,
+            "sklearn_s": t_sk,
+            "ours_s": t_ours,
+            "speedup": t_sk / t_ours,
+            "median_T_ours": np.median(ours.T, axis=0).tolist(),
+            "median_T_sklearn": np.median(T_sk, axis=0).tolist(),
+        }
+        print(
+            f"\nsample_y at {G2}×{G2}, S = {S2}, both outputs: scikit-learn {t_sk:.2f} s, "
+            f"ours {t_ours:.3f} s (factor included, {ours.workers} worker) "
+            f"-> SPEEDUP {t_sk / t_ours:.0f}×"
+        )
+        print(
+            f"  median T: ours {np.round(sk['median_T_ours'], 3).tolist()}, "
+            f"sklearn {np.round(sk['median_T_sklearn'], 3).tolist()}"
+        )
 
     rss_main2, _ = peak_rss_mb(1)
-    print(f"\nPEAK MEMORY during the main run: main process {rss_main:.0f} MB RSS "
-          f"(Python-traced {traced_peak / 2**20:.0f} MB), largest worker {rss_child:.0f} MB; "
-          f"after the sklearn baseline: main {rss_main2:.0f} MB")
+    print(
+        f"\nPEAK MEMORY during the main run: main process {rss_main:.0f} MB RSS "
+        f"(Python-traced {traced_peak / 2**20:.0f} MB), largest worker {rss_child:.0f} MB; "
+        f"after the sklearn baseline: main {rss_main2:.0f} MB"
+    )
 
     paper_size = a.grid == 101 and a.realizations >= 10**6
     checks = {
@@ -253,15 +287,30 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"targets{'' if paper_size else ' (not the paper size)'}: {checks}")
     if a.json:
-        print(json.dumps({
-            "grid": a.grid, "realizations": a.realizations, "dtype": a.dtype, "workers": jobs,
-            "ranks": ranks, "wall_s": r.elapsed, "factor_s": r.factor_seconds,
-            "sampling_s": r.sampling_seconds, "sampling_gflops": r.sampling_gflops,
-            "gemm_gflops": gemm, "square_gemm_gflops": peak, "efficiency": ratio,
-            "cpu_s": cpu_run, "gemm_gflops_per_cpu_s": gemm_cpu, "efficiency_per_cpu_s": cpu_ratio,
-            "sklearn": sk, "peak_rss_mb": {"main": rss_main, "worker": rss_child},
-            "checks": checks,
-        }))
+        print(
+            json.dumps(
+                {
+                    "grid": a.grid,
+                    "realizations": a.realizations,
+                    "dtype": a.dtype,
+                    "workers": jobs,
+                    "ranks": ranks,
+                    "wall_s": r.elapsed,
+                    "factor_s": r.factor_seconds,
+                    "sampling_s": r.sampling_seconds,
+                    "sampling_gflops": r.sampling_gflops,
+                    "gemm_gflops": gemm,
+                    "square_gemm_gflops": peak,
+                    "efficiency": ratio,
+                    "cpu_s": cpu_run,
+                    "gemm_gflops_per_cpu_s": gemm_cpu,
+                    "efficiency_per_cpu_s": cpu_ratio,
+                    "sklearn": sk,
+                    "peak_rss_mb": {"main": rss_main, "worker": rss_child},
+                    "checks": checks,
+                }
+            )
+        )
     return 0
 
 

@@ -653,9 +653,7 @@ def sample_sup_statistics(
     check()
     t1 = time.perf_counter()
     payload = _payload(factors, dtype)
-    infos = tuple(
-        FactorInfo(**{**f.info.to_dict(), "dtype": dtype}) for f in factors
-    )
+    infos = tuple(FactorInfo(**{**f.info.to_dict(), "dtype": dtype}) for f in factors)
     n_chunks = -(-S // CHUNK)
     sizes = [CHUNK] * (n_chunks - 1) + [S - CHUNK * (n_chunks - 1)]
     seeds = np.random.SeedSequence(int(seed)).spawn(n_chunks)

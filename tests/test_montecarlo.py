@@ -228,8 +228,13 @@ def test_float32_product_does_not_change_T_materially(paper_model):
     assert all(f.dtype == "float32" for f in a.factors)
     assert np.max(np.abs(a.T - b.T)) < 1e-4
     for beta in (3.0, 3.5, 4.0):
-        assert abs(bound_for_beta(a.T, beta, 0.99).successes
-                   - bound_for_beta(b.T, beta, 0.99).successes) <= 1
+        assert (
+            abs(
+                bound_for_beta(a.T, beta, 0.99).successes
+                - bound_for_beta(b.T, beta, 0.99).successes
+            )
+            <= 1
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -237,9 +242,11 @@ def test_float32_product_does_not_change_T_materially(paper_model):
 
 
 def test_identical_T_for_any_workers_and_batch_size(paper_model):
-    run = lambda **kw: mc.sample_sup_statistics(  # noqa: E731
-        paper_model, BOX, [25, 25], 1000, 42, **kw
-    ).T
+    run = lambda **kw: (
+        mc.sample_sup_statistics(  # noqa: E731
+            paper_model, BOX, [25, 25], 1000, 42, **kw
+        ).T
+    )
     ref = run(n_jobs=1, batch_size=128)
     np.testing.assert_array_equal(ref, run(n_jobs=2, batch_size=128))
     np.testing.assert_array_equal(ref, run(n_jobs=2, batch_size=300))
@@ -253,7 +260,13 @@ def test_identical_T_for_any_workers_and_batch_size(paper_model):
 def test_progress_reaches_total_and_cancel_raises(paper_model):
     seen: list[tuple[int, int]] = []
     mc.sample_sup_statistics(
-        paper_model, BOX, [20, 20], 700, 0, n_jobs=1, batch_size=128,
+        paper_model,
+        BOX,
+        [20, 20],
+        700,
+        0,
+        n_jobs=1,
+        batch_size=128,
         progress=lambda d, t: seen.append((d, t)),
     )
     assert seen[0] == (0, 700) and seen[-1] == (700, 700)
@@ -304,8 +317,9 @@ def test_runs_unchanged_on_a_dask_backend(paper_model):
     distributed = pytest.importorskip("distributed")
     ref = mc.sample_sup_statistics(paper_model, BOX, [20, 20], 600, 5, n_jobs=1).T
     with (
-        distributed.Client(processes=False, n_workers=1, threads_per_worker=2,
-                           dashboard_address=None),
+        distributed.Client(
+            processes=False, n_workers=1, threads_per_worker=2, dashboard_address=None
+        ),
         joblib.parallel_config(backend="dask"),
     ):
         got = mc.sample_sup_statistics(paper_model, BOX, [20, 20], 600, 5, batch_size=128)

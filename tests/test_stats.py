@@ -193,8 +193,17 @@ def test_bound_is_monotone_in_beta_and_has_contract_keys():
         assert b.successes >= prev
         prev = b.successes
     d = b.to_dict()
-    for key in ("beta", "realizations", "confidence", "successes", "estimate", "interval",
-                "method", "per_dimension", "scenario_beta"):
+    for key in (
+        "beta",
+        "realizations",
+        "confidence",
+        "successes",
+        "estimate",
+        "interval",
+        "method",
+        "per_dimension",
+        "scenario_beta",
+    ):
         assert key in d
     assert set(d["per_dimension"][0]) == {"successes", "interval"}
     assert str(b.successes) in b.method and str(b.realizations) in b.method

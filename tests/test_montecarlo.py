@@ -242,11 +242,9 @@ def test_float32_product_does_not_change_T_materially(paper_model):
 
 
 def test_identical_T_for_any_workers_and_batch_size(paper_model):
-    run = lambda **kw: (
-        mc.sample_sup_statistics(  # noqa: E731
-            paper_model, BOX, [25, 25], 1000, 42, **kw
-        ).T
-    )
+    def run(**kw):
+        return mc.sample_sup_statistics(paper_model, BOX, [25, 25], 1000, 42, **kw).T
+
     ref = run(n_jobs=1, batch_size=128)
     np.testing.assert_array_equal(ref, run(n_jobs=2, batch_size=128))
     np.testing.assert_array_equal(ref, run(n_jobs=2, batch_size=300))

@@ -119,7 +119,11 @@ def summary_lines(statement: Mapping[str, Any], keyid: str | None = None) -> lis
     """A human summary of the guarantee of a statement."""
     p = statement["predicate"]
     pb, ctrl = p["probabilistic_bound"], p["controller"]
-    lo, hi = pb["interval"]
+    from certify.stats import ConfidenceInterval, round_outward
+
+    # shown rounded outward: the printed interval always contains the certified one
+    shown = round_outward(ConfidenceInterval(*pb["interval"]), 6)
+    lo, hi = shown.lo, shown.hi
     lines = []
     if keyid:
         lines.append(f"signature   valid (keyid {keyid[:16]}…)")

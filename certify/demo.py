@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from certify import attest, stats
+from certify.stats import ConfidenceInterval, round_outward
 from certify.funnel import Controller
 from certify.keys import public_pem
 from certify.pipeline import CertificationResult, Progress, RunOptions, certify
@@ -140,8 +141,8 @@ def summary_text(s: Mapping[str, Any]) -> list[str]:
         if "beta_tilde_sigma_bar" in det
         else f"not available ({det['error']})"
     )
-    lo, hi = s["interval"]
-    plo, phi = s["paper_band_interval"]
+    lo, hi = round_outward(ConfidenceInterval(*s["interval"]), 5).to_list()
+    plo, phi = round_outward(ConfidenceInterval(*s["paper_band_interval"]), 5).to_list()
     tv = s["truth_validation"]
     return [
         "",

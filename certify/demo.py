@@ -10,11 +10,11 @@ from typing import Any
 import numpy as np
 
 from certify import attest, stats
-from certify.stats import ConfidenceInterval, round_outward
 from certify.funnel import Controller
 from certify.keys import public_pem
 from certify.pipeline import CertificationResult, Progress, RunOptions, certify
 from certify.simulate import validate
+from certify.stats import ConfidenceInterval, round_outward
 from certify.systems import get_system
 
 #: The paper's reported σ̄ and band (PAPER_NOTES §3, §5), printed beside ours.

@@ -269,7 +269,8 @@ def test_store_claims_each_job_once_under_concurrency(tmp_path) -> None:
     lock = threading.Lock()
 
     def worker() -> None:
-        while (job := store.claim_next()) is not None:
+        own = Store(tmp_path / "s.db")  # its own connection and lock: SQLite must serialize
+        while (job := own.claim_next()) is not None:
             with lock:
                 claimed.append(job.id)
 

@@ -92,19 +92,33 @@ def cholesky_with_jitter(K: Array, scale: float) -> tuple[Array, float]:
     )
 
 
+def squared_differences(X: Array) -> Array:
+    """(x_j − x'_j)² for every pair and input j, shape (n, N, N): fixed during a fit."""
+    X = np.asarray(X, dtype=float)
+    return np.stack([(X[:, j, None] - X[None, :, j]) ** 2 for j in range(X.shape[1])])
+
+
 def log_marginal_likelihood(
-    theta: Array, X: Array, y: Array, noise_std: float
+    theta: Array, X: Array, y: Array, noise_std: float, Dsq: Array | None = None
 ) -> tuple[float, Array]:
     """Log marginal likelihood and its gradient w.r.t. ``theta`` = (log s, log l).
 
-    R&W Alg. 2.1 for the value, R&W eq. 5.9 for the gradient. Where K + σ_f² I is numerically
-    singular (far corners of the bounds: huge s, lengthscales at both ends) the jitter ladder
-    of :func:`cholesky_with_jitter` keeps the value finite, so a line search that probes there
+    R&W Alg. 2.1 for the value, R&W eq. 5.9 for the gradient. ``Dsq`` (from
+    :func:`squared_differences`) may be passed to reuse the pair differences across the
+    evaluations of one fit. Where K + σ_f² I is numerically singular (far corners of the
+    bounds: huge s, lengthscales at both ends) the jitter ladder of
+    :func:`cholesky_with_jitter` keeps the value finite, so a line search that probes there
     backs off along a real slope instead of meeting a flat wall; −inf only if that fails too.
     """
     hyper = Hyperparameters.from_theta(theta)
     N = len(X)
-    K = se_ard(X, X, hyper)
+
+    def dsq(j: int) -> Array:
+        return Dsq[j] if Dsq is not None else (X[:, j, None] - X[None, :, j]) ** 2
+
+    l2 = np.asarray(hyper.lengthscales) ** 2
+    r2 = sum(dsq(j) / l2[j] for j in range(X.shape[1]))
+    K = hyper.signal_std**2 * np.exp(-0.5 * r2)  # R&W eq. 5.1
     Ky = K + noise_std**2 * np.eye(N)
     try:
         L, _ = cholesky_with_jitter(Ky, hyper.signal_std**2)
@@ -114,13 +128,15 @@ def log_marginal_likelihood(
     lml = (
         -0.5 * y @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * N * np.log(2 * np.pi)
     )  # R&W Alg. 2.1, line 7 (eq. 2.30)
-    W = np.outer(alpha, alpha) - scipy.linalg.cho_solve((L, True), np.eye(N))
+    Kinv, info = scipy.linalg.lapack.dpotri(L, lower=1)  # (K + σ²I)⁻¹ from its factor
+    if info != 0:
+        return -np.inf, np.zeros_like(theta)
+    Kinv = np.tril(Kinv) + np.tril(Kinv, -1).T
+    WK = (np.outer(alpha, alpha) - Kinv) * K  # (ααᵀ − K⁻¹) ∘ K, R&W eq. 5.9
     grad = np.empty_like(theta)
-    grad[0] = 0.5 * np.sum(W * (2.0 * K))  # ∂K/∂log s = 2K; R&W eq. 5.9
-    l = np.asarray(hyper.lengthscales)
+    grad[0] = np.sum(WK)  # ∂K/∂log s = 2K: ½ tr(W · 2K)
     for j in range(X.shape[1]):
-        D2 = (X[:, j, None] - X[None, :, j]) ** 2 / l[j] ** 2
-        grad[1 + j] = 0.5 * np.sum(W * (K * D2))  # ∂K/∂log l_j = K ∘ D²_j
+        grad[1 + j] = 0.5 * np.vdot(WK, dsq(j)) / l2[j]  # ∂K/∂log l_j = K ∘ D²_j / l_j²
     return float(lml), grad
 
 
@@ -303,8 +319,11 @@ def fit_hyperparameters(
     theta0 = np.clip(initial_hyperparameters(X, y).theta, lo, hi)
     starts = [theta0] + [rng.uniform(lo, hi) for _ in range(restarts)]
 
+    # pair differences reused by every evaluation, unless they would take > 256 MB
+    Dsq = squared_differences(X) if X.shape[1] * len(X) ** 2 <= 32e6 else None
+
     def objective(theta: Array, scale: float) -> tuple[float, Array]:
-        value, grad = log_marginal_likelihood(theta, X, y, noise_std)
+        value, grad = log_marginal_likelihood(theta, X, y, noise_std, Dsq)
         if not np.isfinite(value):
             return 1e300, np.zeros_like(theta)
         return -value / scale, -grad / scale
@@ -315,12 +334,12 @@ def fit_hyperparameters(
         # hundreds it jumps to a corner of the bounds and may stay in a bad local optimum
         # there. Dividing the objective by its initial gradient size makes that first step at
         # most 1 in log space; the optimum is unchanged.
-        _, g0 = log_marginal_likelihood(t0, X, y, noise_std)
+        _, g0 = log_marginal_likelihood(t0, X, y, noise_std, Dsq)
         scale = max(1.0, float(np.max(np.abs(g0)))) if np.all(np.isfinite(g0)) else 1.0
         res = scipy.optimize.minimize(
             objective, t0, args=(scale,), jac=True, method="L-BFGS-B", bounds=bounds
         )
-        value, _ = log_marginal_likelihood(res.x, X, y, noise_std)
+        value, _ = log_marginal_likelihood(res.x, X, y, noise_std, Dsq)
         fun = -value if np.isfinite(value) else 1e300
         if best is None or fun < best[0]:
             best = (fun, res.x)

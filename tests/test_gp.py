@@ -149,3 +149,12 @@ def test_first_step_does_not_jump_to_a_corner_of_the_bounds():
     for i, (r, h) in enumerate(zip(reports, published, strict=True)):
         assert not any(r.at_bound)
         assert r.log_marginal_likelihood > gp.log_marginal_likelihood(h.theta, X, Y[:, i], 0.01)[0]
+
+
+def test_reused_pair_differences_give_the_same_lml(paper_data):
+    X, Y = paper_data
+    theta = np.array([1.0, 0.5, 1.5])
+    a = gp.log_marginal_likelihood(theta, X, Y[:, 0], 0.01)
+    b = gp.log_marginal_likelihood(theta, X, Y[:, 0], 0.01, gp.squared_differences(X))
+    assert a[0] == pytest.approx(b[0], rel=1e-13)
+    np.testing.assert_allclose(a[1], b[1], rtol=1e-11)

@@ -18,6 +18,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from certify.errors import ModelError
 
@@ -136,7 +137,8 @@ def log_marginal_likelihood(
     grad = np.empty_like(theta)
     grad[0] = np.sum(WK)  # ∂K/∂log s = 2K: ½ tr(W · 2K)
     for j in range(X.shape[1]):
-        grad[1 + j] = 0.5 * np.vdot(WK, dsq(j)) / l2[j]  # ∂K/∂log l_j = K ∘ D²_j / l_j²
+        # ∂K/∂log l_j = K ∘ D²_j / l_j²; numpy's sum, not a BLAS dot: no thread dependence
+        grad[1 + j] = 0.5 * np.sum(WK * dsq(j)) / l2[j]
     return float(lml), grad
 
 
@@ -329,20 +331,23 @@ def fit_hyperparameters(
         return -value / scale, -grad / scale
 
     best: tuple[float, Array] | None = None
-    for t0 in starts:
-        # L-BFGS-B's first step is the whole (projected) gradient: with |∂LML/∂θ| in the
-        # hundreds it jumps to a corner of the bounds and may stay in a bad local optimum
-        # there. Dividing the objective by its initial gradient size makes that first step at
-        # most 1 in log space; the optimum is unchanged.
-        _, g0 = log_marginal_likelihood(t0, X, y, noise_std, Dsq)
-        scale = max(1.0, float(np.max(np.abs(g0)))) if np.all(np.isfinite(g0)) else 1.0
-        res = scipy.optimize.minimize(
-            objective, t0, args=(scale,), jac=True, method="L-BFGS-B", bounds=bounds
-        )
-        value, _ = log_marginal_likelihood(res.x, X, y, noise_std, Dsq)
-        fun = -value if np.isfinite(value) else 1e300
-        if best is None or fun < best[0]:
-            best = (fun, res.x)
+    # One BLAS thread: the optimiser's path (hence θ, hence every later number) must not depend
+    # on how many threads the process happens to have (a service worker vs the CLI).
+    with threadpool_limits(limits=1, user_api="blas"):
+        for t0 in starts:
+            # L-BFGS-B's first step is the whole (projected) gradient: with |∂LML/∂θ| in the
+            # hundreds it jumps to a corner of the bounds and may stay in a bad local optimum
+            # there. Dividing the objective by its initial gradient size makes that first step
+            # at most 1 in log space; the optimum is unchanged.
+            _, g0 = log_marginal_likelihood(t0, X, y, noise_std, Dsq)
+            scale = max(1.0, float(np.max(np.abs(g0)))) if np.all(np.isfinite(g0)) else 1.0
+            res = scipy.optimize.minimize(
+                objective, t0, args=(scale,), jac=True, method="L-BFGS-B", bounds=bounds
+            )
+            value, _ = log_marginal_likelihood(res.x, X, y, noise_std, Dsq)
+            fun = -value if np.isfinite(value) else 1e300
+            if best is None or fun < best[0]:
+                best = (fun, res.x)
     assert best is not None
     if best[0] >= 1e300:
         raise ModelError(

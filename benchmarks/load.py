@@ -29,6 +29,7 @@ import numpy as np
 
 from certify import attest
 from certify.client import parse_retry_after
+from certify.systems import get_system
 from service.process import ServiceProcess
 from service.settings import is_loopback
 
@@ -36,27 +37,16 @@ MAX_JOBS, MAX_CONCURRENCY = 500, 64
 
 
 def small_spec(seed: int, realizations: int) -> dict[str, Any]:
-    """A 2-D task with given hyperparameters (no fit), a coarse grid, no random starts."""
-    rng = np.random.default_rng(5)
-    x = rng.uniform(-5, 5, (30, 2))
-    s = 1.0 / (1.0 + np.exp(-2.0 * x[:, 0])) - 0.5
-    f = np.stack([x[:, 0] + (np.cos(x[:, 0]) - 1.0) * x[:, 1], -s + x[:, 1]], axis=1)
-    y = f + 0.01 * rng.standard_normal(f.shape)
+    """The paper's task with given hyperparameters (no fit), a coarse grid, no random starts."""
     hyper = {"signal_std": 3.0, "lengthscales": [2.0, 2.0]}
-    return {
-        "version": 1,
-        "data": {"x": x.tolist(), "y": y.tolist()},
-        "noise_std": 0.01,
-        "sets": {
-            "state": [[-5, 5], [-5, 5]],
-            "initial": [[-3, -2], [-3, -2]],
-            "target": [[1, 3], [1, 3]],
-        },
-        "gp": {"hyperparameters": [hyper, hyper]},
-        "bound": {"beta": [3.5, 3.5]},
-        "montecarlo": {"realizations": realizations, "grid": [11, 11], "seed": seed},
-        "validation": {"starts": 0},
-    }
+    return get_system("paper").spec(
+        N=30,
+        seed=5,
+        gp={"hyperparameters": [hyper, hyper]},
+        bound={"beta": [3.5, 3.5]},
+        montecarlo={"realizations": realizations, "grid": [11, 11], "seed": seed},
+        validation={"starts": 0},
+    )
 
 
 @dataclass

@@ -10,32 +10,23 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
+
+from certify.systems import get_system
 
 EXE = shutil.which("certify", path=str(Path(sys.executable).parent)) or "certify"
 
 
 def small_spec() -> dict:
-    rng = np.random.default_rng(3)
-    x = rng.uniform(-5, 5, (30, 2))
-    s = 1.0 / (1.0 + np.exp(-2.0 * x[:, 0])) - 0.5
-    f = np.stack([x[:, 0] + (np.cos(x[:, 0]) - 1.0) * x[:, 1], -s + x[:, 1]], axis=1)
-    y = f + 0.01 * rng.standard_normal(f.shape)
-    return {
-        "version": 1,
-        "data": {"x": x.tolist(), "y": y.tolist()},
-        "noise_std": 0.01,
-        "sets": {
-            "state": [[-5, 5], [-5, 5]],
-            "initial": [[-3, -2], [-3, -2]],
-            "target": [[1, 3], [1, 3]],
-        },
-        "gp": {"restarts": 1},
-        "bound": {"beta": [3.0, 3.0]},
-        "montecarlo": {"realizations": 2000, "grid": [21, 21], "seed": 1},
-        "validation": {"starts": 2},
-    }
+    """The paper's case study on 30 points, small enough for many CLI runs."""
+    return get_system("paper").spec(
+        N=30,
+        seed=3,
+        gp={"restarts": 1},
+        bound={"beta": [3.0, 3.0]},
+        montecarlo={"realizations": 2000, "grid": [21, 21], "seed": 1},
+        validation={"starts": 2},
+    )
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -11,12 +11,12 @@ import time
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
 
 from certify import attest
 from certify.client import Client
 from certify.keys import generate_private_key, jwks_to_public_keys, write_keypair
+from certify.systems import get_system
 from service.process import ServiceProcess, free_port
 
 pytestmark = pytest.mark.slow
@@ -27,25 +27,15 @@ ENV = {"CERTIFY_N_JOBS": "1", "CERTIFY_PROGRESS_INTERVAL_S": "0.05"}
 
 
 def small_spec(realizations: int, seed: int = 0) -> dict:
-    rng = np.random.default_rng(11)
-    x = rng.uniform(-5, 5, (30, 2))
-    s = 1.0 / (1.0 + np.exp(-2.0 * x[:, 0])) - 0.5
-    f = np.stack([x[:, 0] + (np.cos(x[:, 0]) - 1.0) * x[:, 1], -s + x[:, 1]], axis=1)
-    y = f + 0.01 * rng.standard_normal(f.shape)
-    return {
-        "version": 1,
-        "data": {"x": x.tolist(), "y": y.tolist()},
-        "noise_std": 0.01,
-        "sets": {
-            "state": [[-5, 5], [-5, 5]],
-            "initial": [[-3, -2], [-3, -2]],
-            "target": [[1, 3], [1, 3]],
-        },
-        "gp": {"restarts": 1},
-        "bound": {"beta": [3.5, 3.5]},
-        "montecarlo": {"realizations": realizations, "grid": [21, 21], "seed": seed},
-        "validation": {"starts": 0},
-    }
+    """The paper's case study on 30 points with a coarse grid and no random validation starts."""
+    return get_system("paper").spec(
+        N=30,
+        seed=11,
+        gp={"restarts": 1},
+        bound={"beta": [3.5, 3.5]},
+        montecarlo={"realizations": realizations, "grid": [21, 21], "seed": seed},
+        validation={"starts": 0},
+    )
 
 
 @pytest.fixture(scope="module")

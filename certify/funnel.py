@@ -110,7 +110,8 @@ def pseudo_inverse(g: Array) -> Array:
 # Parameters
 
 
-def _frozen(a: ArrayLike) -> Array:
+def frozen_array(a: ArrayLike) -> Array:
+    """A read-only float copy: the arrays of the immutable results."""
     out = np.array(a, dtype=float)
     out.setflags(write=False)
     return out
@@ -250,23 +251,23 @@ class FunnelParameters:
             )
         )
         return cls(
-            eta=_frozen(vec["eta"]),
-            rho0=_frozen(vec["rho0"]),
-            rho_inf=_frozen(vec["rho_inf"]),
-            decay=_frozen(vec["decay"]),
-            c=_frozen(vec["c"]),
-            d=_frozen(vec["d"]),
-            beta=_frozen(vec["beta"]),
-            g=_frozen(g),
-            boundary_layer=_frozen(vec["boundary_layer"]),
-            initial=_frozen(initial),
-            target=_frozen(target),
-            rho_star=_frozen(rs),
-            reach_time_per_dimension=_frozen(T),
+            eta=frozen_array(vec["eta"]),
+            rho0=frozen_array(vec["rho0"]),
+            rho_inf=frozen_array(vec["rho_inf"]),
+            decay=frozen_array(vec["decay"]),
+            c=frozen_array(vec["c"]),
+            d=frozen_array(vec["d"]),
+            beta=frozen_array(vec["beta"]),
+            g=frozen_array(g),
+            boundary_layer=frozen_array(vec["boundary_layer"]),
+            initial=frozen_array(initial),
+            target=frozen_array(target),
+            rho_star=frozen_array(rs),
+            reach_time_per_dimension=frozen_array(T),
             xi_nonempty=nonempty,
             construction=construction,
             rho_inf_fraction=fraction,
-            invariant_box=_frozen(invariant),
+            invariant_box=frozen_array(invariant),
         )
 
 
@@ -443,23 +444,23 @@ def synthesize(
 
     inv = invariant_box(eta_, rho0_ + rho_inf_, c_, d_, rho_inf_, phi, A)
     return FunnelParameters(
-        eta=_frozen(eta_),
-        rho0=_frozen(rho0_),
-        rho_inf=_frozen(rho_inf_),
-        decay=_frozen(eps),
-        c=_frozen(c_),
-        d=_frozen(d_),
-        beta=_frozen(beta_),
-        g=_frozen(g_),
-        boundary_layer=_frozen(phi),
-        initial=_frozen(A),
-        target=_frozen(B),
-        rho_star=_frozen(rs),
-        reach_time_per_dimension=_frozen(T),
+        eta=frozen_array(eta_),
+        rho0=frozen_array(rho0_),
+        rho_inf=frozen_array(rho_inf_),
+        decay=frozen_array(eps),
+        c=frozen_array(c_),
+        d=frozen_array(d_),
+        beta=frozen_array(beta_),
+        g=frozen_array(g_),
+        boundary_layer=frozen_array(phi),
+        initial=frozen_array(A),
+        target=frozen_array(B),
+        rho_star=frozen_array(rs),
+        reach_time_per_dimension=frozen_array(T),
         xi_nonempty=tuple(bool(v) for v in nonempty),
         construction=tuple("xi" if v else "hull" for v in use_xi),
         rho_inf_fraction=fraction,
-        invariant_box=_frozen(inv),
+        invariant_box=frozen_array(inv),
     )
 
 
@@ -480,7 +481,7 @@ class Controller:
     _pinv: Array = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_pinv", _frozen(pseudo_inverse(self.params.g)))
+        object.__setattr__(self, "_pinv", frozen_array(pseudo_inverse(self.params.g)))
 
     # -- funnel ----------------------------------------------------------------------------
     def rho(self, t: ArrayLike) -> Array:

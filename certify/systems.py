@@ -17,6 +17,8 @@ import scipy.integrate
 from numpy.typing import NDArray
 from scipy.stats import qmc
 
+from certify.funnel import frozen_array
+
 Array = NDArray[np.float64]
 Drift = Callable[[Array], Array]
 
@@ -25,12 +27,6 @@ SAMPLES_PER_RUN = 3
 SAMPLE_PERIOD = 0.1
 #: Sinusoids per input channel of the excitation.
 EXCITATION_TONES = 3
-
-
-def _frozen(a: Any) -> Array:
-    out = np.array(a, dtype=float)
-    out.setflags(write=False)
-    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -195,10 +191,10 @@ SYSTEMS: dict[str, System] = {
             "N = 50, sigma_f = 0.01"
         ),
         f=paper_f,
-        g=_frozen(np.eye(2)),
-        state=_frozen([[-5, 5], [-5, 5]]),
-        initial=_frozen([[-3, -2], [-3, -2]]),
-        target=_frozen([[1, 3], [1, 3]]),
+        g=frozen_array(np.eye(2)),
+        state=frozen_array([[-5, 5], [-5, 5]]),
+        initial=frozen_array([[-3, -2], [-3, -2]]),
+        target=frozen_array([[1, 3], [1, 3]]),
         noise_std=0.01,
         samples=50,
         bound={"band": [0.04, 0.04]},
@@ -211,10 +207,10 @@ SYSTEMS: dict[str, System] = {
             "X_b = [0.5,2]x[0.5,2]x[-0.5,1.5] (X_a and X_b overlap along x3)"
         ),
         f=coupled3_f,
-        g=_frozen(np.eye(3)),
-        state=_frozen([[-3, 3], [-3, 3], [-3, 3]]),
-        initial=_frozen([[-2, -1.5], [-2, -1], [0, 1]]),
-        target=_frozen([[0.5, 2], [0.5, 2], [-0.5, 1.5]]),
+        g=frozen_array(np.eye(3)),
+        state=frozen_array([[-3, 3], [-3, 3], [-3, 3]]),
+        initial=frozen_array([[-2, -1.5], [-2, -1], [0, 1]]),
+        target=frozen_array([[0.5, 2], [0.5, 2], [-0.5, 1.5]]),
         noise_std=0.01,
         samples=80,
         bound={"beta": [4.0, 4.0, 4.0]},
@@ -228,10 +224,10 @@ SYSTEMS: dict[str, System] = {
             "X_b = [1.5,3]x[-1,0.5]"
         ),
         f=duffing_f,
-        g=_frozen([[0.8, 0.3, 0.7], [-0.2, 1.0, -0.6]]),
-        state=_frozen([[-4, 4], [-4, 4]]),
-        initial=_frozen([[-3, -2], [1, 2.5]]),
-        target=_frozen([[1.5, 3], [-1, 0.5]]),
+        g=frozen_array([[0.8, 0.3, 0.7], [-0.2, 1.0, -0.6]]),
+        state=frozen_array([[-4, 4], [-4, 4]]),
+        initial=frozen_array([[-3, -2], [1, 2.5]]),
+        target=frozen_array([[1.5, 3], [-1, 0.5]]),
         noise_std=0.01,
         samples=50,
         bound={"beta": [4.0, 4.0]},

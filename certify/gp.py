@@ -248,6 +248,11 @@ class GPModel:
         return {
             "kernel": "squared_exponential_ard",
             "prior_mean": "zero",
+            "formula": (
+                "k(x, x') = signal_std^2 exp(-1/2 sum_j (x_j - x'_j)^2 / lengthscales_j^2); "
+                "A = K(x, x) + (noise_std^2 + jitter) I; mu(z) = k(z, x) A^-1 y; "
+                "sigma(z)^2 = signal_std^2 - k(z, x) A^-1 k(x, z); one GP per output"
+            ),
             "noise_std": first.noise_std,
             "x": first.X.tolist(),
             "outputs": [

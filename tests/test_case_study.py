@@ -110,3 +110,25 @@ def test_deterministic_section_is_lemma_5_of_the_certified_model(both):
                 assert det["beta_tilde"][i] == pytest.approx(np.sqrt(radicand), rel=1e-5)
             else:
                 assert "radicand" in det["error"] and min(det["radicand"]) <= 0
+
+
+@pytest.mark.parametrize("which", [0, 1])
+def test_model_section_evaluates_independently(both, which):
+    """μ and σ from the certificate's `model` with plain numpy (its stated formula) equal ours."""
+    model = both[which]["model"]
+    X = np.asarray(model["x"])
+    Z = np.random.default_rng(4).uniform(-5, 5, (300, 2))
+    mu, sigma = GPModel.from_dict(model).mean_std(Z)
+    for i, out in enumerate(model["outputs"]):
+        s, l = out["signal_std"], np.asarray(out["lengthscales"])
+
+        def k(A, B, s=s, l=l):
+            return s**2 * np.exp(-0.5 * (((A[:, None, :] - B[None, :, :]) / l) ** 2).sum(axis=2))
+
+        A = k(X, X) + (model["noise_std"] ** 2 + out["jitter"]) * np.eye(len(X))
+        kz = k(Z, X)
+        np.testing.assert_allclose(
+            kz @ np.linalg.solve(A, out["y"]), mu[:, i], rtol=1e-6, atol=1e-6
+        )
+        var = s**2 - np.einsum("ij,ji->i", kz, np.linalg.solve(A, kz.T))
+        np.testing.assert_allclose(np.sqrt(np.maximum(var, 0)), sigma[:, i], rtol=1e-3, atol=1e-4)

@@ -82,23 +82,22 @@ def gp_section(
     }
 
 
-def _beta(
+def _bound(
     problem: Problem, sb: tuple[SigmaBar, ...], T: np.ndarray
-) -> tuple[np.ndarray, dict[str, Any] | None]:
-    """The β of the certified event from the spec's bound mode (and, for `probability`, how
-    it was found)."""
+) -> tuple[Any, dict[str, Any] | None]:
+    """The certified bound for the spec's bound mode, and for `probability` how β was found."""
     from certify import stats
 
-    if problem.bound_mode == "beta":
-        return np.asarray(problem.bound_value, dtype=float), None
+    if problem.bound_mode == "probability":
+        found = stats.beta_for_probability(T, float(problem.bound_value), problem.confidence)
+        if not found.reachable:
+            raise InfeasibleError(f"bound.probability: {found.message}")
+        return found.bound, found.to_dict()
+    beta = np.asarray(problem.bound_value, dtype=float)
     if problem.bound_mode == "band":
         # The paper states the band β_i σ̄_i; β_i = band_i / σ̄_i (PAPER_NOTES §3).
-        band = np.asarray(problem.bound_value, dtype=float)
-        return band / np.array([s.value for s in sb]), None
-    found = stats.beta_for_probability(T, float(problem.bound_value), problem.confidence)
-    if not found.reachable:
-        raise InfeasibleError(f"bound.probability: {found.message}")
-    return np.full(problem.n, float(found.beta)), found.to_dict()
+        beta = beta / np.array([s.value for s in sb])
+    return stats.bound_for_beta(T, beta, problem.confidence), None
 
 
 def _synthesize(problem: Problem, beta: np.ndarray) -> Any:
@@ -129,7 +128,7 @@ def certify(
     limits: Limits | None = None,
 ) -> CertificationResult:
     """Certify one spec end to end. ``signer``: a private key or KeyRing; None = unsigned."""
-    from certify import montecarlo, stats
+    from certify import montecarlo
     from certify.funnel import Controller
     from certify.simulate import validate
 
@@ -180,8 +179,8 @@ def certify(
         cancel=cancel,
     )
     lap("montecarlo")
-    beta, search = _beta(problem, sb, mc.T)
-    prob = stats.bound_for_beta(mc.T, beta, problem.confidence)
+    prob, search = _bound(problem, sb, mc.T)
+    beta = np.asarray(prob.beta)
     prob_section = {
         **prob.to_dict(),
         "band": [float(b * s) for b, s in zip(beta, sbv, strict=True)],

@@ -22,6 +22,7 @@ import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 import rfc8785
@@ -521,3 +522,31 @@ def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeyS
 def envelope_to_json(envelope: Mapping[str, Any]) -> str:
     """The envelope as pretty JSON text with a final newline (for certificate.dsse.json)."""
     return json.dumps(dict(envelope), indent=2, sort_keys=True) + "\n"
+
+
+STATEMENT_FILE = "statement.json"
+CERTIFICATE_FILE = "certificate.dsse.json"
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+
+
+def write_certificate_files(
+    out_dir: str | Path, statement: Mapping[str, Any], envelope: Mapping[str, Any] | None
+) -> dict[str, Path]:
+    """Write ``statement.json`` and (when signed) ``certificate.dsse.json`` into ``out_dir``.
+
+    Each file is written to a temporary name and renamed, so a reader never sees half a file.
+    Returns the paths written, by kind.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"statement": out / STATEMENT_FILE}
+    _write_atomic(paths["statement"], json.dumps(dict(statement), indent=2) + "\n")
+    if envelope is not None:
+        paths["certificate"] = out / CERTIFICATE_FILE
+        _write_atomic(paths["certificate"], envelope_to_json(envelope))
+    return paths

@@ -108,13 +108,6 @@ def _dump(obj: Any) -> str:
     return json.dumps(obj, indent=2, sort_keys=False)
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(_dump(obj) + "\n", encoding="utf-8")
-    tmp.replace(path)
-
-
 def summary_lines(statement: Mapping[str, Any], keyid: str | None = None) -> list[str]:
     """A human summary of the guarantee of a statement."""
     p = statement["predicate"]
@@ -175,20 +168,6 @@ def _signer(key: str | None) -> Any:
     return signing
 
 
-def _write_outputs(out: Path, result: Any) -> dict[str, str]:
-    from certify import attest
-
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"statement": str(out / "statement.json")}
-    _write_json(out / "statement.json", result.statement)
-    if result.envelope is not None:
-        (out / "certificate.dsse.json").write_text(
-            attest.envelope_to_json(result.envelope), encoding="utf-8"
-        )
-        paths["certificate"] = str(out / "certificate.dsse.json")
-    return paths
-
-
 def _run_options(args: argparse.Namespace) -> Any:
     from certify.pipeline import RunOptions
 
@@ -203,7 +182,12 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     signer = _signer(args.key)
     with _DaskBackend(getattr(args, "dask", None)):
         result = certify(spec, signer=signer, progress=console.progress, options=_run_options(args))
-    paths = _write_outputs(Path(args.out), result)
+    from certify.attest import write_certificate_files
+
+    paths = {
+        k: str(v)
+        for k, v in write_certificate_files(args.out, result.statement, result.envelope).items()
+    }
     if args.json:
         print(_dump({"files": paths, "statement": result.statement}))
     else:
@@ -354,14 +338,9 @@ def cmd_submit(args: argparse.Namespace, console: Console) -> int:
     spec = load_spec_file(args.spec)
     with Client(args.server, token=args.token or os.environ.get("CERTIFY_TOKEN")) as client:
         done = client.certify(spec, wait=True, progress=console.progress)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    from certify import attest
+    from certify.attest import write_certificate_files
 
-    (out / "certificate.dsse.json").write_text(
-        attest.envelope_to_json(done.envelope), encoding="utf-8"
-    )
-    _write_json(out / "statement.json", done.statement)
+    write_certificate_files(args.out, done.statement, done.envelope)
     if args.json:
         print(_dump({"job": done.job_id, "statement": done.statement}))
     else:

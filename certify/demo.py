@@ -63,29 +63,16 @@ def run_demo(
     system = get_system("paper")
     spec = demo_spec(realizations)
     _write(out / "spec.json", spec)
-    result = certify(spec, signer=signer, progress=progress, options=options)
-    _write(out / "statement.json", result.statement)
-    files = [out / "spec.json", out / "statement.json"]
+    # the true plant is known here: the validation runs it beside μ and the adversarial plant
+    result = certify(spec, signer=signer, progress=progress, options=options, truth=system.f)
+    written = attest.write_certificate_files(out, result.statement, result.envelope)
+    files = [out / "spec.json", *written.values()]
     if result.envelope is not None:
-        (out / "certificate.dsse.json").write_text(
-            attest.envelope_to_json(result.envelope), encoding="utf-8"
-        )
         (out / "public-key.pem").write_bytes(public_pem(signer))
-        files += [out / "certificate.dsse.json", out / "public-key.pem"]
+        files.append(out / "public-key.pem")
 
-    # The true plant is known here: simulate it too (the statement's validation uses μ and the
-    # adversarial in-band plant only, which is all a certificate can know).
-    truth = validate(
-        result.controller,
-        result.model,
-        initial=result.problem.initial,
-        target=result.problem.target,
-        truth=system.f,
-        k=16,
-        seed=1,
-    )
-    figures = figures_for(result, out / "figures", truth_run=truth, truth=system.f)
-    summary = demo_summary(result, truth.to_dict())
+    figures = figures_for(result, out / "figures", truth=system.f)
+    summary = demo_summary(result)
     summary["files"] = [str(p) for p in files]
     summary["figures"] = [str(p) for p in figures]
     for line in summary_text(summary):
@@ -93,24 +80,21 @@ def run_demo(
     return summary
 
 
-def figures_for(
-    result: CertificationResult, out: Path, *, truth_run: Any = None, truth: Any = None
-) -> list[Path]:
+def figures_for(result: CertificationResult, out: Path, *, truth: Any = None) -> list[Path]:
     from certify.plots import write_figures
 
-    run = truth_run if truth_run is not None else result.validation
     return write_figures(
         out,
         model=result.model,
         params=result.controller.params,
         state=result.problem.state,
-        trajectories=run.trajectories,
+        trajectories=result.validation.trajectories,
         truth=truth,
         sup_stats=result.montecarlo.T,
     )
 
 
-def demo_summary(result: CertificationResult, truth_validation: Mapping[str, Any]) -> dict:
+def demo_summary(result: CertificationResult) -> dict:
     p = result.predicate
     pb = p["probabilistic_bound"]
     sbar = tuple(d["sigma_bar"] for d in p["gp"]["dimensions"])
@@ -129,7 +113,6 @@ def demo_summary(result: CertificationResult, truth_validation: Mapping[str, Any
         "deterministic_bound": p["deterministic_bound"],
         "reach_time": p["controller"]["reach_time"],
         "validation": p["validation"],
-        "truth_validation": dict(truth_validation),
         "timings": dict(result.timings),
     }
 
@@ -143,7 +126,7 @@ def summary_text(s: Mapping[str, Any]) -> list[str]:
     )
     lo, hi = round_outward(ConfidenceInterval(*s["interval"]), 5).to_list()
     plo, phi = round_outward(ConfidenceInterval(*s["paper_band_interval"]), 5).to_list()
-    tv = s["truth_validation"]
+    tv = s["validation"]
     return [
         "",
         "paper case study (PAPER_NOTES §5), 50 points from simulated runs, fitted GP",

@@ -126,8 +126,13 @@ def certify(
     cancel: Cancel | None = None,
     options: RunOptions | None = None,
     limits: Limits | None = None,
+    truth: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> CertificationResult:
-    """Certify one spec end to end. ``signer``: a private key or KeyRing; None = unsigned."""
+    """Certify one spec end to end. ``signer``: a private key or KeyRing; None = unsigned.
+
+    ``truth``: the real drift f, when known (built-in systems, simulators); the closed-loop
+    validation then runs it too, as a third plant beside μ and the adversarial in-band plant.
+    """
     from certify import montecarlo
     from certify.funnel import Controller
     from certify.simulate import validate
@@ -202,6 +207,7 @@ def certify(
         model,
         initial=problem.initial,
         target=problem.target,
+        truth=truth,
         k=problem.validation_starts,
         seed=problem.validation_seed,
     )

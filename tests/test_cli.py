@@ -192,3 +192,20 @@ def test_not_json_certificate_is_bad_input(workdir, keypair):
     assert r.returncode == 2 and "not JSON" in r.stderr and "Traceback" not in r.stderr
     r = run("plot", str(workdir / "garbage.json"), "--out", str(workdir / "g"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_demo_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    r = run("demo", "--out", str(out), "--realizations", "3000", "--json")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert set(summary["validation"]["plants"]) == {"mean", "adversarial", "truth"}
+    assert summary["validation"]["funnel_violations"] == 0
+    assert all(Path(f).stat().st_size > 1000 for f in summary["figures"])
+    v = run("verify", str(out / "certificate.dsse.json"), "--key", str(out / "public-key.pem"))
+    assert v.returncode == 0, v.stderr
+    statement = json.loads((out / "statement.json").read_text())
+    spec = json.loads((out / "spec.json").read_text())
+    assert (
+        statement["predicate"]["probabilistic_bound"]["interval"][0] >= spec["bound"]["probability"]
+    )

@@ -214,7 +214,12 @@ def cmd_demo(args: argparse.Namespace, console: Console) -> int:
 
 def _verification_keys(key: str | None) -> Any:
     from certify.config import Settings
-    from certify.keys import jwks_to_public_keys, load_public_key, load_retired_keys
+    from certify.keys import (
+        DEV_KEY_RELPATH,
+        jwks_to_public_keys,
+        load_public_key,
+        load_retired_keys,
+    )
 
     if key:
         path = Path(key)
@@ -228,7 +233,7 @@ def _verification_keys(key: str | None) -> Any:
     if settings.signing_key:
         candidates = [settings.signing_key]
     else:
-        candidates = [settings.data_dir / "keys" / "dev-signing.pem"]
+        candidates = [settings.data_dir / DEV_KEY_RELPATH]
     existing = [p for p in candidates if Path(p).exists()]
     if not existing:
         raise KeyLoadError(

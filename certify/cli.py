@@ -180,7 +180,10 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
 
     spec = load_spec_file(args.spec)
     signer = _signer(args.key)
-    with _DaskBackend(getattr(args, "dask", None)):
+    from certify.config import Settings
+    from certify.daskrun import backend_for
+
+    with backend_for(args.dask or Settings().dask_scheduler):
         result = certify(spec, signer=signer, progress=console.progress, options=_run_options(args))
     from certify.attest import write_certificate_files
 
@@ -358,29 +361,6 @@ def cmd_serve(args: argparse.Namespace, console: Console) -> int:
 
     serve(host=args.host, port=args.port, no_auth=args.no_auth, workers=args.workers)
     return EXIT_OK
-
-
-class _DaskBackend:
-    """Context: run the Monte-Carlo batches on a Dask cluster when an address is given."""
-
-    def __init__(self, address: str | None) -> None:
-        from certify.config import Settings
-
-        self.address = address or Settings().dask_scheduler
-        self._ctx: Any = None
-        self._client: Any = None
-
-    def __enter__(self) -> None:
-        if not self.address:
-            return
-        from certify.daskrun import dask_backend
-
-        self._ctx = dask_backend(self.address)
-        self._ctx.__enter__()
-
-    def __exit__(self, *exc: object) -> None:
-        if self._ctx is not None:
-            self._ctx.__exit__(*exc)
 
 
 # --------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ exactly once.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from typing import Any
 
 import joblib
@@ -28,6 +28,11 @@ def _register_payload_size() -> None:
     @sizeof.register(_Payload)
     def _payload_nbytes(p: _Payload) -> int:
         return int(sum(a.nbytes for a in p.Ft) + sum(a.nbytes for a in p.s))
+
+
+def backend_for(address: str | None) -> AbstractContextManager[Any]:
+    """:func:`dask_backend` when a scheduler address is configured, else a no-op (local)."""
+    return dask_backend(address) if address else nullcontext()
 
 
 @contextmanager

@@ -15,7 +15,6 @@ An executor is anything with ``submit(task) -> Future`` and ``shutdown()``: a sp
 
 from __future__ import annotations
 
-import contextlib
 import gc
 import importlib
 import logging
@@ -29,6 +28,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
+from certify.daskrun import backend_for
 from certify.errors import CanceledError
 from service.problems import problem_for
 from service.store import JobRecord, Store
@@ -111,15 +111,6 @@ def _keyring(signing_key: str | None, data_dir: str) -> Any:
     return _KEYRINGS[key]
 
 
-def _backend(address: str | None) -> contextlib.AbstractContextManager[Any]:
-    """With a Dask scheduler configured, the job's Monte-Carlo batches run on the cluster."""
-    if not address:
-        return contextlib.nullcontext()
-    from certify.daskrun import dask_backend
-
-    return dask_backend(address)
-
-
 class _Watch:
     """The progress and cancel callbacks of one run; both read and write the store, throttled."""
 
@@ -189,7 +180,7 @@ def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
 
     try:
         watch.progress("start", 0, 1)
-        with _backend(task.dask_scheduler):
+        with backend_for(task.dask_scheduler):
             result = _resolve(task.certify_fn)(
                 job.spec,
                 signer=_keyring(task.signing_key, task.data_dir),

@@ -122,3 +122,25 @@ def test_killed_worker_loses_and_doubles_nothing(cluster, model):
     assert result.T.shape == reference.T.shape
     assert seen[-1] == 20_000 and all(a < b for a, b in itertools.pairwise(seen))
     np.testing.assert_array_equal(result.T, reference.T)
+
+
+def test_cli_run_with_dask_flag_equals_local(cluster, paper_data, tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    spec = small_spec(paper_data)
+    (tmp_path / "spec.json").write_text(json.dumps(spec))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CERTIFY_")}
+    env["CERTIFY_DATA_DIR"] = str(tmp_path / "data")
+    exe = str(Path(sys.executable).parent / "certify")
+    args = [exe, "run", str(tmp_path / "spec.json"), "--out", str(tmp_path / "o")]
+    r = subprocess.run([*args, "--dask", cluster.scheduler_address], capture_output=True,
+                       text=True, env=env, timeout=300)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    remote = json.loads((tmp_path / "o" / "statement.json").read_text())["predicate"]
+    local = certify(spec).predicate
+    for k in ("successes", "interval", "per_dimension", "scenario_beta"):
+        assert remote["probabilistic_bound"][k] == local["probabilistic_bound"][k], k
+    assert remote["probabilistic_bound"]["sampler"]["workers"] == 2  # it ran on the cluster

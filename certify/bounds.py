@@ -10,7 +10,8 @@ import numpy as np
 import scipy.optimize
 from numpy.typing import NDArray
 
-from certify.gp import GPModel, GPPosterior
+from certify.deadline import Poll
+from certify.gp import BLOCK, GPModel, GPPosterior
 from certify.grid import grid_points
 
 Array = NDArray[np.float64]
@@ -35,19 +36,26 @@ class SigmaBar:
     polish_message: str = ""
 
 
-def sigma_bar(post: GPPosterior, box: Array, scan_points: int = SCAN_POINTS) -> SigmaBar:
+def sigma_bar(
+    post: GPPosterior, box: Array, scan_points: int = SCAN_POINTS, check: Poll | None = None
+) -> SigmaBar:
     """Maximise σ over the continuous box: grid scan, then polish the best candidates.
 
     The scan alone is a lower bound; bounded L-BFGS-B on −σ²(x) with its analytic gradient
     from the best scan points (and from the data-free corners) refines it. The result is the
-    largest value seen, so it is never below the scan's maximum.
+    largest value seen, so it is never below the scan's maximum. ``check`` (a stop poll) runs
+    after every block of scan points and in every polish step.
     """
+    poll = check or (lambda: None)
     box = np.asarray(box, dtype=float)
     n = len(box)
     G = max(3, math.floor(scan_points ** (1.0 / n) + 1e-9))
     counts = (G,) * n
     P = grid_points(box, counts)
-    var = post.var(P)
+    var = np.empty(len(P))
+    for a in range(0, len(P), BLOCK):  # the blocks of GPPosterior.var: the same numbers
+        poll()
+        var[a : a + BLOCK] = post.var(P[a : a + BLOCK])
     order = np.argsort(var)[::-1]
     starts = [P[j] for j in order[:POLISH_STARTS]]
     starts += [np.array(c) for c in itertools.islice(itertools.product(*box), 2 ** min(n, 4))]
@@ -55,6 +63,7 @@ def sigma_bar(post: GPPosterior, box: Array, scan_points: int = SCAN_POINTS) -> 
     converged, message = True, "the scan maximum was not improved on"
 
     def negvar(x: Array) -> tuple[float, Array]:
+        poll()
         v, dv = post.var_grad(x)
         return -v, -dv
 
@@ -75,8 +84,8 @@ def sigma_bar(post: GPPosterior, box: Array, scan_points: int = SCAN_POINTS) -> 
     )
 
 
-def sigma_bars(model: GPModel, box: Array) -> tuple[SigmaBar, ...]:
-    return tuple(sigma_bar(o, box) for o in model.outputs)
+def sigma_bars(model: GPModel, box: Array, check: Poll | None = None) -> tuple[SigmaBar, ...]:
+    return tuple(sigma_bar(o, box, check=check) for o in model.outputs)
 
 
 # --------------------------------------------------------------------------------------------

@@ -193,6 +193,17 @@ def _signer(key: str | None) -> Any:
     return signing
 
 
+def _seconds(text: str) -> float:
+    """``--timeout``: a positive, finite number of seconds."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not (0 < value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, not {text}")
+    return value
+
+
 def _run_options(args: argparse.Namespace) -> Any:
     from certify.pipeline import RunOptions
 
@@ -236,6 +247,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     signer = _signer(args.key)
     from certify.config import Settings
     from certify.daskrun import backend_for
+    from certify.deadline import Checkpoint
 
     settings = Settings()
     with backend_for(args.dask or settings.dask_scheduler), warnings.catch_warnings():
@@ -246,6 +258,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
             progress=console.progress,
             options=_run_options(args),
             limits=settings.limits(),
+            checkpoint=Checkpoint.within(args.timeout),
         )
     from certify.attest import write_certificate_files
 
@@ -548,6 +561,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--jobs", type=int, help="Monte-Carlo worker processes")
     s.add_argument("--dask", help="Dask scheduler address (default: CERTIFY_DASK_SCHEDULER)")
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
+    s.add_argument(
+        "--timeout",
+        type=_seconds,
+        metavar="SECONDS",
+        help="stop with an error (exit 2) when the run takes longer (default: no limit)",
+    )
     _gate_option(s)
     common(s)
     s.set_defaults(func=cmd_run)

@@ -28,6 +28,7 @@ __all__ = [
     "SignatureMismatchError",
     "SimulationError",
     "SpecError",
+    "TimedOutError",
     "UnsignableValueError",
     "UnsupportedKeyError",
 ]
@@ -88,7 +89,32 @@ class InfeasibleError(CertifyError, ValueError):
 
 
 class CanceledError(CertifyError):
-    """The computation was canceled between two batches."""
+    """The computation was canceled (asked to stop) at a checkpoint of ``stage`` (if known)."""
+
+    stage: str | None = None
+
+    def __init__(self, message: str = "canceled", stage: str | None = None) -> None:
+        self.stage = stage
+        super().__init__(message)
+
+    def __reduce__(self) -> tuple[type, tuple[str, str | None]]:  # pickled by joblib, Dask
+        return type(self), (str(self), self.stage)
+
+
+class TimedOutError(CertifyError, TimeoutError):
+    """The computation ran past its wall-clock limit of ``limit_s`` seconds in ``stage``."""
+
+    def __init__(self, stage: str, limit_s: float | None) -> None:
+        self.stage, self.limit_s = stage, limit_s
+        limit = "its time limit" if limit_s is None else f"its time limit of {limit_s:g} s"
+        super().__init__(
+            f"timed out in stage {stage}: the computation ran past {limit}; raise the limit "
+            "(CERTIFY_JOB_TIMEOUT, or `certify run --timeout`) or make the spec smaller "
+            "(fewer data points, realizations or grid points)"
+        )
+
+    def __reduce__(self) -> tuple[type, tuple[str, float | None]]:
+        return type(self), (self.stage, self.limit_s)
 
 
 class SignatureError(CertifyError):

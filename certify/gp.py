@@ -12,7 +12,7 @@ Formulas cite Rasmussen & Williams, "Gaussian Processes for Machine Learning" (R
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +28,8 @@ Array = NDArray[np.float64]
 #: Points per block when evaluating the posterior at many points: at most one
 #: (N × BLOCK) cross-kernel block exists at a time.
 BLOCK = 2048
+#: A stage's stop poll (certify.deadline.Poll): raises CanceledError or TimedOutError.
+Check = Callable[[], None]
 #: Jitter added to the diagonal, in units of the signal variance, tried in this order.
 JITTER_LADDER = (0.0, 1e-12, 1e-10, 1e-8, 1e-6)
 
@@ -98,7 +100,12 @@ def squared_differences(X: Array) -> Array:
 
 
 def log_marginal_likelihood(
-    theta: Array, X: Array, y: Array, noise_std: float, Dsq: Array | None = None
+    theta: Array,
+    X: Array,
+    y: Array,
+    noise_std: float,
+    Dsq: Array | None = None,
+    check: Check | None = None,
 ) -> tuple[float, Array]:
     """Log marginal likelihood and its gradient w.r.t. ``theta`` = (log s, log l).
 
@@ -108,7 +115,10 @@ def log_marginal_likelihood(
     bounds: huge s, lengthscales at both ends) the jitter ladder of
     :func:`cholesky_with_jitter` keeps the value finite, so a line search that probes there
     backs off along a real slope instead of meeting a flat wall; −inf only if that fails too.
+    ``check`` (a stop poll) is called between the O(N²) and O(N³) steps: one evaluation takes
+    seconds at N in the thousands.
     """
+    poll = check or (lambda: None)
     hyper = Hyperparameters.from_theta(theta)
     N = len(X)
 
@@ -119,10 +129,12 @@ def log_marginal_likelihood(
     r2 = sum(dsq(j) / l2[j] for j in range(X.shape[1]))
     K = hyper.signal_std**2 * np.exp(-0.5 * r2)  # R&W eq. 5.1
     Ky = K + noise_std**2 * np.eye(N)
+    poll()
     try:
         L, _ = cholesky_with_jitter(Ky, hyper.signal_std**2)
     except ModelError:
         return -np.inf, np.zeros_like(theta)
+    poll()
     alpha = scipy.linalg.cho_solve((L, True), y)  # R&W Alg. 2.1, line 3
     lml = (
         -0.5 * y @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * N * np.log(2 * np.pi)
@@ -130,11 +142,13 @@ def log_marginal_likelihood(
     Kinv, info = scipy.linalg.lapack.dpotri(L, lower=1)  # (K + σ²I)⁻¹ from its factor
     if info != 0:
         return -np.inf, np.zeros_like(theta)
+    poll()
     Kinv = np.tril(Kinv) + np.tril(Kinv, -1).T
     WK = (np.outer(alpha, alpha) - Kinv) * K  # (ααᵀ − K⁻¹) ∘ K, R&W eq. 5.9
     grad = np.empty_like(theta)
     grad[0] = np.sum(WK)  # ∂K/∂log s = 2K: ½ tr(W · 2K)
     for j in range(X.shape[1]):
+        poll()
         # ∂K/∂log l_j = K ∘ D²_j / l_j²; numpy's sum, not a BLAS dot: no thread dependence
         grad[1 + j] = 0.5 * np.sum(WK * dsq(j)) / l2[j]
     return float(lml), grad
@@ -288,8 +302,12 @@ def fit_hyperparameters(
     restarts: int = 0,
     seed: int = 0,
     box_width: Array | None = None,
+    check: Check | None = None,
 ) -> FitReport:
-    """Maximise the LML over θ with L-BFGS-B in log space (data-driven start + restarts)."""
+    """Maximise the LML over θ with L-BFGS-B in log space (data-driven start + restarts).
+
+    ``check`` (a stop poll) is called inside every evaluation of the objective (see
+    :func:`log_marginal_likelihood`): raising there ends the fit at once."""
     bounds = theta_bounds(X, y, box_width)
     lo, hi = np.array(bounds).T
     rng = np.random.default_rng(seed)
@@ -300,7 +318,7 @@ def fit_hyperparameters(
     Dsq = squared_differences(X) if X.shape[1] * len(X) ** 2 <= 32e6 else None
 
     def objective(theta: Array, scale: float) -> tuple[float, Array]:
-        value, grad = log_marginal_likelihood(theta, X, y, noise_std, Dsq)
+        value, grad = log_marginal_likelihood(theta, X, y, noise_std, Dsq, check)
         if not np.isfinite(value):
             return 1e300, np.zeros_like(theta)
         return -value / scale, -grad / scale
@@ -314,12 +332,12 @@ def fit_hyperparameters(
             # hundreds it jumps to a corner of the bounds and may stay in a bad local optimum
             # there. Dividing the objective by its initial gradient size makes that first step
             # at most 1 in log space; the optimum is unchanged.
-            _, g0 = log_marginal_likelihood(t0, X, y, noise_std, Dsq)
+            _, g0 = log_marginal_likelihood(t0, X, y, noise_std, Dsq, check)
             scale = max(1.0, float(np.max(np.abs(g0)))) if np.all(np.isfinite(g0)) else 1.0
             res = scipy.optimize.minimize(
                 objective, t0, args=(scale,), jac=True, method="L-BFGS-B", bounds=bounds
             )
-            value, _ = log_marginal_likelihood(res.x, X, y, noise_std, Dsq)
+            value, _ = log_marginal_likelihood(res.x, X, y, noise_std, Dsq, check)
             fun = -value if np.isfinite(value) else 1e300
             if best is None or fun < best[0]:
                 best = (fun, res.x, bool(res.success), str(res.message))
@@ -358,7 +376,11 @@ def fit_model_with_reports(
     restarts: int = 0,
     seed: int = 0,
     box_width: Array | None = None,
+    check: Check | None = None,
 ) -> tuple[GPModel, tuple[FitReport, ...]]:
+    """:func:`fit_model` with the fit reports; ``check`` (a stop poll) runs inside the fit and
+    around each posterior's factorization."""
+    poll = check or (lambda: None)
     X = np.asarray(X, dtype=float)
     Y = np.asarray(Y, dtype=float).reshape(len(X), -1)
     if hyperparameters is not None and len(hyperparameters) != Y.shape[1]:
@@ -367,11 +389,19 @@ def fit_model_with_reports(
     for i in range(Y.shape[1]):
         if hyperparameters is None:
             r = fit_hyperparameters(
-                X, Y[:, i], noise_std, restarts=restarts, seed=seed + i, box_width=box_width
+                X,
+                Y[:, i],
+                noise_std,
+                restarts=restarts,
+                seed=seed + i,
+                box_width=box_width,
+                check=check,
             )
         else:
             r = FitReport(hyperparameters[i], np.nan, 0, (False,) * (X.shape[1] + 1), False)
+        poll()
         post = GPPosterior.condition(X, Y[:, i], r.hyper, noise_std)
+        poll()
         # The reported LML is the one of the posterior actually used (with its jitter, if any).
         reports.append(dataclasses.replace(r, log_marginal_likelihood=post.log_marginal_likelihood))
         outputs.append(post)

@@ -40,6 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_limits
 
 from certify import gaussian as gs
+from certify.deadline import Poll, relay
 from certify.errors import ArgumentError, BoxBoundError
 from certify.fieldlaw import hessian_index, normalized_covariance
 from certify.gp import GPModel, GPPosterior
@@ -394,8 +395,10 @@ def exceedance_bound(
     cells: dict[int, int] | None = None,
     nodes_per_cell: int | None = None,
     precision: str = "auto",
+    check: Poll | None = None,
 ) -> ExceedanceBound:
-    """B(u) for u ≥ t_min (and a valid, coarser bound below) for one output on the box."""
+    """B(u) for u ≥ t_min (and a valid, coarser bound below) for one output on the box.
+    ``check`` (a stop poll) runs before every block of ``NODE_BLOCK`` nodes."""
     t0 = time.perf_counter()
     box = np.asarray(box, dtype=float)
     n = len(box)
@@ -420,6 +423,8 @@ def exceedance_bound(
             x, w = face_rule(box, st, c, q)
             val = np.zeros(len(t))
             for a in range(0, len(x), NODE_BLOCK):
+                if check is not None:
+                    check()
                 SG, used = normalized_covariance(post, x[a : a + NODE_BLOCK], precision)
                 law = stratum_law(SG, st, n)
                 wp = w[a : a + NODE_BLOCK] * law.density
@@ -494,21 +499,24 @@ def box_bound(
     cells: dict[int, int] | None = None,
     precision: str = "auto",
     n_jobs: int | None = None,
+    check: Poll | None = None,
 ) -> BoxBound:
     """The Kac–Rice bound for every output of the model on the box.
 
     Outputs are independent tasks (``joblib``: the active ``parallel_config``, else loky with
     one worker per output up to the cores; one output runs in-process). Each task uses one BLAS
-    thread, so the numbers do not depend on where or how many tasks ran.
+    thread, so the numbers do not depend on where or how many tasks ran. ``check`` (a stop
+    poll) runs before every block of nodes, in the tasks too (:func:`certify.deadline.relay`).
     """
     posts = model.outputs
     if n_jobs is None:
         n_jobs = 1 if len(posts) == 1 else min(len(posts), joblib.effective_n_jobs(-1))
-    tasks = (
-        joblib.delayed(_one_output)(post, box, t_min, i, cells, precision)
-        for i, post in enumerate(posts)
-    )
-    return BoxBound(tuple(joblib.Parallel(n_jobs=n_jobs)(tasks)))
+    with relay(check, "box_bound") as remote:
+        tasks = (
+            joblib.delayed(_one_output)(post, box, t_min, i, cells, precision, remote)
+            for i, post in enumerate(posts)
+        )
+        return BoxBound(tuple(joblib.Parallel(n_jobs=n_jobs)(tasks)))
 
 
 def _one_output(
@@ -518,6 +526,9 @@ def _one_output(
     output: int,
     cells: dict[int, int] | None,
     precision: str,
+    check: Poll | None = None,
 ) -> ExceedanceBound:
     with threadpool_limits(limits=1, user_api="blas"):
-        return exceedance_bound(post, box, t_min, output=output, cells=cells, precision=precision)
+        return exceedance_bound(
+            post, box, t_min, output=output, cells=cells, precision=precision, check=check
+        )

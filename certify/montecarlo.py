@@ -58,6 +58,7 @@ import scipy.special
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_info, threadpool_limits
 
+from certify.deadline import Poll, relay
 from certify.errors import ArgumentError, CanceledError, ModelError
 from certify.gp import GPModel, GPPosterior, se_ard
 from certify.grid import grid_points
@@ -197,13 +198,18 @@ def _covariance(post: GPPosterior, points: Array, precision: str):
 
 
 def pivoted_cholesky(
-    diag: Array, column: Callable[[int], Array], tolerance: float, max_rank: int
+    diag: Array,
+    column: Callable[[int], Array],
+    tolerance: float,
+    max_rank: int,
+    check: Poll | None = None,
 ) -> tuple[Array, Array, list[int]]:
     """Partial pivoted Cholesky ``A ≈ F Fᵀ`` from the diagonal and single columns of A.
 
     Greedy pivot = largest residual diagonal (Harbrecht, Peters & Schneider 2012, Alg. 1);
     stops when every residual diagonal is ≤ ``tolerance`` or at ``max_rank`` columns.
-    Returns (F (M, r), residual diagonal d (M,), pivots).
+    Returns (F (M, r), residual diagonal d (M,), pivots). ``check`` (a stop poll) runs before
+    every column.
     """
     M = len(diag)
     d = np.array(diag, dtype=float)
@@ -215,6 +221,8 @@ def pivoted_cholesky(
         dp = d[p]
         if dp <= tolerance:
             break
+        if check is not None:
+            check()
         if k == F.shape[1]:
             F = np.concatenate([F, np.empty((M, min(max_rank, 2 * k) - k))], axis=1)
         f = (column(p) - F[:, :k] @ F[p, :k]) / math.sqrt(dp)
@@ -278,6 +286,7 @@ def factor_correlation(
     *,
     precision: str = "auto",
     output: int = 0,
+    check: Poll | None = None,
 ) -> CorrelationFactor:
     """Pivoted Cholesky of the posterior correlation ``R = D^{-1/2} C D^{-1/2}`` on ``points``.
 
@@ -310,7 +319,7 @@ def factor_correlation(
         return c
 
     cap = min(M, DEFAULT_MAX_RANK if max_rank is None else int(max_rank))
-    F, _, _ = pivoted_cholesky(np.ones(M), column, tol, cap)
+    F, _, _ = pivoted_cholesky(np.ones(M), column, tol, cap, check)
     row2 = np.sum(F * F, axis=1)
     excess = float(max(0.0, row2.max(initial=0.0) - 1.0))
     over = row2 > 1.0
@@ -481,11 +490,19 @@ def _pin_one_blas_thread() -> None:
 
 
 def _task(
-    payload: _Payload, sizes: list[int], seeds: list[np.random.SeedSequence], dtype: str
+    payload: _Payload,
+    sizes: list[int],
+    seeds: list[np.random.SeedSequence],
+    dtype: str,
+    check: Poll | None = None,
 ) -> Array:
     _pin_one_blas_thread()  # fixed summation order: bitwise-reproducible T
     buffers = [np.empty((max(sizes), Ft.shape[1]), dtype) for Ft in payload.Ft]  # reused
-    blocks = [_chunk(payload, n, ss, dtype, buffers) for n, ss in zip(sizes, seeds, strict=True)]
+    blocks = []
+    for n, ss in zip(sizes, seeds, strict=True):
+        if check is not None:  # a task holds up to MAX_CHUNKS_PER_TASK chunks: poll each
+            check()
+        blocks.append(_chunk(payload, n, ss, dtype, buffers))
     return np.concatenate(blocks)
 
 
@@ -602,6 +619,7 @@ def sample_sup_statistics(
     progress: ProgressFn | None = None,
     cancel: CancelFn | None = None,
     stop: StopFn | None = None,
+    check: Poll | None = None,
 ) -> MonteCarloResult:
     """Draw ``realizations`` realizations of every ``g_i`` on the grid and keep ``max |g_i|``.
 
@@ -613,23 +631,22 @@ def sample_sup_statistics(
     rows of every chunk in order; when it answers True the sampling ends after that chunk,
     outstanding tasks are aborted, and ``T`` is that prefix of the fixed-size run with the
     same seed (``realizations`` then counts the rows drawn, ``requested`` the cap).
+    ``check`` (a stop poll, certify.deadline) runs in every factor column and before every
+    chunk, in the tasks too (through :func:`certify.deadline.relay`); it raises to stop.
     """
     _validate(model, realizations, seed, dtype)
     S = int(realizations)
     t0 = time.perf_counter()
+    check = _with_cancel(check, cancel)
+    poll = check or (lambda: None)
 
-    def check() -> None:
-        if cancel is not None and cancel():
-            raise CanceledError("Monte-Carlo sampling was canceled")
-
-    check()
+    poll()
     P = grid_points(state_box, grid)
     factors = []
     with threadpool_limits(limits=1, user_api="blas"):  # the factor must not depend on threads
         for i, post in enumerate(model.outputs):
-            factors.append(factor_correlation(post, P, tolerance, max_rank, output=i))
-            check()
-    check()
+            factors.append(factor_correlation(post, P, tolerance, max_rank, output=i, check=check))
+            poll()
     t1 = time.perf_counter()
     payload = _payload(factors, dtype)
     infos = tuple(dataclasses.replace(f.info, dtype=dtype) for f in factors)
@@ -653,10 +670,14 @@ def sample_sup_statistics(
     done, stopped = 0, False
     if progress is not None:
         progress(0, S)
-    with threadpool_limits(limits=1, user_api="blas"), _broadcast(payload):
+    with (
+        threadpool_limits(limits=1, user_api="blas"),
+        _broadcast(payload),
+        relay(check, "montecarlo") as remote,
+    ):
         # (BLAS limit: tasks may run in this process, too)
         results = joblib.Parallel(n_jobs=jobs, return_as="generator")(
-            joblib.delayed(_task)(payload, sizes[a:b], seeds[a:b], dtype) for a, b in bounds
+            joblib.delayed(_task)(payload, sizes[a:b], seeds[a:b], dtype, remote) for a, b in bounds
         )
         try:
             for block in results:
@@ -670,7 +691,7 @@ def sample_sup_statistics(
                 if stopped:
                     break
                 if done < S:
-                    check()
+                    poll()
         finally:
             with warnings.catch_warnings():  # joblib warns that the aborted tasks were unused
                 warnings.simplefilter("ignore", UserWarning)
@@ -694,6 +715,20 @@ def sample_sup_statistics(
         workers=workers,
         requested=None if stop is None else S,
     )
+
+
+def _with_cancel(check: Poll | None, cancel: CancelFn | None) -> Poll | None:
+    """The older ``cancel()`` hook (True = stop) as a poll, combined with ``check``."""
+    if cancel is None:
+        return check
+
+    def both() -> None:
+        if cancel():
+            raise CanceledError("Monte-Carlo sampling was canceled", "montecarlo")
+        if check is not None:
+            check()
+
+    return both
 
 
 def _task_bounds(n_chunks: int, per_task: int, ramp: bool) -> list[tuple[int, int]]:

@@ -15,6 +15,7 @@ import numpy as np
 from certify import attest
 from certify.bounds import DeterministicBound, SigmaBar, deterministic_bound, sigma_bars
 from certify.certificate import build_predicate
+from certify.deadline import Checkpoint
 from certify.diagnostics import convergence_warnings, warn_all
 from certify.errors import InfeasibleError
 from certify.gp import FitReport, GPModel, fit_model_with_reports
@@ -118,7 +119,11 @@ def _fixed_beta(problem: Problem, sb: tuple[SigmaBar, ...]) -> tuple[float, ...]
 
 
 def _box(
-    problem: Problem, model: GPModel, sb: tuple[SigmaBar, ...], T: np.ndarray
+    problem: Problem,
+    model: GPModel,
+    sb: tuple[SigmaBar, ...],
+    T: np.ndarray,
+    checkpoint: Checkpoint,
 ) -> tuple[ProbabilisticBound, BetaForProbability | None, BoxStatement, BoxBound]:
     """The box statement (docs/box_bound.md): β from the spec or, in probability mode, the
     smallest common β whose Kac–Rice box lower end reaches p; the upper end from the grid."""
@@ -126,11 +131,12 @@ def _box(
 
     bound, confidence = problem.bound, problem.montecarlo.confidence
     box_x = problem.sets.state
+    check = checkpoint.poll("box_bound")
     search: BetaForProbability | None
     if isinstance(bound, ProbabilityBound):
         grid_found = stats.beta_for_probability(T, bound.probability, confidence)
         start = max(0.5, (grid_found.beta or 3.0) - 1.0)  # the box β is rarely much smaller
-        kr = kacrice.box_bound(model, box_x, start)
+        kr = kacrice.box_bound(model, box_x, start, check=check)
         beta = kr.smallest_common_beta(bound.probability)
         if beta is None:
             top = float(min(b.t[-1] for b in kr.outputs))
@@ -141,7 +147,7 @@ def _box(
         prob, search = stats.bound_for_beta(T, beta, confidence), grid_found
     else:
         prob, search = _bound(problem, sb, T)
-        kr = kacrice.box_bound(model, box_x, boxstatement.box_t_min(prob.beta))
+        kr = kacrice.box_bound(model, box_x, boxstatement.box_t_min(prob.beta), check=check)
     return prob, search, boxstatement.box_statement(prob, kr), kr
 
 
@@ -160,6 +166,7 @@ def _gate(
     model: GPModel,
     sb: tuple[SigmaBar, ...],
     on_update: Callable[[SequentialState], None] | None,
+    checkpoint: Checkpoint,
 ) -> _Gate | None:
     from certify import boxstatement, kacrice, sequential
 
@@ -169,7 +176,12 @@ def _gate(
     beta = _fixed_beta(problem, sb)
     kr, lower = None, None
     if problem.montecarlo.domain == "box":
-        kr = kacrice.box_bound(model, problem.sets.state, boxstatement.box_t_min(beta))
+        kr = kacrice.box_bound(
+            model,
+            problem.sets.state,
+            boxstatement.box_t_min(beta),
+            check=checkpoint.poll("box_bound"),
+        )
         lower = sequential.FixedLower(kr.lower(beta))  # min(box lower, CS upper end)
     monitor = sequential.SequentialMonitor(rule, beta, lower=lower, on_update=on_update)
     return _Gate(beta, monitor, kr)
@@ -215,6 +227,7 @@ def certify(
     limits: Limits | None = None,
     truth: Callable[[np.ndarray], np.ndarray] | None = None,
     on_sequential: Callable[[SequentialState], None] | None = None,
+    checkpoint: Checkpoint | None = None,
 ) -> CertificationResult:
     """Certify one spec end to end. ``signer``: a private key or KeyRing; None = unsigned.
 
@@ -224,12 +237,16 @@ def certify(
     sampling. In the box domain the Kac–Rice bound is then computed before sampling (at the β
     of the beta/band mode): its lower end decides the pass side. Even a pass it decides needs
     no sample, but the first chunk is always drawn, so the upper end exists.
+    ``checkpoint`` (certify.deadline): when to stop — a cancel request or a time limit; every
+    stage polls it and the run ends with CanceledError or TimedOutError naming the stage.
+    ``cancel()`` (True = stop) is the older form of ``checkpoint.cancel``.
     """
     from certify import montecarlo
     from certify.funnel import Controller
     from certify.simulate import validate
 
     options = options or RunOptions()
+    cp = _checkpoint(checkpoint, cancel)
     report = progress or (lambda stage, done, total: None)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -245,6 +262,7 @@ def certify(
     sets = problem.sets
     # The funnel's geometry does not depend on β: refuse an infeasible task before any work.
     check_invariant_box(_synthesize(problem, np.ones(problem.n)).invariant_box, sets.state)
+    cp.check("validate")
     lap("validate")
 
     report("fit", 0, problem.n)
@@ -256,10 +274,11 @@ def certify(
         restarts=problem.gp.restarts,
         seed=problem.gp.seed,
         box_width=sets.state[:, 1] - sets.state[:, 0],
+        check=cp.poll("fit"),
     )
     lap("fit")
     report("sigma_bar", 0, problem.n)
-    sb = sigma_bars(model, sets.state)
+    sb = sigma_bars(model, sets.state, check=cp.poll("sigma_bar"))
     lipschitz = None if problem.rkhs is None else problem.rkhs.lipschitz
     det = deterministic_bound(model, tuple(s.value for s in sb), lipschitz)
     lap("sigma_bar")
@@ -269,7 +288,7 @@ def certify(
     mc_spec = problem.montecarlo
     if mc_spec.stop_min_probability is not None and mc_spec.domain == "box":
         report("box_bound", 0, problem.n)
-    gate = _gate(problem, model, sb, on_sequential)
+    gate = _gate(problem, model, sb, on_sequential, cp)
     if gate is not None and gate.box is not None:
         lap("box_bound")
     mc = montecarlo.sample_sup_statistics(
@@ -282,8 +301,8 @@ def certify(
         batch_size=options.batch_size,
         dtype=options.dtype,
         progress=lambda done, total: report("montecarlo", done, total),
-        cancel=cancel,
         stop=None if gate is None else gate.monitor,
+        check=cp.poll("montecarlo"),
     )
     lap("montecarlo")
     box: BoxStatement | None = None
@@ -294,12 +313,13 @@ def certify(
         search, kr = None, gate.box
     elif problem.montecarlo.domain == "box":
         report("box_bound", 0, problem.n)
-        prob, search, box, kr = _box(problem, model, sb, mc.T)
+        prob, search, box, kr = _box(problem, model, sb, mc.T, cp)
         lap("box_bound")
     else:
         prob, search = _bound(problem, sb, mc.T)
 
     report("controller", 0, 1)
+    cp.check("controller")
     controller = Controller(_synthesize(problem, np.asarray(prob.beta)), model)
     lap("controller")
     report("simulate", 0, 1)
@@ -311,10 +331,12 @@ def certify(
         truth=truth,
         k=problem.validation.starts,
         seed=problem.validation.seed,
+        check=cp.poll("simulate"),
     )
     lap("simulate")
 
     report("sign", 0, 1)
+    cp.check("sign")
     predicate = build_predicate(
         problem,
         fit=fit,
@@ -331,6 +353,7 @@ def certify(
     statement = attest.build_statement(
         data=problem.data.source, spec=problem.spec, predicate=predicate.to_json()
     )
+    cp.check("sign")
     envelope = attest.sign_statement(statement, signer) if signer is not None else None
     lap("sign")
     return CertificationResult(
@@ -350,6 +373,17 @@ def certify(
         box=kr,
         sequential=seq,
     )
+
+
+def _checkpoint(checkpoint: Checkpoint | None, cancel: Cancel | None) -> Checkpoint:
+    """The run's checkpoint, with the older ``cancel`` hook folded in."""
+    cp = checkpoint or Checkpoint()
+    if cancel is None:
+        return cp
+    if cp.cancel is None:
+        return Checkpoint(cancel, cp.expires, cp.limit_s)
+    first = cp.cancel
+    return Checkpoint(lambda: bool(cancel() or first()), cp.expires, cp.limit_s)
 
 
 def check_invariant_box(box: np.ndarray, state: np.ndarray) -> None:

@@ -35,6 +35,7 @@ import scipy.integrate
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_limits
 
+from certify.deadline import Poll
 from certify.errors import ArgumentError, SimulationError
 from certify.funnel import Controller, Model
 
@@ -45,6 +46,10 @@ Plant = Callable[[Array], Array]
 RTOL, ATOL, ADAPTIVE_MAX_STEP = 1e-6, 1e-8, 0.05
 #: Fixed step used with the paper's pure sign (φ_i = 0 on some axis).
 FIXED_STEP = 0.01
+#: Most integrator steps of one closed-loop run (horizon / step); more is refused up front.
+MAX_STEPS = 1_000_000
+#: Most right-hand-side calls of one run (all its segments and restarts together).
+MAX_RHS_CALLS = 20 * MAX_STEPS
 #: Points of the start-state set drawn uniformly, besides the corners and the centre.
 DEFAULT_RANDOM_STARTS = 16
 
@@ -154,11 +159,15 @@ def simulate_many(
     name: str = "plant",
     method: str | None = None,
     max_step: float | None = None,
+    check: Poll | None = None,
 ) -> tuple[Trajectory, ...]:
     """Closed loop ẋ = f(x) + g u(x, t) from each row of ``x0`` (M, n) over [0, t_final].
 
     ``plant`` is the drift f, vectorised (M, n) → (M, n). ``method`` (a solve_ivp method name)
-    overrides the default choice described in the module docstring.
+    overrides the default choice described in the module docstring. ``check`` (a stop poll)
+    runs in every right-hand-side call. A run needing more than ``MAX_STEPS`` steps at its
+    largest step is refused before it starts (SimulationError), and one making more than
+    ``MAX_RHS_CALLS`` right-hand-side calls is stopped with one.
     """
     X0 = np.atleast_2d(np.asarray(x0, dtype=float))
     p = controller.params
@@ -175,8 +184,20 @@ def simulate_many(
         exit_time[j] = 0.0
 
     opts = _options(controller, method, max_step)
+    _check_steps(t_final, float(opts["max_step"]), p.reach_time)
     with threadpool_limits(1, user_api="blas"):
-        return _integrate(controller, plant, X0, t_final, name, opts, active, exit_time)
+        return _integrate(controller, plant, X0, t_final, name, opts, active, exit_time, check)
+
+
+def _check_steps(t_final: float, step: float, reach_time: float) -> None:
+    """Refuse a horizon that would take more than MAX_STEPS steps of the largest step."""
+    if np.isfinite(step) and t_final / step > MAX_STEPS:
+        raise SimulationError(
+            f"the closed-loop validation would need {t_final / step:.3g} integrator steps "
+            f"(horizon {t_final:.6g} at a step of {step:g}; at most {MAX_STEPS:g}): the reach "
+            f"time {reach_time:.6g} is too long to simulate; raise funnel.decay or shrink the "
+            "distance from sets.initial to sets.target"
+        )
 
 
 def _integrate(
@@ -188,15 +209,26 @@ def _integrate(
     opts: dict[str, Any],
     active: NDArray[np.bool_],
     exit_time: list[float | None],
+    check: Poll | None = None,
 ) -> tuple[Trajectory, ...]:
     p = controller.params
     M, n = X0.shape
     G = p.g
 
     calls = [0, 0]  # right-hand-side calls in this segment, and the segment's budget
+    total = [0]  # right-hand-side calls of the whole run
 
     def rhs(t: float, y: Array) -> Array:
         calls[0] += 1
+        total[0] += 1
+        if check is not None:
+            check()
+        if total[0] > MAX_RHS_CALLS:
+            raise SimulationError(
+                f"the closed-loop integration stopped after {MAX_RHS_CALLS:g} right-hand-side "
+                f"calls at t = {t:.6g} of {t_final:.6g}: the closed loop is too stiff to "
+                "simulate (a positive funnel.boundary_layer smooths the law)"
+            )
         if calls[1] and calls[0] > calls[1]:
             raise _CrawlingError
         X = y.reshape(M, n)
@@ -426,12 +458,14 @@ def validate(
     t_final: float | None = None,
     method: str | None = None,
     max_step: float | None = None,
+    check: Poll | None = None,
 ) -> ValidationResult:
     """Simulate from the corners, the centre and k random points of X_a under three plants.
 
     Plants: the posterior mean μ (``"mean"``), the adversarial in-band plant
     μ + sign(x − η) ∘ β σ (``"adversarial"``), and the true drift when given (``"truth"``).
-    ``target`` must be the controller's X_b (the reach check uses it).
+    ``target`` must be the controller's X_b (the reach check uses it). ``check`` (a stop poll)
+    runs before every plant and in every right-hand-side call.
     """
     p = controller.params
     B = np.asarray(target, dtype=float)
@@ -452,7 +486,11 @@ def validate(
     runs: list[Trajectory] = []
     per: dict[str, PlantSummary] = {}
     for name, f in plants.items():
-        r = simulate_many(controller, f, starts, tf, name=name, method=method, max_step=max_step)
+        if check is not None:
+            check()
+        r = simulate_many(
+            controller, f, starts, tf, name=name, method=method, max_step=max_step, check=check
+        )
         per[name] = PlantSummary.of(r, p.reach_time)
         runs.extend(r)
     return ValidationResult(

@@ -18,6 +18,7 @@ __all__ = [
     "ServiceError",
     "StoreUnavailableError",
     "UnsupportedMediaTypeError",
+    "WorkerLostError",
 ]
 
 
@@ -73,3 +74,17 @@ class JobFinishedError(ServiceError):
 
 class StoreUnavailableError(ServiceError):
     """The job store cannot be reached or written right now (a retry later may succeed)."""
+
+
+class WorkerLostError(ServiceError):
+    """The worker process running a job ended before it answered: it crashed (``killed`` is
+    None), or the job manager killed it on purpose because the run did not stop by itself
+    (``killed`` says why: ``canceled``, ``timed out``, ``deleted``, ``superseded``,
+    ``expired``, ``shutdown``). Never answered to a client; the manager records the job."""
+
+    def __init__(self, message: str, killed: str | None = None) -> None:
+        self.killed = killed
+        super().__init__(message)
+
+    def __reduce__(self) -> tuple[type, tuple[str, str | None]]:
+        return type(self), (str(self), self.killed)

@@ -22,29 +22,29 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import gc
 import importlib
 import logging
-import multiprocessing
 import os
 import threading
 import time
 import warnings
 from collections.abc import Callable, Mapping
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol, TypeVar
 
 from certify.daskrun import backend_for
-from certify.errors import CanceledError, ConvergenceWarning
+from certify.deadline import Checkpoint
+from certify.errors import CanceledError, ConvergenceWarning, TimedOutError
 from service import leases
+from service.errors import WorkerLostError
 from service.problems import problem_for
 from service.store import JobRecord, Store, StoreUnavailableError, open_store
 
 logger = logging.getLogger("service.jobs")
 
 DEFAULT_CERTIFY_FN = "certify.pipeline:certify"
+W = TypeVar("W")
 CertifyFn = Callable[..., Any]
 
 
@@ -64,6 +64,7 @@ class JobTask:
     dask_scheduler: str | None = None
     lease_s: float = 30.0  # how long a result write is retried while the store is unavailable
     pool_size: int = 2  # connections of the worker process's store (PostgreSQL)
+    job_timeout_s: float | None = None  # wall-clock limit of the run (CERTIFY_JOB_TIMEOUT)
 
 
 @dataclass(frozen=True)
@@ -86,10 +87,10 @@ class JobOutcome:
 _KEYRINGS: dict[tuple[str | None, str], Any] = {}
 _STORES: dict[str, Store] = {}
 _STORES_LOCK = threading.Lock()
-_WORKER_STOP: Any = None  # the shutdown flag of process workers (set by _init_worker)
+_WORKER_STOP: Any = None  # the shutdown flag of process workers (set by init_worker)
 
 
-class _SharedFlag:
+class SharedFlag:
     """A set-once flag in shared memory (no semaphores to leak), with Event's two methods."""
 
     def __init__(self, ctx: Any) -> None:
@@ -102,7 +103,8 @@ class _SharedFlag:
         return bool(self._value.value)
 
 
-def _init_worker(stop_event: Any, log_level: str, log_json: bool) -> None:
+def init_worker(stop_event: Any, log_level: str, log_json: bool) -> None:
+    """Set up a worker process: the executor's shutdown flag and the log format."""
     global _WORKER_STOP
     _WORKER_STOP = stop_event
     from service import logs
@@ -134,7 +136,7 @@ def _store(url: str, pool_size: int) -> Store:
         return _STORES[url]
 
 
-def _retry_write(write: Callable[[], bool], window_s: float, log: Mapping[str, Any]) -> bool | None:
+def _retry_write(write: Callable[[], W], window_s: float, log: Mapping[str, Any]) -> W | None:
     """``write()`` retried while the store is unavailable, for at most ``window_s`` seconds;
     None if it never got through (the lease then runs out and the job is re-run)."""
     deadline = time.monotonic() + window_s
@@ -158,12 +160,17 @@ class _Watch:
         self.store, self.task, self.stop_event = store, task, stop_event
         self.parent = os.getppid()
         self.reason: str | None = None
+        self._lock = threading.RLock()  # polled by the run's thread and its relay threads
         self._last_write = 0.0
         self._last_check = 0.0
         self._stage: str | None = None
         self._detail: dict[str, Any] | None = None  # not yet written
 
     def _check(self, force: bool = False) -> bool:
+        with self._lock:
+            return self._check_locked(force)
+
+    def _check_locked(self, force: bool) -> bool:
         now = time.monotonic()
         if self.reason is None and (
             force or now - self._last_check >= self.task.progress_interval_s
@@ -196,6 +203,10 @@ class _Watch:
             self._stage = None  # a decision is written at once
 
     def progress(self, stage: str, done: int, total: int) -> None:
+        with self._lock:
+            self._progress(stage, done, total)
+
+    def _progress(self, stage: str, done: int, total: int) -> None:
         now = time.monotonic()
         changed = stage != self._stage or done >= total
         if changed or now - self._last_write >= self.task.progress_interval_s:
@@ -212,7 +223,7 @@ class _Watch:
                 self._check(force=True)
                 self.reason = self.reason or "superseded"
         if self._check():
-            raise CanceledError(f"stopped: {self.reason}")
+            raise CanceledError(f"stopped: {self.reason}", stage)
 
 
 def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
@@ -227,12 +238,14 @@ def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
     if job is None or job.attempt != task.attempt or job.status != "running":
         return JobOutcome(task.job_id, task.attempt, "superseded")
     watch = _Watch(store, task, stop_event if stop_event is not None else _WORKER_STOP)
+    # the time limit; the pipeline folds ``cancel=watch.cancel`` (the store's flag) into it
+    checkpoint = Checkpoint.within(task.job_timeout_s)
     logger.info("job started", extra={**log, "realizations": job.realizations})
 
     def unsuccessful(status: str, exc: BaseException) -> JobOutcome:
         problem = problem_for(exc).to_dict(f"/jobs/{task.job_id}")
         if status == "canceled":
-            problem["detail"] = "canceled on request"
+            problem["detail"] = canceled_detail(getattr(exc, "stage", None))
         written = _retry_write(
             lambda: store.finish_unsuccessful(task.job_id, task.attempt, status, problem),  # type: ignore[arg-type]
             task.lease_s,
@@ -258,7 +271,11 @@ def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
                 options=RunOptions(n_jobs=task.n_jobs),
                 limits=Limits(**task.limits),
                 on_sequential=watch.sequential,
+                checkpoint=checkpoint,
             )
+    except TimedOutError as exc:
+        logger.warning("job timed out", extra={**log, "stage": exc.stage})
+        return unsuccessful("failed", exc)
     except CanceledError as exc:
         if watch.reason in (None, "canceled"):
             return unsuccessful("canceled", exc)
@@ -273,6 +290,11 @@ def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
     notes = tuple(getattr(result, "warnings", ()))
     for note in notes:
         logger.warning("convergence warning", extra={**log, "warning": note})
+    late_cancel = problem_for(CanceledError()).to_dict(f"/jobs/{task.job_id}")
+    late_cancel["detail"] = (
+        canceled_detail("sign") + ": the computation had just finished; its certificate was "
+        "discarded"
+    )
     written = _retry_write(
         lambda: store.finish_succeeded(
             task.job_id,
@@ -281,23 +303,29 @@ def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
             keyid=envelope["signatures"][0]["keyid"],
             timings=timings,
             warnings=notes,
+            canceled_error=late_cancel,
         ),
         task.lease_s,
         log,
     )
     duration = time.monotonic() - t0
     logger.info(
-        "job succeeded" if written else "job result discarded (superseded)",
+        f"job {written}" if written else "job result discarded (superseded)",
         extra={**log, "duration_s": round(duration, 3)},
     )
     return JobOutcome(
         task.job_id,
         task.attempt,
-        "succeeded" if written else "superseded",
+        written or "superseded",
         realizations=getattr(getattr(result, "montecarlo", None), "realizations", job.realizations),
         duration_s=duration,
         montecarlo_s=timings.get("montecarlo"),
     )
+
+
+def canceled_detail(stage: str | None) -> str:
+    """The ``detail`` of a canceled job's problem."""
+    return "canceled on request" + ("" if stage is None else f" (in stage {stage})")
 
 
 # --------------------------------------------------------------------------------------------
@@ -306,7 +334,9 @@ def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
 
 class JobExecutor(Protocol):
     """Where job runs execute. ``submit`` must not block; ``shutdown`` stops runs between
-    batches (they stay ``running`` in the store and are re-run on the next start)."""
+    batches (they stay ``running`` in the store and are re-run on the next start). An executor
+    that can end one run by force also has ``kill(job_id, attempt, reason) -> bool`` (its
+    future then fails with WorkerLostError(killed=reason)); see service.workers."""
 
     def submit(self, task: JobTask) -> Future[JobOutcome]: ...
 
@@ -326,57 +356,6 @@ class ThreadJobExecutor:
     def shutdown(self, grace_s: float = 5.0) -> None:
         self._stop.set()
         self._pool.shutdown(wait=True, cancel_futures=True)
-
-
-class ProcessJobExecutor:
-    """A pool of spawned worker processes (no state shared with the server but the store)."""
-
-    def __init__(self, workers: int, log_level: str = "info", log_json: bool = True) -> None:
-        self._ctx = multiprocessing.get_context("spawn")
-        self._workers = workers
-        self._stop = _SharedFlag(self._ctx)
-        self._log = (log_level, log_json)
-        self._lock = threading.Lock()
-        self._pool: ProcessPoolExecutor | None = self._new_pool()
-
-    def _new_pool(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(
-            max_workers=self._workers,
-            mp_context=self._ctx,
-            initializer=_init_worker,
-            initargs=(self._stop, *self._log),
-        )
-
-    def submit(self, task: JobTask) -> Future[JobOutcome]:
-        with self._lock:
-            if self._pool is None:
-                raise RuntimeError("the executor is shut down")
-            try:
-                return self._pool.submit(run_job, task)
-            except BrokenProcessPool:
-                logger.warning("worker pool broken; starting a new one")
-                self._pool = self._new_pool()
-                return self._pool.submit(run_job, task)
-
-    def shutdown(self, grace_s: float = 5.0) -> None:
-        self._stop.set()
-        with self._lock:
-            pool, self._pool = self._pool, None
-        if pool is None:
-            return
-        processes = list((getattr(pool, "_processes", None) or {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        deadline = time.monotonic() + grace_s
-        for p in processes:
-            p.join(max(0.0, deadline - time.monotonic()))
-            if p.is_alive():
-                p.terminate()  # stuck outside a batch boundary; its job re-runs on restart
-                p.join(1.0)
-        pool.shutdown(wait=True)
-        # uvicorn re-raises SIGTERM after its shutdown, so exit-time finalizers never run:
-        # release the pool's queues (named semaphores) now.
-        del pool
-        gc.collect()
 
 
 class DaskJobExecutor:
@@ -442,6 +421,16 @@ def lost_problem(max_attempts: int) -> dict[str, Any]:
     return problem
 
 
+@dataclass
+class _Run:
+    """A run in flight, as the manager sees it."""
+
+    future: Future[JobOutcome]
+    started: float  # time.monotonic() when handed to the executor
+    told: tuple[str, float] | None = None  # (why it must stop, since when)
+    killed: bool = False
+
+
 class JobManager:
     """Feeds claimable jobs to the executor, at most ``workers`` at a time, and keeps the
     leases of the jobs it runs.
@@ -449,7 +438,12 @@ class JobManager:
     One dispatcher thread claims jobs; :meth:`wake` (after a job is created or a run
     finishes) makes it look at once, and it looks every ``sweep_s`` anyway, which is also how
     jobs whose lease expired on another replica are found. A second thread renews the lease of
-    every job in flight every ``lease_s / 4`` seconds.
+    every job in flight every ``lease_s / 4`` seconds. A third one polices the runs: a run is
+    told to stop by the store (cancel, delete, lost lease) or by its time limit
+    (``job_timeout_s``) and polls for that itself; one that has not stopped ``stop_grace_s``
+    seconds later is killed through the executor (``kill``), so a stuck run never holds a
+    worker. A killed run's job ends ``canceled``, or ``failed`` as timed out; one whose lease
+    was lost is left to its new owner.
     """
 
     def __init__(
@@ -464,6 +458,8 @@ class JobManager:
         lease_s: float = 30.0,
         max_attempts: int = 5,
         replica: str | None = None,
+        job_timeout_s: float | None = None,
+        stop_grace_s: float = 10.0,
     ) -> None:
         self.store, self.executor, self.task_for, self.workers = store, executor, task_for, workers
         self.on_finished = on_finished or (lambda outcome: None)
@@ -473,7 +469,8 @@ class JobManager:
         self._lost_problem = lost_problem(max_attempts)
         self._lock = threading.RLock()  # one claimer at a time
         self._flight = threading.Lock()  # guards _in_flight (never held around a store call)
-        self._in_flight: dict[tuple[str, int], Future[JobOutcome]] = {}  # (job id, attempt)
+        self._in_flight: dict[tuple[str, int], _Run] = {}  # (job id, attempt)
+        self.job_timeout_s, self.stop_grace_s = job_timeout_s, stop_grace_s
         self._stopping = threading.Event()
         self._wakeup = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -493,7 +490,11 @@ class JobManager:
                 )
         except StoreUnavailableError:
             logger.warning("store unavailable at start; dead replicas' jobs wait for their lease")
-        for target, name in ((self._dispatch, "certify-dispatch"), (self._renew, "certify-lease")):
+        for target, name in (
+            (self._dispatch, "certify-dispatch"),
+            (self._renew, "certify-lease"),
+            (self._police, "certify-police"),
+        ):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
             self._threads.append(thread)
@@ -567,9 +568,63 @@ class JobManager:
                     self.on_finished(JobOutcome(job.id, job.attempt, "failed"))
                     continue
                 with self._flight:
-                    self._in_flight[(job.id, job.attempt)] = future
+                    self._in_flight[(job.id, job.attempt)] = _Run(future, time.monotonic())
                 future.add_done_callback(functools.partial(self._finished, job))
         return asked
+
+    def _police(self) -> None:
+        """Kill runs that were told to stop ``stop_grace_s`` ago and are still going."""
+        period = min(1.0, self.stop_grace_s / 4)
+        while not self._stopping.wait(period):
+            with self._flight:
+                runs = [(key, run) for key, run in self._in_flight.items() if not run.killed]
+            for key, run in runs:
+                try:
+                    self._police_run(key, run)
+                except StoreUnavailableError:
+                    pass  # the lease decides; the next round asks again
+                except Exception:
+                    logger.exception("policing a run failed", extra={"job_id": key[0]})
+
+    def _police_run(self, key: tuple[str, int], run: _Run) -> None:
+        now = time.monotonic()
+        limit = self.job_timeout_s
+        if run.told is None and limit is not None and now >= run.started + limit:
+            run.told = ("timed out", run.started + limit)
+        if run.told is None:
+            why = self.store.should_stop(*key)
+            if why is not None:
+                run.told = (why, now)
+        if run.told is None or now < run.told[1] + self.stop_grace_s or run.future.done():
+            return
+        kill = getattr(self.executor, "kill", None)
+        run.killed = True
+        if kill is None or not kill(key[0], key[1], run.told[0]):
+            logger.error(
+                "a run that was told to stop goes on, and this executor cannot kill it",
+                extra={"job_id": key[0], "attempt": key[1], "reason": run.told[0]},
+            )
+
+    def _killed(self, job: JobRecord, reason: str) -> JobOutcome:
+        """Record the job of a run the manager killed (``reason``: why it had to stop)."""
+        status: Literal["failed", "canceled"]
+        if reason == "timed out":
+            current = self.store.get_job(job.id)
+            stage = (current.stage if current is not None else None) or "start"
+            problem = problem_for(TimedOutError(stage, self.job_timeout_s)).to_dict(
+                f"/jobs/{job.id}"
+            )
+            problem["detail"] += " (the run did not stop by itself; its worker was killed)"
+            status = "failed"
+        elif reason == "canceled":
+            problem = problem_for(CanceledError()).to_dict(f"/jobs/{job.id}")
+            problem["detail"] = canceled_detail(None) + "; its worker was killed to stop it"
+            status = "canceled"
+        else:  # deleted, superseded, expired: nothing of this run may be written
+            return JobOutcome(job.id, job.attempt, "superseded")
+        logger.warning(f"job {status}: its worker was killed", extra={"job_id": job.id})
+        written = self.store.finish_unsuccessful(job.id, job.attempt, status, problem)
+        return JobOutcome(job.id, job.attempt, status if written else "superseded")
 
     def _finished(self, job: JobRecord, future: Future[JobOutcome]) -> None:
         with self._flight:
@@ -577,7 +632,13 @@ class JobManager:
         if future.cancelled() or self._stopping.is_set():
             return
         exc = future.exception()
-        if isinstance(exc, StoreUnavailableError):
+        if isinstance(exc, WorkerLostError) and exc.killed is not None:
+            try:
+                outcome = self._killed(job, exc.killed)
+            except StoreUnavailableError:
+                logger.error("kill not recorded; the job is re-run", extra={"job_id": job.id})
+                outcome = JobOutcome(job.id, job.attempt, "superseded")
+        elif isinstance(exc, StoreUnavailableError):
             # the run could not read or write the store: its lease runs out and it is re-run
             logger.error("job run lost: the store is unavailable", extra={"job_id": job.id})
             outcome = JobOutcome(job.id, job.attempt, "superseded")

@@ -28,7 +28,6 @@ from service.jobs import (
     JobManager,
     JobOutcome,
     JobTask,
-    ProcessJobExecutor,
     ThreadJobExecutor,
 )
 from service.metrics import ServiceMetrics
@@ -38,6 +37,7 @@ from service.routes import certify as certify_routes
 from service.schemas import EnvelopePublic
 from service.settings import InsecureSettingsError, ServiceSettings
 from service.store import JobRecord, open_store
+from service.workers import ProcessJobExecutor
 
 logger = logging.getLogger("service")
 
@@ -127,6 +127,7 @@ def create_app(
             certify_fn=certify_fn,
             dask_scheduler=settings.dask_scheduler,
             lease_s=settings.lease_s,
+            job_timeout_s=settings.job_timeout,
         )
 
     def on_finished(outcome: JobOutcome) -> None:
@@ -143,6 +144,8 @@ def create_app(
         on_finished,
         lease_s=settings.lease_s,
         max_attempts=settings.max_attempts,
+        job_timeout_s=settings.job_timeout,
+        stop_grace_s=settings.stop_grace_s,
     )
 
     @asynccontextmanager

@@ -32,6 +32,7 @@ from certify.errors import (
     SignatureError,
     SimulationError,
     SpecError,
+    TimedOutError,
 )
 from service.errors import (
     AuthRequiredError,
@@ -112,6 +113,7 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (BoxBoundError, 422, "box-bound-unavailable", "No box statement for this model"),
     (ModelError, 422, "model-error", "The GP cannot be built from this data"),
     (CanceledError, 409, "canceled", "The job was canceled"),
+    (TimedOutError, 422, "timed-out", "The job ran past its time limit"),
     (SimulationError, 500, "simulation-failed", "The closed-loop simulation failed"),
     (SignatureError, 422, "signature-invalid", "The certificate is not valid"),
     (MalformedBodyError, 400, "malformed-body", "The request body is not valid JSON"),
@@ -175,6 +177,8 @@ def problem_for(exc: BaseException) -> Problem:
         extra = {"retry_after": exc.retry_after, "pending": exc.pending, "limit": exc.limit}
     if isinstance(exc, StoreUnavailableError):
         headers["Retry-After"] = "5"
+    if isinstance(exc, (TimedOutError, CanceledError)) and exc.stage is not None:
+        extra = {"stage": exc.stage}
     for cls, status, slug, title in _TABLE:
         if isinstance(exc, cls):
             errors = exc.problems if isinstance(exc, SpecError) else ()

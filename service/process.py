@@ -1,8 +1,10 @@
 """Run ``certify serve`` as a child process on a free loopback port (tests and benchmarks).
 
-The child gets its own session, so :meth:`ServiceProcess.stop` can end the server *and* the
-worker processes it spawned by their process-group id, and :meth:`kill` can simulate a crash
-(SIGKILL of the server process only, leaving its workers orphaned as a real crash would).
+The child gets its own session, so :meth:`ServiceProcess.stop` can end the server *and* every
+process it started (worker processes lead process groups of their own, but stay in the
+session), and :meth:`kill` can simulate a crash (SIGKILL of the server process only; its
+workers must then exit by themselves, see ``service.workers``). :func:`session_processes` lists
+what is left of a session (from ``/proc``).
 """
 
 from __future__ import annotations
@@ -18,6 +20,23 @@ from pathlib import Path
 from typing import IO, Any
 
 import httpx
+
+
+def session_processes(sid: int) -> list[int]:
+    """PIDs of the live (not zombie) processes of session ``sid``, from ``/proc`` (Linux)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", encoding="ascii", errors="replace") as f:
+                fields = f.read().rpartition(")")[2].split()
+        except OSError:
+            continue
+        # fields[0] is the state (field 3 of stat), fields[3] the session id (field 6)
+        if len(fields) > 3 and fields[0] not in ("Z", "X") and int(fields[3]) == sid:
+            out.append(int(entry))
+    return out
 
 
 def free_port() -> int:
@@ -118,6 +137,10 @@ class ServiceProcess:
         for pgid in self._groups:
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(pgid, signal.SIGKILL)
+            if os.path.isdir("/proc"):
+                for pid in session_processes(pgid):  # worker groups of the same session
+                    with contextlib.suppress(ProcessLookupError, PermissionError):
+                        os.kill(pid, signal.SIGKILL)
         self._groups.clear()
         if self._log is not None:
             self._log.close()

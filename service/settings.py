@@ -114,6 +114,20 @@ class ServiceSettings(Settings):
         description="lease of a running job, renewed every lease_s/4 by its replica; once it "
         "expires (replica dead or store unreachable) any replica re-runs the job",
     )
+    job_timeout: float = Field(
+        3600.0,
+        gt=0,
+        le=30 * 86400,
+        description="wall-clock limit of one run of a job, in seconds; past it the job fails "
+        "as timed out (naming the stage)",
+    )
+    stop_grace_s: float = Field(
+        10.0,
+        ge=0.5,
+        le=3600.0,
+        description="how long a run that was told to stop (cancel, delete, time limit, lost "
+        "lease) may take to stop by itself before its worker process is killed",
+    )
     max_attempts: int = Field(
         5, ge=1, le=100, description="runs of one job before a lost run fails it for good"
     )

@@ -537,9 +537,28 @@ class Store(ABC):
         keyid: str,
         timings: Mapping[str, float],
         warnings: Sequence[str] = (),
-    ) -> bool:
-        """Store the certificate and mark the job succeeded, atomically; False if fenced out."""
+        canceled_error: Mapping[str, Any] | None = None,
+    ) -> Literal["succeeded", "canceled"] | None:
+        """Store the certificate and mark the job succeeded, atomically; None if fenced out.
+
+        A cancel requested while the run was going wins even now (its request was answered
+        202): the job becomes ``canceled`` with ``canceled_error``, no certificate is kept,
+        and the answer is ``"canceled"``."""
         with self._write() as db:
+            cur = db.execute(
+                self._q(
+                    "UPDATE jobs SET status='canceled', finished={now}, timings=?, error=? WHERE "
+                    "id=? AND attempt=? AND status='running' AND cancel_requested=1"
+                ),
+                (
+                    json.dumps(dict(timings)),
+                    json.dumps(dict(canceled_error)) if canceled_error else None,
+                    job_id,
+                    attempt,
+                ),
+            )
+            if cur.rowcount == 1:
+                return "canceled"
             cur = db.execute(
                 self._q(
                     "UPDATE jobs SET status='succeeded', finished={now}, timings=?, warnings=?, "
@@ -549,7 +568,7 @@ class Store(ABC):
                 (json.dumps(dict(timings)), json.dumps(list(warnings)), job_id, attempt),
             )
             if cur.rowcount != 1:
-                return False
+                return None
             row = db.execute("SELECT owner FROM jobs WHERE id=?", (job_id,)).fetchone()
             assert row is not None
             db.execute("DELETE FROM certificates WHERE job_id=?", (job_id,))
@@ -560,7 +579,7 @@ class Store(ABC):
                 ),
                 (job_id, job_id, row[0], keyid, json.dumps(dict(envelope))),
             )
-        return True
+        return "succeeded"
 
     def finish_unsuccessful(
         self,

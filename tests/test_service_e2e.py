@@ -3,6 +3,7 @@ pipeline, the SDK and the CLI as clients, and a crash (SIGKILL) in the middle of
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -17,7 +18,7 @@ from certify import attest
 from certify.client import Client
 from certify.keys import generate_private_key, jwks_to_public_keys, write_keypair
 from certify.systems import get_system
-from service.process import ServiceProcess, free_port
+from service.process import ServiceProcess, free_port, session_processes
 
 pytestmark = pytest.mark.slow
 
@@ -117,11 +118,26 @@ def test_submit_poll_fetch_verify(tmp_path, signing_key) -> None:
     assert r.returncode == 4, r.stderr
 
 
+def _survivors(sid: int, within_s: float) -> list[str]:
+    """Command lines of the processes of session ``sid`` still alive after ``within_s`` s."""
+    deadline = time.monotonic() + within_s
+    while (pids := session_processes(sid)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    out = []
+    for pid in pids:
+        with contextlib.suppress(OSError):
+            out.append(Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode())
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="walks /proc (Linux)")
 def test_crash_mid_job_then_restart_gives_the_same_result(tmp_path, signing_key) -> None:
+    """SIGKILL of the server mid-Monte-Carlo (two loky workers under the job's worker): no
+    process of the server's session survives it, and the re-run gives the same numbers."""
     from certify.pipeline import RunOptions, certify
 
     spec = small_spec(400_000, seed=3)
-    env = {**ENV, "CERTIFY_SIGNING_KEY": str(signing_key)}
+    env = {**ENV, "CERTIFY_SIGNING_KEY": str(signing_key), "CERTIFY_N_JOBS": "2"}
     h = {"Authorization": f"Bearer {SUBMIT}", "Idempotency-Key": "crash-test"}
     svc = ServiceProcess(tmp_path / "data", tokens=TOKENS, env=env)
     try:
@@ -138,7 +154,11 @@ def test_crash_mid_job_then_restart_gives_the_same_result(tmp_path, signing_key)
             assert job["status"] in ("queued", "running"), job
             assert time.monotonic() < deadline, job
             time.sleep(0.02)
+        assert svc.proc is not None
+        sid = svc.proc.pid  # the server leads its session; workers and loky workers are in it
+        assert len(session_processes(sid)) >= 3  # server, worker, loky workers
         svc.kill()  # SIGKILL: no shutdown, no cleanup
+        assert _survivors(sid, within_s=5.0) == []  # the worker and its loky workers exited
 
         svc.start()  # same data dir, same port
         # the 202 was kept: the same Idempotency-Key finds the same job

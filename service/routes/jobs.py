@@ -49,12 +49,15 @@ def get_job(job_id: str, state: State, caller: Caller) -> dict:
     summary="Cancel a queued or running job",
 )
 def cancel_job(job_id: str, state: State, caller: Caller) -> JSONResponse:
-    """A queued job is canceled at once (200); a running one stops at its next Monte-Carlo
-    batch (202, ``cancel_requested: true``)."""
+    """A queued job is canceled at once (200); a running one stops at its next checkpoint —
+    every stage polls, so within seconds (202, ``cancel_requested: true``). A 202 is kept: a
+    run that finishes after it ends ``canceled`` all the same (see Store.finish_succeeded)."""
     job = visible_job(state.store.get_job(job_id), caller, job_id)
     if job.status in ("succeeded", "failed"):
         raise JobFinishedError(f"job {job_id} already {job.status}; nothing to cancel")
     job = visible_job(state.store.request_cancel(job_id), caller, job_id)
+    if job.status in ("succeeded", "failed"):  # it finished between the two reads
+        raise JobFinishedError(f"job {job_id} already {job.status}; nothing to cancel")
     logger.info("cancel requested", extra={"job_id": job_id, "status": job.status})
     return JSONResponse(job_public(job), status_code=200 if job.status == "canceled" else 202)
 

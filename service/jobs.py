@@ -589,8 +589,9 @@ class JobManager:
     def _police_run(self, key: tuple[str, int], run: _Run) -> None:
         now = time.monotonic()
         limit = self.job_timeout_s
-        if run.told is None and limit is not None and now >= run.started + limit:
-            run.told = ("timed out", run.started + limit)
+        since = self._running_since(key, run)
+        if run.told is None and limit is not None and since is not None and now >= since + limit:
+            run.told = ("timed out", since + limit)
         if run.told is None:
             why = self.store.should_stop(*key)
             if why is not None:
@@ -604,6 +605,12 @@ class JobManager:
                 "a run that was told to stop goes on, and this executor cannot kill it",
                 extra={"job_id": key[0], "attempt": key[1], "reason": run.told[0]},
             )
+
+    def _running_since(self, key: tuple[str, int], run: _Run) -> float | None:
+        """When the run began: the executor knows (a worker process may take seconds to
+        start), else when it was handed over."""
+        since = getattr(self.executor, "running_since", None)
+        return run.started if since is None else since(*key)
 
     def _killed(self, job: JobRecord, reason: str) -> JobOutcome:
         """Record the job of a run the manager killed (``reason``: why it had to stop)."""

@@ -93,6 +93,7 @@ def _worker_main(
         if task is None:
             return
         try:
+            conn.send(("started", None))  # the run's time limit counts from here
             message: tuple[str, Any] = ("done", run_job(task))
         except Exception as exc:  # e.g. the store unreachable before the run began
             message = ("error", exc)
@@ -119,6 +120,7 @@ class _Slot:
     task: JobTask | None = None
     future: Future[JobOutcome] | None = None
     killed: str | None = None  # why the manager killed its run
+    started: float | None = None  # time.monotonic() when its process began the run
     failures: int = 0  # consecutive deaths without a finished run
     not_before: float = 0.0  # earliest (re)start
     ran: int = field(default=0)
@@ -183,6 +185,12 @@ class ProcessJobExecutor:
         self._wake()
         return True
 
+    def running_since(self, job_id: str, attempt: int) -> float | None:
+        """``time.monotonic()`` when a process began the run; None while it waits for one."""
+        with self._lock:
+            slot = next((s for s in self._slots if s.key() == (job_id, attempt)), None)
+            return None if slot is None else slot.started
+
     def shutdown(self, grace_s: float = 5.0) -> None:
         """Ask every run to stop (they stay ``running`` in the store; the manager releases
         them), wait up to ``grace_s`` seconds, kill what is left, and end the processes."""
@@ -228,7 +236,7 @@ class ProcessJobExecutor:
             except (OSError, ValueError) as exc:
                 future.set_exception(WorkerLostError(f"the worker could not be reached: {exc}"))
                 continue
-            slot.task, slot.future, slot.killed = task, future, None
+            slot.task, slot.future, slot.killed, slot.started = task, future, None, None
 
     def _finish(self, slot: _Slot, message: tuple[str, Any] | None) -> None:
         """The slot's run ended: with a message from the worker, or (None) with its death."""
@@ -302,6 +310,9 @@ class ProcessJobExecutor:
                         message = slot.conn.recv() if slot.conn is not None else None
                     except (EOFError, OSError):
                         message = None
+                    if message is not None and message[0] == "started":
+                        slot.started = time.monotonic()
+                        continue
                     if message is not None:
                         self._finish(slot, message)
                         continue

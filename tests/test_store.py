@@ -233,6 +233,30 @@ def test_cancel_of_a_queued_and_of_a_lost_running_job(store: Store) -> None:
     assert store.request_cancel("no-such-job") is None
 
 
+def test_a_cancel_answered_202_wins_over_a_result_that_comes_after_it(store: Store) -> None:
+    """The cancel route answers 202 once the flag is set on a running job; the run may be past
+    its last poll, but its result can no longer make the job succeed: it ends canceled, with
+    the given error and no certificate (issue 12)."""
+    job, _ = _create(store)
+    _claim(store)
+    flagged = store.request_cancel(job.id)
+    assert flagged is not None and flagged.status == "running" and flagged.cancel_requested
+    late = {"type": "canceled", "detail": "canceled on request"}
+    assert (
+        store.finish_succeeded(
+            job.id, 1, envelope={"e": 1}, keyid="k", timings={"x": 1.0}, canceled_error=late
+        )
+        == "canceled"
+    )
+    done = store.get_job(job.id)
+    assert done is not None and done.status == "canceled" and done.error == late
+    assert done.certificate_id is None and store.get_certificate(job.id) is None
+    # without a cancel the same write succeeds
+    other, _ = _create(store, key="k2", digest="d2")
+    _claim(store)
+    assert store.finish_succeeded(other.id, 1, envelope={}, keyid="k", timings={}) == "succeeded"
+
+
 def test_delete_stops_a_run_and_removes_the_certificate(store: Store) -> None:
     job, _ = _create(store)
     _claim(store)

@@ -1,0 +1,35 @@
+"""A task for loky workers that imports next to nothing (so a worker starts at once)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+
+def polling_task(stop: Callable[[], None], seconds: float) -> str:
+    """Poll ``stop`` every 10 ms for ``seconds`` seconds."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        stop()
+        time.sleep(0.01)
+    return "finished"
+
+
+def stuck_or_quick(spec, *, signer, progress, cancel, limits, **_):  # type: ignore[no-untyped-def]
+    """A pipeline for service tests: ``montecarlo.seed`` 1 hangs and never polls (a stuck
+    run), any other seed returns a small signed statement at once."""
+    from types import SimpleNamespace
+
+    from certify import attest
+    from certify.spec import parse_spec
+
+    problem = parse_spec(spec, limits)
+    progress("fit", 0, problem.n)
+    if problem.montecarlo.seed == 1:
+        while True:
+            time.sleep(3600)  # deaf to cancel, delete and the time limit
+    statement = attest.build_statement(
+        data=problem.data.source, spec=problem.spec, predicate={"quick": True}
+    )
+    envelope = attest.sign_statement(statement, signer)
+    return SimpleNamespace(statement=statement, envelope=envelope, timings={})

@@ -513,8 +513,13 @@ def cmd_submit(args: argparse.Namespace, console: Console) -> int:
 
 def cmd_serve(args: argparse.Namespace, console: Console) -> int:
     from service.main import serve
+    from service.store import StoreRefusedError, StoreSchemaError
 
-    serve(host=args.host, port=args.port, no_auth=args.no_auth, workers=args.workers)
+    try:
+        serve(host=args.host, port=args.port, no_auth=args.no_auth, workers=args.workers)
+    except (StoreRefusedError, StoreSchemaError) as e:  # missing, foreign or newer store
+        console.error(f"refusing to start: {e}")
+        return EXIT_INPUT
     return EXIT_OK
 
 

@@ -39,7 +39,13 @@ from certify.errors import CanceledError, ConvergenceWarning, TimedOutError
 from service import leases
 from service.errors import WorkerLostError
 from service.problems import problem_for
-from service.store import JobRecord, Store, StoreUnavailableError, open_store
+from service.store import (
+    JobRecord,
+    Store,
+    StoreRefusedError,
+    StoreUnavailableError,
+    open_store,
+)
 
 logger = logging.getLogger("service.jobs")
 
@@ -132,7 +138,10 @@ def _store(url: str, pool_size: int) -> Store:
     """One store per worker process and URL (a PostgreSQL store keeps a connection pool)."""
     with _STORES_LOCK:
         if url not in _STORES:
-            _STORES[url] = open_store(url, pool_size=pool_size)
+            try:  # never a new one: a store gone under the service is unavailable, not empty
+                _STORES[url] = open_store(url, pool_size=pool_size, create=False)
+            except StoreRefusedError as e:
+                raise StoreUnavailableError(str(e)) from e
         return _STORES[url]
 
 

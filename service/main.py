@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
+import stat
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
@@ -36,7 +39,7 @@ from service.routes import certificates, jobs, meta, reports, verify
 from service.routes import certify as certify_routes
 from service.schemas import EnvelopePublic
 from service.settings import InsecureSettingsError, ServiceSettings
-from service.store import JobRecord, open_store
+from service.store import JobRecord, open_service_store
 from service.workers import ProcessJobExecutor
 
 logger = logging.getLogger("service")
@@ -93,6 +96,19 @@ def _openapi(app: FastAPI) -> Any:
     return build
 
 
+def private_dir(path: Path) -> None:
+    """The data directory: created 0700 (it holds every tenant's jobs and the keys); an
+    existing one that others may read is left as it is, with a warning."""
+    if not path.exists():
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(path, 0o700)
+    elif stat.S_IMODE(path.stat().st_mode) & 0o077:
+        logger.warning(
+            "the data directory is readable by other users; chmod 700 it",
+            extra={"data_dir": str(path)},
+        )
+
+
 def create_app(
     settings: ServiceSettings | None = None,
     *,
@@ -108,9 +124,11 @@ def create_app(
     )
     from certify.keys import load_keyring
 
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    private_dir(settings.data_dir)
     keyring = load_keyring(settings.signing_key, settings.data_dir)
-    store = open_store(settings.store_url(), pool_size=settings.database_pool_size)
+    store = open_service_store(
+        settings.store_url(), settings.data_dir, pool_size=settings.database_pool_size
+    )
     limits = settings.limits()
     metrics = ServiceMetrics(store.counts)
 

@@ -47,6 +47,7 @@ from service.errors import (
     StoreUnavailableError,
     UnsupportedMediaTypeError,
 )
+from service.health import UnhealthyError
 
 __all__ = [
     "PROBLEM_JSON",
@@ -126,6 +127,7 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (IdempotencyConflictError, 422, "idempotency-conflict", "Idempotency-Key reused"),
     (JobFinishedError, 409, "job-finished", "The job has already finished"),
     (StoreUnavailableError, 503, "store-unavailable", "The job store is unavailable"),
+    (UnhealthyError, 503, "unhealthy", "The service cannot work right now"),
 )
 
 # Messages of these may carry server paths or internals: the body gets a fixed text instead.
@@ -175,8 +177,10 @@ def problem_for(exc: BaseException) -> Problem:
     if isinstance(exc, QueueFullError):
         headers["Retry-After"] = str(exc.retry_after)
         extra = {"retry_after": exc.retry_after, "pending": exc.pending, "limit": exc.limit}
-    if isinstance(exc, StoreUnavailableError):
+    if isinstance(exc, StoreUnavailableError | UnhealthyError):
         headers["Retry-After"] = "5"
+    if isinstance(exc, UnhealthyError):
+        extra = {"checks": dict(exc.report.failures)}
     if isinstance(exc, (TimedOutError, CanceledError)) and exc.stage is not None:
         extra = {"stage": exc.stage}
     for cls, status, slug, title in _TABLE:

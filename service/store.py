@@ -24,20 +24,30 @@ Guarantees, on both backends:
   transaction (``BEGIN IMMEDIATE``; on PostgreSQL a transaction-level advisory lock), so they
   hold across replicas too.
 - A driver error that means "the store cannot be used right now" (connection refused, server
-  shut down, database locked or read-only, disk full or I/O error) is raised as
-  :class:`StoreUnavailableError` (HTTP 503); anything else is a bug and propagates as is.
+  shut down, database locked or read-only, disk full or I/O error, the SQLite file deleted) is
+  raised as :class:`StoreUnavailableError` (HTTP 503); anything else is a bug and propagates as
+  is. :meth:`Store.probe` makes a real (tiny) write, for health checks.
+- **No silent fresh start.** A store that is empty where one was expected (``create=False``;
+  the service passes it when its data directory records that it created one, see
+  :func:`open_service_store`) is refused with :class:`StoreMissingError`; a database holding
+  tables of something else, or a file that is no SQLite database, with
+  :class:`StoreForeignError`. A running store is never re-created: a deleted SQLite file makes
+  every call unavailable (503) until it is restored.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
+import time
 import uuid
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from functools import cache
+from pathlib import Path
 from typing import Any, Literal, Protocol
 from urllib.parse import urlsplit, urlunsplit
 
@@ -64,6 +74,22 @@ class StoreConfigError(ServiceError, ValueError):
 
 class StoreSchemaError(RuntimeError):
     """The store was written by a newer version of this software."""
+
+
+class StoreRefusedError(ServiceError, RuntimeError):
+    """The store is in a state the service refuses to start on; the message names the fix."""
+
+
+class StoreMissingError(StoreRefusedError):
+    """The store is missing or empty, but jobs were expected in it (it existed before)."""
+
+
+class StoreForeignError(StoreRefusedError):
+    """The database (or file) is not a funnel-certify store: it holds something else."""
+
+
+#: Tables of this software's schema (any backend); a version-0 store holding others is foreign.
+OWN_TABLES = frozenset({"jobs", "certificates", "certify_schema", "sqlite_sequence"})
 
 
 # --------------------------------------------------------------------------------------------
@@ -217,6 +243,10 @@ class Store(ABC):
     @abstractmethod
     def _set_schema_version(self, db: Connection, version: int) -> None: ...
 
+    def _tables(self, db: Connection) -> set[str]:
+        """Names of the tables the database holds (to tell a foreign database from ours)."""
+        return set()
+
     def _adopt(self, db: Connection, version: int) -> int:
         """The version of this schema that a store recorded as ``version`` has (a backend
         that once numbered its schema differently brings such a store in line here)."""
@@ -244,10 +274,13 @@ class Store(ABC):
         ).fetchone()
         return _job(row) if row else None
 
-    def _migrate(self) -> None:
-        """Bring the schema to SCHEMA_VERSION (one transaction; concurrent openers wait)."""
+    def _migrate(self, create: bool = True) -> None:
+        """Bring the schema to SCHEMA_VERSION (one transaction; concurrent openers wait).
+        An empty store is created only with ``create``; a foreign one is refused."""
         with self._write(serialize=True) as db:
             stored = self._schema_version(db)
+            if stored == 0:
+                self._refuse_unexpected(db, create)
             version = self._adopt(db, stored)
             if version > SCHEMA_VERSION:
                 raise StoreSchemaError(
@@ -263,6 +296,30 @@ class Store(ABC):
                     "store schema migrated",
                     extra={"from_version": stored, "to_version": SCHEMA_VERSION},
                 )
+
+    def _refuse_unexpected(self, db: Connection, create: bool) -> None:
+        """A store without a schema version: ours before versioning, empty, or foreign."""
+        tables = self._tables(db)
+        foreign = sorted(tables - OWN_TABLES)
+        if foreign:
+            shown = ", ".join(foreign[:5]) + (" ..." if len(foreign) > 5 else "")
+            raise StoreForeignError(
+                f"{self.display_url} is not a funnel-certify store: it holds other tables "
+                f"({shown}); point CERTIFY_DATABASE_URL at the service's own database"
+            )
+        if not create and not (tables & {"jobs", "certificates"}):
+            raise StoreMissingError(
+                f"the store {self.display_url} is empty, but this service created one there "
+                "before: its jobs and certificates are gone. Restore the database from a "
+                "backup (or point CERTIFY_DATABASE_URL at it); to start over with an empty "
+                f"store on purpose, delete {MARKER} in CERTIFY_DATA_DIR"
+            )
+
+    def probe(self) -> None:
+        """A real write, committed: raises StoreUnavailableError where the store can be read
+        but not written (read-only file or database, disk full, I/O error)."""
+        with self._write(durable=False) as db:
+            self._set_schema_version(db, self._schema_version(db))
 
     # -- create, read ---------------------------------------------------------------------
 
@@ -684,13 +741,42 @@ def redact_url(url: str) -> str:
     return urlunsplit(parts._replace(netloc=f"{parts.username}:***@{host}"))
 
 
-def open_store(url: str, *, pool_size: int = 10, connect_timeout_s: float = 30.0) -> Store:
+def open_store(
+    url: str, *, pool_size: int = 10, connect_timeout_s: float = 30.0, create: bool = True
+) -> Store:
     """The store at ``url`` (``sqlite:///PATH`` or ``postgresql://...``), migrated to the
-    current schema. ``pool_size``: most connections a PostgreSQL store keeps open."""
+    current schema. ``pool_size``: most connections a PostgreSQL store keeps open.
+    ``create=False``: an absent or empty store is refused (StoreMissingError), not created."""
     if store_kind(url) == "sqlite":
         from service.store_sqlite import SqliteStore
 
-        return SqliteStore(url[len(_SQLITE_PREFIX) :])
+        return SqliteStore(url[len(_SQLITE_PREFIX) :], create=create)
     from service.store_postgres import PostgresStore
 
-    return PostgresStore(url, pool_size=pool_size, connect_timeout_s=connect_timeout_s)
+    return PostgresStore(
+        url, pool_size=pool_size, connect_timeout_s=connect_timeout_s, create=create
+    )
+
+
+#: The file in CERTIFY_DATA_DIR that records the store this service created (JSON).
+MARKER = "store.json"
+
+
+def open_service_store(url: str, data_dir: Path, *, pool_size: int = 10) -> Store:
+    """The service's store: created on first use and recorded in ``data_dir/store.json``;
+    once recorded, an absent or empty store at the same URL is refused (StoreMissingError)
+    rather than silently created empty — jobs answered 202 were in it."""
+    marker = Path(data_dir) / MARKER
+    shown = redact_url(url)
+    try:
+        recorded = json.loads(marker.read_text(encoding="utf-8")).get("url")
+    except (OSError, ValueError, AttributeError):
+        recorded = None
+    store = open_store(url, pool_size=pool_size, create=recorded != shown)
+    if recorded != shown:
+        record = {"url": shown, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        tmp = marker.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record) + "\n", encoding="utf-8")
+        os.chmod(tmp, 0o600)
+        os.replace(tmp, marker)
+    return store

@@ -130,6 +130,7 @@ class PostgresStore(Store):
         pool_size: int = 10,
         timeout_s: float = 5.0,
         connect_timeout_s: float = 30.0,
+        create: bool = True,
     ) -> None:
         if _IMPORT_ERROR is not None:
             raise StoreConfigError(
@@ -156,7 +157,7 @@ class PostgresStore(Store):
         self._pool.open(wait=False)
         try:
             self._wait_for_server(connect_timeout_s)
-            self._migrate()
+            self._migrate(create)
         except BaseException:
             self._pool.close()
             raise
@@ -208,6 +209,13 @@ class PostgresStore(Store):
         self, *, durable: bool = True, serialize: bool = False
     ) -> AbstractContextManager[Connection]:
         return self._transaction(durable=durable, serialize=serialize)
+
+    def _tables(self, db: Connection) -> set[str]:
+        rows = db.execute(
+            "SELECT table_name FROM information_schema.tables WHERE table_schema = "
+            "current_schema() AND table_type = 'BASE TABLE'"
+        ).fetchall()
+        return {r[0] for r in rows}
 
     def _schema_version(self, db: Connection) -> int:
         db.execute("CREATE TABLE IF NOT EXISTS certify_schema (version INTEGER NOT NULL)")

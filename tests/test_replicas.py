@@ -233,7 +233,8 @@ def test_a_store_outage_longer_than_the_lease_ends_in_a_rerun(tmp_path, signing_
             t_down = time.monotonic()
             health = httpx.get(f"{svc.url}/healthz", timeout=30)  # waits for a connection
             assert health.status_code == 503, health.text
-            assert health.json()["error"] == "StoreUnavailableError"
+            assert health.json()["error"] == "UnhealthyError"
+            assert {"store_read", "store_write"} <= set(health.json()["checks"])
             time.sleep(max(0.0, 2 * 2.0 - (time.monotonic() - t_down)))
             pg.start_server()
             job = wait_done(svc.url, job_id, token=ALICE, timeout=120)

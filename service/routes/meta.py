@@ -7,8 +7,10 @@ from fastapi.responses import JSONResponse
 
 from certify import __version__
 from service.deps import State
+from service.health import UnhealthyError, check_health
 from service.metrics import CONTENT_TYPE
-from service.schemas import HealthPublic, JWKSPublic
+from service.problems import PROBLEM_JSON
+from service.schemas import HealthPublic, JWKSPublic, ProblemPublic
 
 router = APIRouter(tags=["service"])
 
@@ -19,9 +21,18 @@ def keys(state: State) -> JSONResponse:
     return JSONResponse(state.keyring.jwks(), headers={"Cache-Control": "public, max-age=300"})
 
 
-@router.get("/healthz", response_model=HealthPublic, summary="Liveness")
+@router.get(
+    "/healthz",
+    response_model=HealthPublic,
+    responses={503: {"model": ProblemPublic, "content": {PROBLEM_JSON: {}}}},
+    summary="Health: the store can be read and written, and the data directory written",
+)
 def healthz(state: State) -> dict:
-    state.store.ping()
+    """200 when the service can work; 503 (``checks`` says which failed) when the store cannot
+    be read or written or the data directory cannot be written."""
+    report = check_health(state.store, state.settings.data_dir)
+    if not report.ok:
+        raise UnhealthyError(report)
     return {
         "status": "ok",
         "version": __version__,

@@ -16,7 +16,7 @@ simulation of a slow funnel) a run is started and, once the stage has run for a 
 Prints, per stage, every latency and the worst one (goal: ≤ 2 s everywhere).
 
     .venv/bin/python benchmarks/cancel_latency.py                  # both paths, N = 5000 fit
-    .venv/bin/python benchmarks/cancel_latency.py --quick          # N = 2000, one offset
+    .venv/bin/python benchmarks/cancel_latency.py --quick          # library, fit and simulate
     .venv/bin/python benchmarks/cancel_latency.py --mode service --stages fit simulate
 """
 
@@ -175,7 +175,9 @@ def main() -> None:
     ap.add_argument("--no-timeouts", action="store_true", help="skip the time-limit runs")
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
-    offsets, fit_n = ([1.1], 2000) if a.quick else (a.offsets, a.fit_n)
+    offsets, fit_n = ([0.5], 1000) if a.quick else (a.offsets, a.fit_n)
+    if a.quick:
+        a.mode, a.stages, a.no_timeouts = "library", ["fit", "simulate"], True
     runs: list[tuple[str, Callable[[], dict[str, float]]]] = []
     if a.mode in ("library", "both"):
         runs.append(("library", lambda: run_library(a.stages, offsets, fit_n)))

@@ -11,13 +11,16 @@ import scipy.optimize
 from numpy.typing import NDArray
 
 from certify.deadline import Poll
-from certify.gp import BLOCK, GPModel, GPPosterior
+from certify.gp import GPModel, GPPosterior
 from certify.grid import grid_points
 
 Array = NDArray[np.float64]
 
 #: Points of the σ̄ scan grid (product over axes), before local polishing.
 SCAN_POINTS = 20_000
+#: Points per block of the scan (a stop poll between blocks: about 0.2 s each at N = 3000).
+#: σ at a point does not depend on the block it is computed in (measured bitwise equal).
+SCAN_BLOCK = 512
 #: Number of best scan points polished by bounded L-BFGS-B.
 POLISH_STARTS = 8
 
@@ -53,9 +56,9 @@ def sigma_bar(
     counts = (G,) * n
     P = grid_points(box, counts)
     var = np.empty(len(P))
-    for a in range(0, len(P), BLOCK):  # the blocks of GPPosterior.var: the same numbers
+    for a in range(0, len(P), SCAN_BLOCK):
         poll()
-        var[a : a + BLOCK] = post.var(P[a : a + BLOCK])
+        var[a : a + SCAN_BLOCK] = post.var(P[a : a + SCAN_BLOCK])
     order = np.argsort(var)[::-1]
     starts = [P[j] for j in order[:POLISH_STARTS]]
     starts += [np.array(c) for c in itertools.islice(itertools.product(*box), 2 ** min(n, 4))]

@@ -31,11 +31,13 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
+from certify.arrays import polled_dot
 from certify.gp import GPPosterior
 
 Array = NDArray[np.float64]
@@ -130,18 +132,24 @@ class _Solver:
                 post.noise_std**2 + post.jitter
             ) * np.eye(N, dtype=LD)
 
-    def solve(self, B: NDArray[np.longdouble]) -> NDArray[np.longdouble]:
+    def solve(
+        self, B: NDArray[np.longdouble], check: Callable[[], None] | None = None
+    ) -> NDArray[np.longdouble]:
         x = scipy.linalg.cho_solve((self.post.L, True), B.astype(np.float64)).astype(LD)
         if self.extended:
-            r = B - np.dot(self.Ky, x)
+            r = B - polled_dot(self.Ky, x, check)  # the long-double product: seconds
             x = x + scipy.linalg.cho_solve((self.post.L, True), r.astype(np.float64))
         return x
 
 
 def posterior_covariance(
-    post: GPPosterior, points: Array, precision: str = "auto"
+    post: GPPosterior,
+    points: Array,
+    precision: str = "auto",
+    check: Callable[[], None] | None = None,
 ) -> tuple[NDArray[np.longdouble], str]:
-    """Cov(J(x)) at every point, (P, m, m), and the precision used ('extended'|'float64')."""
+    """Cov(J(x)) at every point, (P, m, m), and the precision used ('extended'|'float64').
+    ``check`` (a stop poll) runs inside the long-double products."""
     points = np.atleast_2d(np.asarray(points, dtype=float))
     n = points.shape[1]
     m = len(orders(n))
@@ -158,7 +166,7 @@ def posterior_covariance(
         P = np.asarray(points[a : a + BLOCK], dtype=LD)
         D = kernel_derivatives(P, solver.X, post)  # (b, m, N)
         b = len(P)
-        V = solver.solve(D.reshape(b * m, N).T).T.reshape(b, m, N)  # K_y⁻¹ D_b
+        V = solver.solve(D.reshape(b * m, N).T, check).T.reshape(b, m, N)  # K_y⁻¹ D_b
         out[a : a + b] = prior[None] - np.einsum("bin,bjn->bij", D, V)
     return out, "extended" if extended else "float64"
 
@@ -187,11 +195,14 @@ def normalization(SJ: NDArray[np.longdouble], n: int) -> NDArray[np.longdouble]:
 
 
 def normalized_covariance(
-    post: GPPosterior, points: Array, precision: str = "auto"
+    post: GPPosterior,
+    points: Array,
+    precision: str = "auto",
+    check: Callable[[], None] | None = None,
 ) -> tuple[Array, str]:
     """Cov(G(x)) = A Cov(J) Aᵀ at every point, (P, m, m) in float64, and the precision used."""
     points = np.atleast_2d(np.asarray(points, dtype=float))
-    SJ, used = posterior_covariance(post, points, precision)
+    SJ, used = posterior_covariance(post, points, precision, check)
     A = normalization(SJ, points.shape[1])
     SG = np.einsum("pik,pkl,pjl->pij", A, SJ, A)
     SG = 0.5 * (SG + np.swapaxes(SG, 1, 2))

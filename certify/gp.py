@@ -72,13 +72,15 @@ def _blocks(M: int) -> Iterator[slice]:
         yield slice(start, min(start + BLOCK, M))
 
 
-def cholesky_with_jitter(K: Array, scale: float) -> tuple[Array, float]:
+def cholesky_with_jitter(K: Array, scale: float, check: Check | None = None) -> tuple[Array, float]:
     """Lower Cholesky factor of ``K + jitter I`` with the smallest jitter of the ladder that works.
 
     ``scale`` is the signal variance, the unit of the jitter. Returns (L, jitter). Raises
-    ModelError when even the largest jitter fails.
+    ModelError when even the largest jitter fails. ``check`` (a stop poll) runs before each try.
     """
     for rel in JITTER_LADDER:
+        if check is not None:
+            check()
         jitter = rel * scale
         try:
             L = scipy.linalg.cholesky(K + jitter * np.eye(len(K)), lower=True, check_finite=True)
@@ -126,12 +128,17 @@ def log_marginal_likelihood(
         return Dsq[j] if Dsq is not None else (X[:, j, None] - X[None, :, j]) ** 2
 
     l2 = np.asarray(hyper.lengthscales) ** 2
-    r2 = sum(dsq(j) / l2[j] for j in range(X.shape[1]))
+    r2: Array | int = 0
+    for j in range(X.shape[1]):  # the same sum as sum(...), with a poll per input
+        poll()
+        r2 = r2 + dsq(j) / l2[j]
+    poll()
     K = hyper.signal_std**2 * np.exp(-0.5 * r2)  # R&W eq. 5.1
+    poll()
     Ky = K + noise_std**2 * np.eye(N)
     poll()
     try:
-        L, _ = cholesky_with_jitter(Ky, hyper.signal_std**2)
+        L, _ = cholesky_with_jitter(Ky, hyper.signal_std**2, check)
     except ModelError:
         return -np.inf, np.zeros_like(theta)
     poll()
@@ -139,12 +146,15 @@ def log_marginal_likelihood(
     lml = (
         -0.5 * y @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * N * np.log(2 * np.pi)
     )  # R&W Alg. 2.1, line 7 (eq. 2.30)
+    poll()
     Kinv, info = scipy.linalg.lapack.dpotri(L, lower=1)  # (K + σ²I)⁻¹ from its factor
     if info != 0:
         return -np.inf, np.zeros_like(theta)
     poll()
     Kinv = np.tril(Kinv) + np.tril(Kinv, -1).T
+    poll()
     WK = (np.outer(alpha, alpha) - Kinv) * K  # (ααᵀ − K⁻¹) ∘ K, R&W eq. 5.9
+    poll()
     grad = np.empty_like(theta)
     grad[0] = np.sum(WK)  # ∂K/∂log s = 2K: ½ tr(W · 2K)
     for j in range(X.shape[1]):
@@ -168,12 +178,19 @@ class GPPosterior:
     log_marginal_likelihood: float
 
     @classmethod
-    def condition(cls, X: Array, y: Array, hyper: Hyperparameters, noise_std: float) -> GPPosterior:
+    def condition(
+        cls,
+        X: Array,
+        y: Array,
+        hyper: Hyperparameters,
+        noise_std: float,
+        check: Check | None = None,
+    ) -> GPPosterior:
         X = np.ascontiguousarray(X, dtype=float)
         y = np.ascontiguousarray(y, dtype=float)
         N = len(X)
         Ky = se_ard(X, X, hyper) + noise_std**2 * np.eye(N)
-        L, jitter = cholesky_with_jitter(Ky, hyper.signal_std**2)
+        L, jitter = cholesky_with_jitter(Ky, hyper.signal_std**2, check)
         alpha = scipy.linalg.cho_solve((L, True), y)  # R&W Alg. 2.1, line 3
         lml = float(-0.5 * y @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * N * np.log(2 * np.pi))
         for a in (X, y, L, alpha):
@@ -400,7 +417,7 @@ def fit_model_with_reports(
         else:
             r = FitReport(hyperparameters[i], np.nan, 0, (False,) * (X.shape[1] + 1), False)
         poll()
-        post = GPPosterior.condition(X, Y[:, i], r.hyper, noise_std)
+        post = GPPosterior.condition(X, Y[:, i], r.hyper, noise_std, check)
         poll()
         # The reported LML is the one of the posterior actually used (with its jitter, if any).
         reports.append(dataclasses.replace(r, log_marginal_likelihood=post.log_marginal_likelihood))

@@ -425,7 +425,7 @@ def exceedance_bound(
             for a in range(0, len(x), NODE_BLOCK):
                 if check is not None:
                     check()
-                SG, used = normalized_covariance(post, x[a : a + NODE_BLOCK], precision)
+                SG, used = normalized_covariance(post, x[a : a + NODE_BLOCK], precision, check)
                 law = stratum_law(SG, st, n)
                 wp = w[a : a + NODE_BLOCK] * law.density
                 val += wp @ h_values(law, t)

@@ -58,6 +58,7 @@ import scipy.special
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_info, threadpool_limits
 
+from certify.arrays import polled_dot
 from certify.deadline import Poll, relay
 from certify.errors import ArgumentError, CanceledError, ModelError
 from certify.gp import GPModel, GPPosterior, se_ard
@@ -138,7 +139,8 @@ class _ExtendedCovariance:
 
     precision = "extended"
 
-    def __init__(self, post: GPPosterior, points: Array):
+    def __init__(self, post: GPPosterior, points: Array, check: Poll | None = None):
+        self.check = check
         l = np.asarray(post.hyper.lengthscales, dtype=LD)
         self.s2 = LD(post.hyper.signal_std) ** 2
         Xl = np.asarray(post.X, dtype=LD) / l
@@ -156,7 +158,7 @@ class _ExtendedCovariance:
     def _solve(self, B: NDArray[np.longdouble]) -> NDArray[np.longdouble]:
         x = scipy.linalg.cho_solve((self.L, True), B.astype(np.float64)).astype(LD)
         for _ in range(REFINEMENT_STEPS):
-            r = B - np.dot(self.Ky, x)
+            r = B - polled_dot(self.Ky, x, self.check)  # long double: seconds at N ~ 10²
             x = x + scipy.linalg.cho_solve((self.L, True), r.astype(np.float64))
         return x
 
@@ -182,14 +184,14 @@ class _Float64Covariance:
         return se_ard(self.P, self.P[p : p + 1], self.post.hyper)[:, 0] - self.V.T @ self.V[:, p]
 
 
-def _covariance(post: GPPosterior, points: Array, precision: str):
+def _covariance(post: GPPosterior, points: Array, precision: str, check: Poll | None = None):
     if precision not in ("auto", "extended", "float64"):
         raise ValueError("precision must be 'auto', 'extended' or 'float64'")
     work = len(points) * len(post.X) ** 2
     if precision == "extended" or (
         precision == "auto" and HAS_EXTENDED and work <= EXTENDED_WORK_LIMIT
     ):
-        return _ExtendedCovariance(post, points)
+        return _ExtendedCovariance(post, points, check)
     return _Float64Covariance(post, points)
 
 
@@ -298,7 +300,7 @@ def factor_correlation(
     t0 = time.perf_counter()
     points = np.asarray(points, dtype=float)
     M = len(points)
-    cov = _covariance(post, points, precision)
+    cov = _covariance(post, points, precision, check)
     var = cov.var
     if not np.all(var > 0):
         j = int(np.argmin(var))

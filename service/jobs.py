@@ -499,6 +499,9 @@ class JobManager:
                 )
         except StoreUnavailableError:
             logger.warning("store unavailable at start; dead replicas' jobs wait for their lease")
+        start = getattr(self.executor, "start", None)
+        if start is not None:
+            start()  # warm workers before the first job
         for target, name in (
             (self._dispatch, "certify-dispatch"),
             (self._renew, "certify-lease"),

@@ -21,6 +21,7 @@ outcome, and notices a process that died. Compared with a ``ProcessPoolExecutor`
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import logging
@@ -146,13 +147,25 @@ class ProcessJobExecutor:
         self._wake_r, self._wake_w = self._ctx.Pipe(duplex=False)
         self._closing = False
         self._close_by = 0.0
-        self._thread = threading.Thread(target=self._supervise, name="certify-workers")
-        self._thread.daemon = True
-        self._thread.start()
+        self._thread: threading.Thread | None = None
 
     # -- the JobExecutor interface ----------------------------------------------------------
 
+    def start(self) -> None:
+        """Start the supervisor and the worker processes (idempotent; ``submit`` does it too):
+        the job manager calls it when the service starts, so the first job finds warm workers.
+        An executor never started never spawns anything."""
+        with self._lock:
+            if self._thread is not None or self._closing:
+                return
+            self._thread = threading.Thread(target=self._supervise, name="certify-workers")
+            self._thread.daemon = True
+            self._thread.start()
+        # multiprocessing joins live non-daemonic children at exit: end them first
+        atexit.register(self.shutdown, 0.0)
+
     def submit(self, task: JobTask) -> Future[JobOutcome]:
+        self.start()
         future: Future[JobOutcome] = Future()
         with self._lock:
             if self._closing:
@@ -196,13 +209,19 @@ class ProcessJobExecutor:
         them), wait up to ``grace_s`` seconds, kill what is left, and end the processes."""
         self._stop.set()
         with self._lock:
+            already = self._closing
             self._closing = True
-            self._close_by = time.monotonic() + grace_s
+            if not already:
+                self._close_by = time.monotonic() + grace_s
             pending, self._pending = list(self._pending), deque()
+            thread = self._thread
         for _, future in pending:
             future.cancel()
         self._wake()
-        self._thread.join()
+        if thread is not None:
+            thread.join()
+        if not already:
+            atexit.unregister(self.shutdown)
 
     # -- supervisor thread ------------------------------------------------------------------
 

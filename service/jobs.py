@@ -612,11 +612,17 @@ class JobManager:
             return
         kill = getattr(self.executor, "kill", None)
         run.killed = True
-        if kill is None or not kill(key[0], key[1], run.told[0]):
-            logger.error(
-                "a run that was told to stop goes on, and this executor cannot kill it",
-                extra={"job_id": key[0], "attempt": key[1], "reason": run.told[0]},
-            )
+        if kill is not None and kill(key[0], key[1], run.told[0]):
+            return
+        # A thread or a Dask task cannot be killed: the job is recorded all the same (the
+        # run's later writes are fenced out), so it never stays `running` for ever.
+        logger.error(
+            "a run that was told to stop goes on, and this executor cannot kill it",
+            extra={"job_id": key[0], "attempt": key[1], "reason": run.told[0]},
+        )
+        outcome = self._killed(key[0], key[1], run.told[0], how="abandoned")
+        if outcome.status != "superseded":
+            self.on_finished(outcome)
 
     def _running_since(self, key: tuple[str, int], run: _Run) -> float | None:
         """When the run began: the executor knows (a worker process may take seconds to
@@ -624,26 +630,28 @@ class JobManager:
         since = getattr(self.executor, "running_since", None)
         return run.started if since is None else since(*key)
 
-    def _killed(self, job: JobRecord, reason: str) -> JobOutcome:
-        """Record the job of a run the manager killed (``reason``: why it had to stop)."""
+    def _killed(self, job_id: str, attempt: int, reason: str, how: str = "killed") -> JobOutcome:
+        """Record the job of a run the manager stopped by force (``reason``: why it had to
+        stop; ``how``: ``killed``, or ``abandoned`` where the executor cannot kill)."""
         status: Literal["failed", "canceled"]
+        what = "its worker was killed" if how == "killed" else "it was abandoned, still running"
         if reason == "timed out":
-            current = self.store.get_job(job.id)
+            current = self.store.get_job(job_id)
             stage = (current.stage if current is not None else None) or "start"
             problem = problem_for(TimedOutError(stage, self.job_timeout_s)).to_dict(
-                f"/jobs/{job.id}"
+                f"/jobs/{job_id}"
             )
-            problem["detail"] += " (the run did not stop by itself; its worker was killed)"
+            problem["detail"] += f" (the run did not stop by itself; {what})"
             status = "failed"
         elif reason == "canceled":
-            problem = problem_for(CanceledError()).to_dict(f"/jobs/{job.id}")
-            problem["detail"] = canceled_detail(None) + "; its worker was killed to stop it"
+            problem = problem_for(CanceledError()).to_dict(f"/jobs/{job_id}")
+            problem["detail"] = canceled_detail(None) + f"; the run did not stop by itself: {what}"
             status = "canceled"
         else:  # deleted, superseded, expired: nothing of this run may be written
-            return JobOutcome(job.id, job.attempt, "superseded")
-        logger.warning(f"job {status}: its worker was killed", extra={"job_id": job.id})
-        written = self.store.finish_unsuccessful(job.id, job.attempt, status, problem)
-        return JobOutcome(job.id, job.attempt, status if written else "superseded")
+            return JobOutcome(job_id, attempt, "superseded")
+        logger.warning(f"job {status}: {what}", extra={"job_id": job_id})
+        written = self.store.finish_unsuccessful(job_id, attempt, status, problem)
+        return JobOutcome(job_id, attempt, status if written else "superseded")
 
     def _finished(self, job: JobRecord, future: Future[JobOutcome]) -> None:
         with self._flight:
@@ -653,7 +661,7 @@ class JobManager:
         exc = future.exception()
         if isinstance(exc, WorkerLostError) and exc.killed is not None:
             try:
-                outcome = self._killed(job, exc.killed)
+                outcome = self._killed(job.id, job.attempt, exc.killed)
             except StoreUnavailableError:
                 logger.error("kill not recorded; the job is re-run", extra={"job_id": job.id})
                 outcome = JobOutcome(job.id, job.attempt, "superseded")

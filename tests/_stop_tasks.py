@@ -17,7 +17,7 @@ def polling_task(stop: Callable[[], None], seconds: float) -> str:
 
 def stuck_or_quick(spec, *, signer, progress, cancel, limits, **_):  # type: ignore[no-untyped-def]
     """A pipeline for service tests: ``montecarlo.seed`` 1 hangs and never polls (a stuck
-    run), any other seed returns a small signed statement at once."""
+    run), 3 sleeps 4 s without polling, any other seed returns a small signed statement."""
     from types import SimpleNamespace
 
     from certify import attest
@@ -28,6 +28,8 @@ def stuck_or_quick(spec, *, signer, progress, cancel, limits, **_):  # type: ign
     if problem.montecarlo.seed == 1:
         while True:
             time.sleep(3600)  # deaf to cancel, delete and the time limit
+    if problem.montecarlo.seed == 3:
+        time.sleep(4.0)  # deaf for a while, then done (its result must be fenced out)
     statement = attest.build_statement(
         data=problem.data.source, spec=problem.spec, predicate={"quick": True}
     )

@@ -85,6 +85,36 @@ def test_a_deaf_run_is_killed_and_the_single_worker_goes_on(tmp_path) -> None:
         )
 
 
+def test_a_deaf_run_in_a_thread_is_recorded_timed_out_and_its_late_result_fenced(tmp_path):
+    """A thread cannot be killed: past its limit and the grace, the job is recorded failed
+    (timed out, "abandoned") all the same, and the result the run brings later is discarded."""
+    from _stop_tasks import stuck_or_quick
+
+    from service.jobs import ThreadJobExecutor
+
+    key = tmp_path / "k.pem"
+    write_keypair(key, generate_private_key())
+    settings = ServiceSettings(
+        data_dir=tmp_path / "data", signing_key=key, api_tokens=f"admin:{TOKEN}",
+        executor="thread", job_timeout=1.0, stop_grace_s=0.5, progress_interval_s=0.05,
+    )  # fmt: skip
+    app = create_app(settings, executor=ThreadJobExecutor(1), certify_fn=stuck_or_quick)
+    with TestClient(app) as c:
+        get = lambda path: c.get(path, headers=H)  # noqa: E731
+        job_id = c.post("/certify", json=tiny(3), headers=H).json()["id"]
+        t0 = time.monotonic()
+        job = wait(get, job_id, 30)
+        assert time.monotonic() - t0 < 3.5  # recorded before the run itself ends (4 s)
+        assert job["status"] == "failed" and "abandoned" in job["error"]["detail"], job
+        time.sleep(4.5)  # the run ends and tries to write its certificate
+        job = get(f"/jobs/{job_id}").json()
+        assert job["status"] == "failed" and job["certificate_url"] is None, job
+        assert (
+            wait(get, c.post("/certify", json=tiny(0), headers=H).json()["id"], 30)["status"]
+            == "succeeded"
+        )
+
+
 @pytest.mark.slow
 def test_the_real_pipeline_stops_on_cancel_and_at_its_time_limit(tmp_path) -> None:
     """certify serve: cancel in the middle of a GP fit at N = 1000 (L-BFGS-B) and in the

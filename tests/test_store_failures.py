@@ -176,7 +176,8 @@ def _can_make_unwritable(tmp: Path) -> bool:
 def test_an_unwritable_store_mid_job_ends_in_a_rerun_and_healthz_says_so(tmp_path) -> None:
     """The real server on SQLite; the database file and data directory are made unwritable for
     longer than the lease in the middle of the Monte-Carlo stage. Meanwhile /healthz is 503
-    (naming the failed checks); afterwards the job is re-run (attempt 2) to the same numbers."""
+    (naming the failed checks); afterwards the job is re-run (or its write retried) to the
+    same numbers, never left running."""
     if (shutil.which("chattr") is None and os.geteuid() == 0) or not _can_make_unwritable(tmp_path):
         pytest.skip("no way to make a file unwritable here (chattr +i or chmod)")
     from certify.pipeline import RunOptions, certify
@@ -211,7 +212,13 @@ def test_an_unwritable_store_mid_job_ends_in_a_rerun_and_healthz_says_so(tmp_pat
             assert time.monotonic() < deadline, f"job still {job['status']}: {job}"
             time.sleep(0.2)
         assert http.get("/healthz").status_code == 200
-        assert job["status"] == "succeeded" and job["attempts"] == 2, job
+        assert job["status"] == "succeeded", job
+        # re-run after its lease ran out (attempt 2) or, when the run was just finishing, its
+        # result write retried until the store came back (attempt 1): either way, said so
+        log = svc.log()
+        assert (job["attempts"] == 2 and "re-claiming a job whose lease expired" in log) or (
+            job["attempts"] == 1 and "retrying the write" in log
+        ), (job, log[-3000:])
         envelope = http.get(job["certificate_url"]).json()
     from certify import attest
 

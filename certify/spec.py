@@ -35,6 +35,7 @@ from certify.errors import ArgumentError, FieldProblem, SpecError
 from certify.gp import Hyperparameters
 
 __all__ = [
+    "DATASET_ID",
     "DEFAULT_CONFIDENCE",
     "DEFAULT_DECAY",
     "DEFAULT_REALIZATIONS",
@@ -45,6 +46,7 @@ __all__ = [
     "BetaBound",
     "BoundSpec",
     "DataSection",
+    "DataShape",
     "DataSpec",
     "FunnelSection",
     "FunnelSpec",
@@ -66,6 +68,7 @@ __all__ = [
     "SystemSpec",
     "ValidationSection",
     "ValidationSpec",
+    "data_shape",
     "default_grid",
     "load_spec_file",
     "parse_csv",
@@ -139,6 +142,11 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
+#: ``data.dataset``: the id of a dataset uploaded to the service, ``sha256:`` + the hex SHA-256
+#: of the RFC 8785 canonical JSON of its data object (= the certificate's subject digest).
+DATASET_ID = r"^sha256:[0-9a-f]{64}$"
+
+
 class DataSpec(_Model):
     x: list[list[Finite]] | None = None
     y: list[list[Finite]] | None = None
@@ -148,9 +156,19 @@ class DataSpec(_Model):
         None,
         description="CSV text with a header: x1..xn then y1..yn, or xdot1..xdotn and u1..um",
     )
+    dataset: str | None = Field(
+        None,
+        pattern=DATASET_ID,
+        description="the id of a dataset uploaded to the service (POST /datasets); the service "
+        "replaces it by that data when the spec is submitted",
+    )
 
     @model_validator(mode="after")
     def _one_form(self) -> DataSpec:
+        if self.dataset is not None:
+            if any(v is not None for v in (self.x, self.y, self.xdot, self.u, self.csv)):
+                raise ValueError("give either `dataset` (an uploaded dataset's id) or the data")
+            return self
         if self.y is not None and (self.xdot is not None or self.u is not None):
             raise ValueError("give `y`, or `xdot` and `u`, not both forms")
         has_xy = self.x is not None and self.y is not None and self.xdot is None
@@ -419,10 +437,10 @@ _FIXES = {
 }
 
 
-def _problems_from(err: ValidationError) -> list[FieldProblem]:
+def _problems_from(err: ValidationError, prefix: tuple[str, ...] = ()) -> list[FieldProblem]:
     problems = []
     for e in err.errors():
-        loc = [p for p in e["loc"] if not (isinstance(p, str) and "[" in p)]
+        loc = [*prefix, *(p for p in e["loc"] if not (isinstance(p, str) and "[" in p))]
         msg = e["msg"].removeprefix("Value error, ")
         fix = _FIXES.get(e["type"])
         problems.append(FieldProblem(_loc(loc), f"{msg}; fix: {fix}" if fix else msg))
@@ -518,7 +536,7 @@ def parse_csv(text: str) -> dict[str, list[list[float]]]:
     return out
 
 
-def _check_signable(obj: Mapping[str, Any]) -> None:
+def _check_signable(obj: Mapping[str, Any], field: str = "spec") -> None:
     """The spec and its data are digested as RFC 8785 JSON in the certificate: check now."""
     from certify.canonical import canonical_json
     from certify.errors import UnsignableValueError
@@ -527,7 +545,7 @@ def _check_signable(obj: Mapping[str, Any]) -> None:
         canonical_json(obj)
     except UnsignableValueError as e:
         raise SpecError(
-            FieldProblem("spec", f"cannot be written as canonical JSON (RFC 8785): {e}")
+            FieldProblem(field, f"cannot be written as canonical JSON (RFC 8785): {e}")
         ) from None
 
 
@@ -590,8 +608,19 @@ def _limit_rules(spec: Spec, n: int, N: int, m: int, grid: tuple[int, ...]) -> l
     ]
 
 
+#: Why ``data.dataset`` cannot be certified by the library alone (``certify run``).
+DATASET_NEEDS_SERVICE = (
+    "refers to a dataset uploaded to a certify service, which only that service can resolve "
+    "(it replaces the id by the data when the spec is submitted): certify through it with "
+    "`certify submit SPEC --server URL`, or put the data itself in `data` (x and y, x, xdot "
+    "and u, or csv)"
+)
+
+
 def _arrays(data: DataSpec) -> dict[str, list[list[float]] | None]:
     """The data arrays of either form (inline arrays or CSV text)."""
+    if data.dataset is not None:
+        raise SpecError(FieldProblem("data.dataset", DATASET_NEEDS_SERVICE))
     if data.csv is None:
         return {"x": data.x, "y": data.y, "xdot": data.xdot, "u": data.u}
     parsed = parse_csv(data.csv)
@@ -637,6 +666,29 @@ def _system(system: SystemSpec, n: int, problems: list[FieldProblem]) -> SystemS
     return SystemSection(g)
 
 
+def _outputs(
+    arrays: Mapping[str, list[list[float]] | None],
+    N: int,
+    n: int,
+    m: int | None,
+    problems: list[FieldProblem],
+) -> dict[str, Array]:
+    """data.y (N×n), or data.xdot (N×n) and data.u (N×m; m None: any one width) as arrays;
+    each array's problem is appended, and a malformed array is left out of the result."""
+    out: dict[str, Array] = {}
+    names = ("y",) if arrays["y"] is not None else ("xdot", "u")
+    for name in names:
+        cols = m if name == "u" else n
+        a, msg = _matrix(arrays[name] or [], f"data.{name}", cols)
+        if msg or len(a) != N:
+            problems.append(
+                FieldProblem(f"data.{name}", msg or f"has {len(a)} rows, data.x has {N}")
+            )
+        else:
+            out[name] = a
+    return out
+
+
 def _data(
     arrays: Mapping[str, list[list[float]] | None],
     x: Array,
@@ -646,19 +698,57 @@ def _data(
 ) -> DataSection:
     """y directly, or y = ẋ − g u (docs/method.md §1); every array has N rows."""
     N, n = x.shape
-    if arrays["y"] is not None:
-        y, msg = _matrix(arrays["y"], "data.y", n)
-        if msg or len(y) != N:
-            problems.append(FieldProblem("data.y", msg or f"has {len(y)} rows, data.x has {N}"))
-        return DataSection(x, np.asarray(y, dtype=float), source)
-    xdot, msg = _matrix(arrays["xdot"] or [], "data.xdot", n)
-    if msg or len(xdot) != N:
-        problems.append(FieldProblem("data.xdot", msg or f"has {len(xdot)} rows, data.x has {N}"))
-    u, msg2 = _matrix(arrays["u"] or [], "data.u", g.shape[1])
-    if msg2 or len(u) != N:
-        problems.append(FieldProblem("data.u", msg2 or f"has {len(u)} rows, data.x has {N}"))
-    y = xdot - u @ g.T if not (msg or msg2) and len(xdot) == len(u) == N else xdot
-    return DataSection(x, np.asarray(y, dtype=float), source)
+    parts = _outputs(arrays, N, n, g.shape[1], problems)
+    if "y" in parts:
+        return DataSection(x, parts["y"], source)
+    if "xdot" in parts and "u" in parts:
+        return DataSection(x, parts["xdot"] - parts["u"] @ g.T, source)
+    return DataSection(x, np.zeros((N, n)), source)  # a problem was appended
+
+
+@dataclass(frozen=True)
+class DataShape:
+    """What a ``data`` object holds, found from it alone (the service's ``POST /datasets``).
+
+    ``form``: how the outputs are given — ``"x_y"`` (y = f(x) + w itself) or ``"x_xdot_u"``
+    (y = ẋ − g u); ``encoding``: ``"json"`` (arrays) or ``"csv"`` (``data.csv`` text);
+    ``rows``: data rows N; ``n``: the state dimension; ``m``: input columns of the data (0 for
+    ``x_y``, whose data has none; the spec's ``system.g`` must then have m columns).
+    """
+
+    form: Literal["x_y", "x_xdot_u"]
+    rows: int
+    n: int
+    m: int
+    encoding: Literal["json", "csv"]
+
+
+def data_shape(data: Any) -> DataShape:
+    """Validate a spec's ``data`` object on its own and say what it holds.
+
+    Every data form a spec accepts is recognised here, in one place; the checks are those of
+    :func:`parse_spec` that need no other section (the ones against ``system.g``, ``sets`` and
+    the size limits come when a spec uses the data). Raises :class:`SpecError` listing every
+    problem, fields named ``data.*`` as in a spec. A ``data.dataset`` reference is no data:
+    it raises too (only the service resolves it).
+    """
+    if not isinstance(data, Mapping):
+        raise SpecError(FieldProblem("data", "must be a JSON object (e.g. with x and y)"))
+    try:
+        spec = DataSpec.model_validate(data)
+    except ValidationError as e:
+        raise SpecError(_problems_from(e, ("data",))) from None
+    _check_signable(data, "data")
+    arrays = _arrays(spec)
+    x = _inputs(arrays)
+    N, n = x.shape
+    problems: list[FieldProblem] = []
+    parts = _outputs(arrays, N, n, None, problems)
+    if problems:
+        raise SpecError(problems)
+    form: Literal["x_y", "x_xdot_u"] = "x_y" if "y" in parts else "x_xdot_u"
+    m = 0 if form == "x_y" else int(parts["u"].shape[1])
+    return DataShape(form, N, n, m, "csv" if spec.csv is not None else "json")
 
 
 def _sets(sets: SetsSpec, x: Array, problems: list[FieldProblem]) -> SetsSection:

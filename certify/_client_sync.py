@@ -15,17 +15,23 @@ from certify.sdk_core import (
     DEFAULT_TIMEOUT,
     Attempts,
     Certified,
+    DataLike,
+    DatasetInfo,
     JobInfo,
     Poll,
     ProgressFn,
     RetryPolicy,
     SpecLike,
     VerifyResult,
+    datasets_params,
     finished,
     headers_for,
+    inline_data,
     job_id_from_location,
     jobs_params,
+    load_data,
     load_spec,
+    refer_to,
     submit_headers,
     verified,
     verify_result,
@@ -176,6 +182,36 @@ class Client:
 
     def delete_job(self, job_id: str) -> None:
         self.request("DELETE", f"/jobs/{job_id}")
+
+    def upload_dataset(self, data: DataLike) -> str:
+        """POST /datasets: upload a data object (or a .csv / JSON file of one); its id, to use
+        as ``"data": {"dataset": id}``. Idempotent: the same data gives the same id (so the
+        retries are safe and a re-upload stores nothing new)."""
+        body = self._json("POST", "/datasets", json=load_data(data))
+        return str(body["id"])
+
+    def with_dataset(self, spec: SpecLike) -> dict[str, Any]:
+        """``spec`` with its inline data uploaded (:meth:`upload_dataset`) and referred to by
+        id; a spec that already refers to a dataset is returned as it is."""
+        obj = load_spec(spec)
+        data = inline_data(obj)
+        if data is None:
+            return obj
+        return refer_to(obj, self.upload_dataset(data))
+
+    def dataset(self, dataset_id: str, *, include_data: bool = False) -> DatasetInfo:
+        """GET /datasets/{id}: the dataset's metadata (and its data with ``include_data``)."""
+        params = {"include": "data"} if include_data else None
+        return DatasetInfo.from_json(self._json("GET", f"/datasets/{dataset_id}", params=params))
+
+    def datasets(self, limit: int = 100, offset: int = 0) -> list[DatasetInfo]:
+        """This client's datasets, oldest first (without their data)."""
+        body = self._json("GET", "/datasets", params=datasets_params(limit, offset))
+        return [DatasetInfo.from_json(d) for d in body["datasets"]]
+
+    def delete_dataset(self, dataset_id: str) -> None:
+        """DELETE /datasets/{id}; jobs already submitted with it keep their copy of the data."""
+        self.request("DELETE", f"/datasets/{dataset_id}")
 
     def certificate(self, cert_id: str) -> dict[str, Any]:
         """The DSSE envelope, unverified (see :meth:`certificate_of`)."""

@@ -480,6 +480,8 @@ def cmd_submit(args: argparse.Namespace, console: Console) -> int:
 
     spec = with_stop(load_spec_file(args.spec), args.min_probability)
     with Client(args.server, token=args.token or os.environ.get("CERTIFY_TOKEN")) as client:
+        if not args.inline:
+            spec = _by_reference(client, spec, console)
         done = client.certify(spec, wait=True, progress=console.progress)
     from certify.attest import write_certificate_files
 
@@ -496,6 +498,22 @@ def cmd_submit(args: argparse.Namespace, console: Console) -> int:
     else:
         print("\n".join(summary_lines(done.statement, done.keyid)))
     return _gate_exit(done.statement, console)
+
+
+def _by_reference(client: Any, spec: dict[str, Any], console: Console) -> dict[str, Any]:
+    """``spec`` with its data uploaded once (POST /datasets, idempotent) and referred to by id;
+    inline as it was when the service has no datasets endpoint or this client's quota is full."""
+    from certify.client import ConflictError, NotFoundError, RequestRejectedError
+
+    try:
+        return dict(client.with_dataset(spec))
+    except (NotFoundError, RequestRejectedError) as e:
+        if e.status not in (404, 405):
+            raise
+        console.info("the service has no /datasets endpoint; sending the data inline")
+    except ConflictError as e:
+        console.warn(f"{e}; sending the data inline")
+    return spec
 
 
 def cmd_serve(args: argparse.Namespace, console: Console) -> int:
@@ -563,6 +581,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("spec")
     s.add_argument("--server", required=True)
     s.add_argument("--token", help="bearer token (default: CERTIFY_TOKEN)")
+    s.add_argument(
+        "--inline",
+        action="store_true",
+        help="send the data inside the spec (default: upload it once as a dataset, refer by id)",
+    )
     s.add_argument("--out", default="out")
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
     _gate_option(s)

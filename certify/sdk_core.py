@@ -37,6 +37,8 @@ from certify.errors import CanceledError, CertifyError, FieldProblem, SpecError
 
 ProgressFn = Callable[[str, int, int], None]
 SpecLike = Mapping[str, Any] | str | Path
+#: A spec's ``data`` object, or a file holding one: ``.csv`` (sent as ``{"csv": text}``) or JSON.
+DataLike = Mapping[str, Any] | str | Path
 
 RETRY_STATUSES = frozenset({429, 500, 502, 503, 504})
 UNAVAILABLE_STATUSES = frozenset({502, 503, 504})
@@ -175,6 +177,37 @@ class Certified:
 
 
 @dataclass(frozen=True)
+class DatasetInfo:
+    """A dataset as ``GET /datasets/{id}`` describes it (``data`` with ``include_data``)."""
+
+    id: str
+    rows: int
+    n: int
+    m: int
+    form: str
+    encoding: str
+    bytes: int
+    created: str
+    data: dict[str, Any] | None = None
+    raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def from_json(cls, body: Mapping[str, Any]) -> DatasetInfo:
+        return cls(
+            id=str(body["id"]),
+            rows=int(body["rows"]),
+            n=int(body["n"]),
+            m=int(body["m"]),
+            form=str(body["form"]),
+            encoding=str(body["encoding"]),
+            bytes=int(body["bytes"]),
+            created=str(body["created"]),
+            data=body.get("data"),
+            raw=dict(body),
+        )
+
+
+@dataclass(frozen=True)
 class VerifyResult:
     valid: bool
     keyid: str | None
@@ -264,6 +297,38 @@ def load_spec(spec: SpecLike) -> dict[str, Any]:
 
         return load_spec_file(spec)
     return dict(spec)
+
+
+def load_data(data: DataLike) -> dict[str, Any]:
+    """A data object: a mapping as is; a ``.csv`` file as ``{"csv": text}``; a JSON file's."""
+    if not isinstance(data, str | Path):
+        return dict(data)
+    path = Path(data)
+    text = path.read_text(encoding="utf-8")
+    if path.suffix.lower() == ".csv":
+        return {"csv": text}
+    obj = json.loads(text)
+    if not isinstance(obj, dict):
+        raise SpecError(FieldProblem("data", f"{path.name} must hold a JSON object"))
+    return obj
+
+
+def inline_data(spec: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The spec's data object if it is given inline (None: it refers to a dataset, or the
+    spec has no data object for the service to judge)."""
+    data = spec.get("data")
+    if not isinstance(data, Mapping) or "dataset" in data:
+        return None
+    return dict(data)
+
+
+def refer_to(spec: Mapping[str, Any], dataset_id: str) -> dict[str, Any]:
+    """``spec`` with its data replaced by a reference to the uploaded dataset ``dataset_id``."""
+    return {**spec, "data": {"dataset": dataset_id}}
+
+
+def datasets_params(limit: int, offset: int) -> dict[str, Any]:
+    return {"limit": limit, "offset": offset}
 
 
 def job_id_from_location(location: str) -> str:

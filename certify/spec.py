@@ -45,6 +45,8 @@ __all__ = [
     "BandBound",
     "BetaBound",
     "BoundSpec",
+    "DataEncoding",
+    "DataForm",
     "DataSection",
     "DataShape",
     "DataSpec",
@@ -706,6 +708,12 @@ def _data(
     return DataSection(x, np.zeros((N, n)), source)  # a problem was appended
 
 
+#: How a data object gives the outputs (:class:`DataShape`); one name per accepted form.
+DataForm = Literal["x_y", "x_xdot_u"]
+#: How it is written: JSON arrays, or the text of ``data.csv``.
+DataEncoding = Literal["json", "csv"]
+
+
 @dataclass(frozen=True)
 class DataShape:
     """What a ``data`` object holds, found from it alone (the service's ``POST /datasets``).
@@ -716,11 +724,11 @@ class DataShape:
     ``x_y``, whose data has none; the spec's ``system.g`` must then have m columns).
     """
 
-    form: Literal["x_y", "x_xdot_u"]
+    form: DataForm
     rows: int
     n: int
     m: int
-    encoding: Literal["json", "csv"]
+    encoding: DataEncoding
 
 
 def data_shape(data: Any) -> DataShape:
@@ -746,7 +754,7 @@ def data_shape(data: Any) -> DataShape:
     parts = _outputs(arrays, N, n, None, problems)
     if problems:
         raise SpecError(problems)
-    form: Literal["x_y", "x_xdot_u"] = "x_y" if "y" in parts else "x_xdot_u"
+    form: DataForm = "x_y" if "y" in parts else "x_xdot_u"
     m = 0 if form == "x_y" else int(parts["u"].shape[1])
     return DataShape(form, N, n, m, "csv" if spec.csv is not None else "json")
 

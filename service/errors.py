@@ -8,6 +8,8 @@ from __future__ import annotations
 
 __all__ = [
     "AuthRequiredError",
+    "DatasetQuotaError",
+    "DatasetTooLargeError",
     "ForbiddenError",
     "IdempotencyConflictError",
     "JobFinishedError",
@@ -73,3 +75,29 @@ class JobFinishedError(ServiceError):
 
 class StoreUnavailableError(ServiceError):
     """The job store cannot be reached or written right now (a retry later may succeed)."""
+
+
+class DatasetTooLargeError(ServiceError):
+    """An uploaded dataset is larger than ``max_dataset_bytes`` (as canonical JSON)."""
+
+    setting = "CERTIFY_MAX_DATASET_BYTES"
+
+    def __init__(self, size: int, limit: int) -> None:
+        self.size, self.limit = size, limit
+        super().__init__(
+            f"the dataset is {size} bytes as canonical JSON, over the limit of {limit} bytes "
+            f"({self.setting}); send fewer rows, or ask the operator to raise the limit"
+        )
+
+
+class DatasetQuotaError(ServiceError):
+    """This client already has ``max_datasets`` datasets."""
+
+    setting = "CERTIFY_MAX_DATASETS"
+
+    def __init__(self, count: int, limit: int) -> None:
+        self.count, self.limit = count, limit
+        super().__init__(
+            f"this client has {count} datasets, the most allowed ({self.setting} = {limit}); "
+            "delete one it no longer needs (DELETE /datasets/{id}) and upload again"
+        )

@@ -33,7 +33,7 @@ from service.jobs import (
 )
 from service.metrics import ServiceMetrics
 from service.middleware import BodyLimitMiddleware, RequestContextMiddleware
-from service.routes import certificates, jobs, meta, reports, verify
+from service.routes import certificates, datasets, jobs, meta, reports, verify
 from service.routes import certify as certify_routes
 from service.schemas import EnvelopePublic
 from service.settings import InsecureSettingsError, ServiceSettings
@@ -44,6 +44,7 @@ logger = logging.getLogger("service")
 DESCRIPTION = """
 Monte-Carlo certification of GP-learned funnel controllers, as a service.
 
+`POST /datasets` data once and refer to it from specs as `data: {"dataset": id}`.
 `POST /certify` a spec; poll `GET /jobs/{id}` (or send `Prefer: wait=N`); fetch the signed
 certificate (a DSSE envelope) at `GET /certificates/{id}`; check it with `POST /verify` or
 offline against `GET /keys`. Job and certificate endpoints need `Authorization: Bearer <token>`.
@@ -183,9 +184,13 @@ def create_app(
         limits=limits,
     )
     problems.install(app)
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_bytes=settings.max_body_bytes,
+        per_path={"/datasets": max(settings.max_body_bytes, settings.max_dataset_bytes)},
+    )
     app.add_middleware(RequestContextMiddleware, metrics=metrics)
-    for module in (certify_routes, jobs, certificates, reports, verify, meta):
+    for module in (certify_routes, datasets, jobs, certificates, reports, verify, meta):
         app.include_router(module.router)
     app.openapi = _openapi(app)  # type: ignore[method-assign]
     return app

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 import uuid
+from collections.abc import Mapping
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -19,13 +20,17 @@ class _BodyTooLargeError(Exception):
 
 
 class BodyLimitMiddleware:
-    """Refuse bodies over ``max_bytes`` with 413: by Content-Length at once, or while reading."""
+    """Refuse bodies over ``max_bytes`` with 413: by Content-Length at once, or while reading.
+    ``per_path`` gives some paths (exactly matched) a limit of their own."""
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+    def __init__(
+        self, app: ASGIApp, max_bytes: int, per_path: Mapping[str, int] | None = None
+    ) -> None:
         self.app, self.max_bytes = app, max_bytes
+        self.per_path = dict(per_path or {})
 
-    async def _reject(self, scope: Scope, send: Send) -> None:
-        problem = problem_for(PayloadTooLargeError(self.max_bytes))
+    async def _reject(self, scope: Scope, send: Send, limit: int) -> None:
+        problem = problem_for(PayloadTooLargeError(limit))
         body = problem_json_bytes(problem, scope.get("path"))
         await send(
             {
@@ -44,14 +49,15 @@ class BodyLimitMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        limit = self.per_path.get(scope.get("path", ""), self.max_bytes)
         for name, value in scope.get("headers", ()):
             if name == b"content-length":
                 try:
-                    too_large = int(value) > self.max_bytes
+                    too_large = int(value) > limit
                 except ValueError:
                     too_large = False
                 if too_large:
-                    await self._reject(scope, send)
+                    await self._reject(scope, send, limit)
                     return
         seen = 0
         started = False
@@ -61,7 +67,7 @@ class BodyLimitMiddleware:
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
-                if seen > self.max_bytes:
+                if seen > limit:
                     raise _BodyTooLargeError
             return message
 
@@ -75,7 +81,7 @@ class BodyLimitMiddleware:
             await self.app(scope, limited_receive, tracking_send)
         except _BodyTooLargeError:
             if not started:
-                await self._reject(scope, send)
+                await self._reject(scope, send, limit)
 
 
 class RequestContextMiddleware:

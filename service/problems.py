@@ -35,6 +35,8 @@ from certify.errors import (
 )
 from service.errors import (
     AuthRequiredError,
+    DatasetQuotaError,
+    DatasetTooLargeError,
     ForbiddenError,
     IdempotencyConflictError,
     JobFinishedError,
@@ -50,6 +52,8 @@ from service.errors import (
 __all__ = [
     "PROBLEM_JSON",
     "AuthRequiredError",
+    "DatasetQuotaError",
+    "DatasetTooLargeError",
     "ForbiddenError",
     "IdempotencyConflictError",
     "JobFinishedError",
@@ -117,6 +121,8 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (MalformedBodyError, 400, "malformed-body", "The request body is not valid JSON"),
     (UnsupportedMediaTypeError, 415, "unsupported-media-type", "Unsupported media type"),
     (PayloadTooLargeError, 413, "payload-too-large", "The request body is too large"),
+    (DatasetTooLargeError, 413, "dataset-too-large", "The dataset is too large"),
+    (DatasetQuotaError, 409, "dataset-quota", "Too many datasets"),
     (AuthRequiredError, 401, "unauthorized", "A valid bearer token is required"),
     (ForbiddenError, 403, "forbidden", "This token's role may not do this"),
     (NotFoundError, 404, "not-found", "Not found"),
@@ -175,6 +181,8 @@ def problem_for(exc: BaseException) -> Problem:
         extra = {"retry_after": exc.retry_after, "pending": exc.pending, "limit": exc.limit}
     if isinstance(exc, StoreUnavailableError):
         headers["Retry-After"] = "5"
+    if isinstance(exc, DatasetTooLargeError | DatasetQuotaError):
+        extra = {"limit": exc.limit, "setting": exc.setting}
     for cls, status, slug, title in _TABLE:
         if isinstance(exc, cls):
             errors = exc.problems if isinstance(exc, SpecError) else ()

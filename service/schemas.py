@@ -7,7 +7,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.store import JobRecord
+from certify.spec import DataEncoding, DataForm
+from service.store import DatasetRecord, JobRecord
 
 
 class FieldErrorPublic(BaseModel):
@@ -71,6 +72,32 @@ class JobListPublic(BaseModel):
     count: int
 
 
+class DatasetPublic(BaseModel):
+    """An uploaded dataset (``data`` only with ``?include=data``)."""
+
+    id: str = Field(
+        pattern=r"^sha256:[0-9a-f]{64}$",
+        description="sha256: + the hex SHA-256 of the RFC 8785 canonical JSON of the data: the "
+        "subject digest of every certificate made from it",
+        examples=["sha256:6a1f0c3e9b2d4f5a6b7c8d9e0f1a2b3c4d5e6f708192a3b4c5d6e7f8091a2b3c"],
+    )
+    rows: int = Field(description="data rows N", examples=[400])
+    n: int = Field(description="state dimension", examples=[2])
+    m: int = Field(description="input columns of the data (0 for the x_y form)", examples=[0])
+    form: DataForm = Field(description="x_y: outputs y given; x_xdot_u: y = xdot − g u")
+    encoding: DataEncoding = Field(description="arrays, or the `csv` text form")
+    bytes: int = Field(description="size of the canonical JSON", examples=[18250])
+    created: str
+    data: dict[str, Any] | None = Field(
+        None, description="the data object (canonical JSON decoded), with `?include=data` only"
+    )
+
+
+class DatasetListPublic(BaseModel):
+    datasets: list[DatasetPublic]
+    count: int
+
+
 class SignaturePublic(BaseModel):
     keyid: str
     sig: str
@@ -131,3 +158,20 @@ def job_public(job: JobRecord) -> dict[str, Any]:
         "cancel_requested": job.cancel_requested,
         "warnings": list(job.warnings),
     }
+
+
+def dataset_public(dataset: DatasetRecord) -> dict[str, Any]:
+    """The dataset's metadata, and its data when the record carries it."""
+    body: dict[str, Any] = {
+        "id": dataset.id,
+        "rows": dataset.rows,
+        "n": dataset.n,
+        "m": dataset.m,
+        "form": dataset.form,
+        "encoding": dataset.encoding,
+        "bytes": dataset.bytes,
+        "created": rfc3339(dataset.created),
+    }
+    if dataset.data is not None:
+        body["data"] = dataset.data
+    return body

@@ -96,6 +96,15 @@ class ServiceSettings(Settings):
     port: int = Field(8000, ge=0, le=65535)
     no_auth: bool = Field(False, description="no bearer tokens; allowed only on loopback")
     max_body_bytes: int = Field(8 * 1024 * 1024, gt=0, description="larger bodies → 413")
+    max_dataset_bytes: int = Field(
+        8 * 1024 * 1024,
+        gt=0,
+        description="largest uploaded dataset, as canonical JSON (POST /datasets); larger → 413 "
+        "(an upload's body may be as large as this or max_body_bytes, whichever is larger)",
+    )
+    max_datasets: int = Field(
+        100, gt=0, description="most datasets one client keeps (POST /datasets); one more → 409"
+    )
     queue_size: int = Field(
         64, gt=0, description="most unfinished (queued + running) jobs; one more → 429"
     )

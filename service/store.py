@@ -41,7 +41,12 @@ from functools import cache
 from typing import Any, Literal, Protocol
 from urllib.parse import urlsplit, urlunsplit
 
-from service.errors import IdempotencyConflictError, QueueFullError, ServiceError
+from service.errors import (
+    DatasetQuotaError,
+    IdempotencyConflictError,
+    QueueFullError,
+    ServiceError,
+)
 from service.errors import StoreUnavailableError as StoreUnavailableError  # re-exported
 
 logger = logging.getLogger("service.store")
@@ -54,8 +59,8 @@ StopReason = Literal["deleted", "superseded", "canceled", "expired"]
 #: Version of the schema this software writes; a store at a lower version is migrated on open,
 #: one at a higher version is refused. 1: jobs and certificates; 2: warnings; 3: leases;
 #: 4: progress_detail (a stage's own report: with montecarlo.stop, the running confidence
-#: sequence).
-SCHEMA_VERSION = 4
+#: sequence); 5: datasets (uploaded data, per owner, addressed by content).
+SCHEMA_VERSION = 5
 
 
 class StoreConfigError(ServiceError, ValueError):
@@ -119,6 +124,41 @@ class CertificateRecord:
     keyid: str
     envelope: dict[str, Any]
     created: float
+
+
+@dataclass(frozen=True)
+class DatasetRecord:
+    """One uploaded dataset of one owner. ``id`` is ``sha256:`` + the hex SHA-256 of its
+    canonical JSON, which ``data`` holds (when it was asked for) decoded."""
+
+    id: str
+    owner: str
+    form: str
+    encoding: str
+    rows: int
+    n: int
+    m: int
+    bytes: int  # size of the canonical JSON
+    created: float
+    data: dict[str, Any] | None = None
+
+
+_DATASET_COLUMNS = "id, owner, form, encoding, row_count, n, m, size_bytes, created"
+
+
+def _dataset(row: Sequence[Any], data: str | None = None) -> DatasetRecord:
+    return DatasetRecord(
+        id=row[0],
+        owner=row[1],
+        form=row[2],
+        encoding=row[3],
+        rows=int(row[4]),
+        n=int(row[5]),
+        m=int(row[6]),
+        bytes=int(row[7]),
+        created=float(row[8]),
+        data=json.loads(data) if data is not None else None,
+    )
 
 
 _JOB_COLUMNS = (
@@ -615,6 +655,93 @@ class Store(ABC):
     def delete_certificate(self, cert_id: str) -> bool:
         with self._write() as db:
             cur = db.execute("DELETE FROM certificates WHERE id=?", (cert_id,))
+            return cur.rowcount == 1
+
+    # -- datasets -------------------------------------------------------------------------
+
+    def create_dataset(
+        self,
+        *,
+        owner: str,
+        dataset_id: str,
+        form: str,
+        encoding: str,
+        rows: int,
+        n: int,
+        m: int,
+        canonical: bytes,
+        max_datasets: int,
+    ) -> tuple[DatasetRecord, bool]:
+        """Store ``canonical`` (the data's RFC 8785 JSON) as ``owner``'s dataset ``dataset_id``;
+        ``(dataset, True)``. The same id again is ``(the stored one, False)``: content-addressed,
+        an upload is idempotent. A new one beyond ``max_datasets`` of this owner raises
+        DatasetQuotaError."""
+        with self._write(serialize=True) as db:
+            found = self._select_dataset(db, owner, dataset_id)
+            if found is not None:
+                return found, False
+            row = db.execute("SELECT COUNT(*) FROM datasets WHERE owner=?", (owner,)).fetchone()
+            assert row is not None
+            if row[0] >= max_datasets:
+                raise DatasetQuotaError(row[0], max_datasets)
+            db.execute(
+                self._q(
+                    f"INSERT INTO datasets ({_DATASET_COLUMNS}, data) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, {now}, ?)"
+                ),
+                (
+                    dataset_id,
+                    owner,
+                    form,
+                    encoding,
+                    rows,
+                    n,
+                    m,
+                    len(canonical),
+                    canonical.decode("utf-8"),
+                ),
+            )
+            inserted = self._select_dataset(db, owner, dataset_id)
+        assert inserted is not None
+        return inserted, True
+
+    def _select_dataset(
+        self, db: Connection, owner: str, dataset_id: str, with_data: bool = False
+    ) -> DatasetRecord | None:
+        data = ", data" if with_data else ""
+        row = db.execute(
+            f"SELECT {_DATASET_COLUMNS}{data} FROM datasets WHERE owner=? AND id=?",
+            (owner, dataset_id),
+        ).fetchone()
+        if row is None:
+            return None
+        return _dataset(row, row[9] if with_data else None)
+
+    def get_dataset(
+        self, owner: str, dataset_id: str, *, with_data: bool = False
+    ) -> DatasetRecord | None:
+        """``owner``'s dataset ``dataset_id`` (with its data if asked), or None: datasets are
+        per owner; another owner's is not found."""
+        with self._read() as db:
+            return self._select_dataset(db, owner, dataset_id, with_data)
+
+    def list_datasets(self, owner: str, limit: int = 100, offset: int = 0) -> list[DatasetRecord]:
+        """``owner``'s datasets without their data, oldest first."""
+        with self._read() as db:
+            rows = db.execute(
+                self._q(
+                    f"SELECT {_DATASET_COLUMNS} FROM datasets WHERE owner=? "
+                    "ORDER BY created, {seq} LIMIT ? OFFSET ?"
+                ),
+                (owner, limit, offset),
+            ).fetchall()
+        return [_dataset(r) for r in rows]
+
+    def delete_dataset(self, owner: str, dataset_id: str) -> bool:
+        """Delete ``owner``'s dataset; False if there is none. Jobs are not touched: each
+        stored its spec with the data in it when it was submitted."""
+        with self._write() as db:
+            cur = db.execute("DELETE FROM datasets WHERE owner=? AND id=?", (owner, dataset_id))
             return cur.rowcount == 1
 
     def ping(self) -> bool:

@@ -79,6 +79,23 @@ _V3 = (
     "ALTER TABLE jobs ADD COLUMN lease_expires DOUBLE PRECISION",
 )
 _V4 = ("ALTER TABLE jobs ADD COLUMN progress_detail TEXT",)
+_V5 = (
+    """CREATE TABLE IF NOT EXISTS datasets (
+    seq BIGINT GENERATED ALWAYS AS IDENTITY,
+    owner TEXT NOT NULL,
+    id TEXT NOT NULL,
+    form TEXT NOT NULL,
+    encoding TEXT NOT NULL,
+    row_count BIGINT NOT NULL,
+    n INTEGER NOT NULL,
+    m INTEGER NOT NULL,
+    size_bytes BIGINT NOT NULL,
+    created DOUBLE PRECISION NOT NULL,
+    data TEXT NOT NULL,
+    PRIMARY KEY (owner, id)
+)""",
+    "CREATE INDEX IF NOT EXISTS datasets_owner_created ON datasets(owner, created)",
+)
 
 POSTGRESQL = Dialect(
     name="postgresql",
@@ -87,7 +104,7 @@ POSTGRESQL = Dialect(
     greatest="GREATEST",
     seq="seq",
     claim_lock=" FOR UPDATE SKIP LOCKED",
-    migrations=(_V1, _V2, _V3, _V4),
+    migrations=(_V1, _V2, _V3, _V4, _V5),
 )
 
 

@@ -56,6 +56,22 @@ _V3 = (
     "ALTER TABLE jobs ADD COLUMN lease_expires REAL",
 )
 _V4 = ("ALTER TABLE jobs ADD COLUMN progress_detail TEXT",)
+_V5 = (
+    """CREATE TABLE IF NOT EXISTS datasets (
+    owner TEXT NOT NULL,
+    id TEXT NOT NULL,
+    form TEXT NOT NULL,
+    encoding TEXT NOT NULL,
+    row_count INTEGER NOT NULL,
+    n INTEGER NOT NULL,
+    m INTEGER NOT NULL,
+    size_bytes INTEGER NOT NULL,
+    created REAL NOT NULL,
+    data TEXT NOT NULL,
+    PRIMARY KEY (owner, id)
+)""",
+    "CREATE INDEX IF NOT EXISTS datasets_owner_created ON datasets(owner, created)",
+)
 
 SQLITE = Dialect(
     name="sqlite",
@@ -64,7 +80,7 @@ SQLITE = Dialect(
     greatest="MAX",
     seq="rowid",
     claim_lock="",  # BEGIN IMMEDIATE already excludes every other writer
-    migrations=(_V1, _V2, _V3, _V4),
+    migrations=(_V1, _V2, _V3, _V4, _V5),
 )
 
 # Primary result codes that mean "not now" rather than "wrong SQL" (sqlite.org/rescode.html):

@@ -12,7 +12,7 @@ from collections.abc import Iterator
 import pytest
 
 from service import leases
-from service.problems import IdempotencyConflictError, QueueFullError
+from service.problems import DatasetQuotaError, IdempotencyConflictError, QueueFullError
 from service.store import (
     SCHEMA_VERSION,
     Store,
@@ -307,10 +307,11 @@ def test_queue_bound_and_idempotency_hold_across_replicas(store_url: str, store:
 # ------------------------------------------------------------------------------ schema, URLs
 
 
-@pytest.mark.parametrize("version", [1, 2, 3])
+@pytest.mark.parametrize("version", [1, 2, 3, 4])
 def test_schema_is_versioned_and_migrated(store_url: str, version: int) -> None:
     """A store written by an earlier schema (1: no warnings, 2: no leases, 3: no progress
-    detail) is migrated on open, jobs intact; a store from a newer version is refused."""
+    detail, 4: no datasets) is migrated on open, jobs intact; a store from a newer version is
+    refused."""
     from service.store_postgres import POSTGRESQL
     from service.store_sqlite import SQLITE
 
@@ -345,6 +346,7 @@ def test_schema_is_versioned_and_migrated(store_url: str, version: int) -> None:
         assert again.id == "old" and again.attempt == 2 and again.lease_expires is not None
         assert store.set_progress("old", 2, "montecarlo", 1, 2, {"sequential": {"drawn": 128}})
         assert store.get_job("old").progress_detail == {"sequential": {"drawn": 128}}
+        assert _upload(store, "o", b'{"x":[[1]]}')[1]  # v5's table
     finally:
         store.close()
     if dialect is SQLITE:
@@ -404,7 +406,7 @@ def test_a_store_of_issue_13s_own_numbering_is_adopted(
             return db.execute("PRAGMA user_version").fetchone()[0], names
 
     assert schema(path) == schema(tmp_path / "fresh.db")
-    assert schema(path)[0] == SCHEMA_VERSION == 4
+    assert schema(path)[0] == SCHEMA_VERSION == 5
 
 
 def test_a_jobs_warnings_are_kept(store: Store) -> None:
@@ -419,6 +421,66 @@ def test_a_jobs_warnings_are_kept(store: Store) -> None:
     done = store.get_job(job.id)
     assert done is not None and done.warnings == ("gp output 0: x",)
     assert job_public(done)["warnings"] == ["gp output 0: x"]
+
+
+# ------------------------------------------------------------------------------ datasets
+
+
+def _upload(store: Store, owner: str, canonical: bytes, cap: int = 10):
+    import hashlib
+
+    return store.create_dataset(
+        owner=owner,
+        dataset_id="sha256:" + hashlib.sha256(canonical).hexdigest(),
+        form="x_y",
+        encoding="json",
+        rows=1,
+        n=1,
+        m=0,
+        canonical=canonical,
+        max_datasets=cap,
+    )
+
+
+def test_datasets_are_content_addressed_per_owner(store: Store) -> None:
+    a, created = _upload(store, "alice", b'{"x":[[1]],"y":[[2]]}')
+    again, created2 = _upload(store, "alice", b'{"x":[[1]],"y":[[2]]}')
+    b, created3 = _upload(store, "bob", b'{"x":[[1]],"y":[[2]]}')
+    assert created and not created2 and created3
+    assert again == a and b.id == a.id and b.owner == "bob"
+    assert a.bytes == 21 and a.data is None and a.created > 0
+    full = store.get_dataset("alice", a.id, with_data=True)
+    assert full is not None and full.data == {"x": [[1]], "y": [[2]]}
+    assert store.get_dataset("carol", a.id) is None
+    assert store.delete_dataset("bob", a.id) and not store.delete_dataset("bob", a.id)
+    assert store.get_dataset("alice", a.id) == a  # bob's delete was bob's only
+
+
+def test_datasets_are_listed_in_order_and_counted_per_owner(store: Store) -> None:
+    ids = [_upload(store, "alice", f'{{"x":[[{i}]]}}'.encode(), cap=3)[0].id for i in range(3)]
+    assert [d.id for d in store.list_datasets("alice")] == ids
+    assert [d.id for d in store.list_datasets("alice", limit=1, offset=2)] == ids[2:]
+    assert store.list_datasets("bob") == []
+    with pytest.raises(DatasetQuotaError) as err:
+        _upload(store, "alice", b'{"x":[[9]]}', cap=3)
+    assert (err.value.count, err.value.limit) == (3, 3)
+    assert not _upload(store, "alice", b'{"x":[[0]]}', cap=3)[1]  # known: no new one
+    assert _upload(store, "bob", b'{"x":[[9]]}', cap=3)[1]
+    assert store.delete_dataset("alice", ids[0])
+    assert _upload(store, "alice", b'{"x":[[9]]}', cap=3)[1]
+
+
+def test_the_dataset_quota_holds_across_replicas(store_url: str, store: Store) -> None:
+    replicas = [open_store(store_url) for _ in range(4)]
+    try:
+        results = _concurrently(
+            4, lambda i: _upload(replicas[i], "alice", f'{{"x":[[{i}]]}}'.encode(), cap=2)
+        )
+        assert sum(isinstance(r, DatasetQuotaError) for r in results) == 2, results
+        assert len(store.list_datasets("alice")) == 2
+    finally:
+        for r in replicas:
+            r.close()
 
 
 def test_concurrent_opens_migrate_once(store_url: str) -> None:

@@ -17,6 +17,7 @@ from fastapi.responses import JSONResponse
 
 from certify.attest import canonical_json
 from certify.spec import parse_spec
+from service.datasets import resolve_dataset
 from service.deps import AppState, Caller, State, json_body
 from service.problems import PROBLEM_JSON, QueueFullError
 from service.schemas import EnvelopePublic, JobPublic, ProblemPublic, job_public
@@ -68,12 +69,15 @@ def retry_after(state: AppState, pending: int) -> int:
 def accept(
     state: AppState, body: Any, owner: str, idempotency_key: str | None
 ) -> tuple[JobRecord, bool]:
-    """Validate (SpecError → 422) and store the job (one worker-thread hop per request)."""
-    problem = parse_spec(body, state.limits)
+    """Resolve ``data.dataset`` (the job keeps the data itself), validate (SpecError → 422)
+    and store the job (one worker-thread hop per request). The Idempotency-Key's digest is
+    that of the body as sent."""
+    spec = resolve_dataset(state.store, body, owner)
+    problem = parse_spec(spec, state.limits)
     digest = hashlib.sha256(canonical_json(body)).hexdigest()
     return state.store.create_job(
         owner=owner,
-        spec=body,
+        spec=spec,
         body_digest=digest,
         realizations=problem.montecarlo.realizations,
         idempotency_key=idempotency_key,
@@ -114,8 +118,8 @@ _PROBLEM = {"model": ProblemPublic, "content": {PROBLEM_JSON: {}}}
         415: {**_PROBLEM, "description": "the body is not application/json"},
         422: {
             **_PROBLEM,
-            "description": "spec problems, each naming its field; or an "
-            "Idempotency-Key reused with another body",
+            "description": "spec problems, each naming its field (an unknown "
+            "`data.dataset` too); or an Idempotency-Key reused with another body",
         },
         429: {**_PROBLEM, "description": "the queue is full; see Retry-After"},
     },

@@ -481,3 +481,70 @@ def test_both_clients_have_the_same_methods_and_signatures() -> None:
     for name in set(sync) - {"close"}:
         assert list(sync[name].parameters) == list(asyn[name].parameters), name
         assert inspect.iscoroutinefunction(getattr(AsyncClient, name)), name
+
+
+# ------------------------------------------------------------------------------------ datasets
+
+DATASET = {
+    "id": "sha256:" + "c" * 64,
+    "rows": 1,
+    "n": 1,
+    "m": 0,
+    "form": "x_y",
+    "encoding": "json",
+    "bytes": 21,
+    "created": "2026-01-01T00:00:00.000Z",
+}
+
+
+def test_datasets_upload_reference_read_delete(client_for, tmp_path) -> None:
+    data = {"x": [[1.0]], "y": [[2.0]]}
+    svc = Scripted(
+        {
+            # a 503 first: the upload is idempotent by content, so it is simply retried
+            ("POST", "/datasets"): [problem(503, "store-unavailable"), ok(DATASET, 201)],
+            ("GET", f"/datasets/{DATASET['id']}"): [ok({**DATASET, "data": data})],
+            ("GET", "/datasets"): [ok({"datasets": [DATASET], "count": 1})],
+            ("DELETE", f"/datasets/{DATASET['id']}"): [httpx.Response(204)],
+        }
+    )
+    with client_for(svc) as c:
+        assert c.upload_dataset(data) == DATASET["id"]
+        sent = svc.sent("POST", "/datasets")
+        assert len(sent) == 2 and all(json.loads(r.content) == data for r in sent)
+        csv = tmp_path / "d.csv"
+        csv.write_text("x1,y1\n1,2\n")
+        c.upload_dataset(csv)
+        assert json.loads(svc.sent("POST", "/datasets")[-1].content) == {"csv": "x1,y1\n1,2\n"}
+        spec = {"version": 1, "data": data, "noise_std": 0.1}
+        assert c.with_dataset(spec) == {**spec, "data": {"dataset": DATASET["id"]}}
+        by_ref = {**spec, "data": {"dataset": DATASET["id"]}}
+        before = len(svc.sent("POST", "/datasets"))
+        assert c.with_dataset(by_ref) == by_ref and len(svc.sent("POST", "/datasets")) == before
+        info = c.dataset(DATASET["id"], include_data=True)
+        assert info.data == data and info.rows == 1 and info.form == "x_y"
+        assert svc.sent("GET", f"/datasets/{DATASET['id']}")[0].url.params["include"] == "data"
+        assert [d.id for d in c.datasets(limit=5)] == [DATASET["id"]]
+        c.delete_dataset(DATASET["id"])
+        assert len(svc.sent("DELETE", f"/datasets/{DATASET['id']}")) == 1
+
+
+@pytest.mark.parametrize(
+    "answer,uploaded",
+    [
+        (ok(DATASET, 201), True),
+        (problem(404, "about:blank"), False),  # a service without /datasets
+        (problem(409, "dataset-quota", setting="CERTIFY_MAX_DATASETS"), False),
+    ],
+)
+def test_certify_submit_refers_to_the_uploaded_data(answer, uploaded) -> None:
+    from certify import cli
+
+    svc = Scripted({("POST", "/datasets"): [answer]})
+    notes: list[str] = []
+    console = type("C", (), {"info": notes.append, "warn": notes.append})()
+    spec = {"version": 1, "data": {"x": [[1.0]], "y": [[2.0]]}}
+    with Client("http://svc.test", transport=httpx.MockTransport(svc)) as c:
+        sent = cli._by_reference(c, spec, console)
+    assert (sent["data"] == {"dataset": DATASET["id"]}) is uploaded
+    assert (sent == spec) is not uploaded and bool(notes) is not uploaded

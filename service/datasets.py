@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from certify.canonical import canonical_json
-from certify.errors import FieldProblem, SpecError
+from certify.errors import FieldProblem, SpecError, UnsignableValueError
 from certify.spec import DATASET_ID, DataShape, data_shape
 from service.errors import DatasetTooLargeError
 from service.store import DatasetRecord, Store
@@ -52,16 +52,30 @@ def prepare_upload(data: Any, max_bytes: int) -> Upload:
     """Validate an uploaded data object (SpecError naming ``data.*`` fields) and canonicalize
     it; DatasetTooLargeError when its canonical JSON exceeds ``max_bytes``."""
     shape = data_shape(data)  # every accepted data form, in one place (certify.spec)
-    canonical = canonical_json(data)
+    canonical = _canonical(data)
     if len(canonical) > max_bytes:
         raise DatasetTooLargeError(len(canonical), max_bytes)
     return Upload(shape, canonical, dataset_id(canonical))
 
 
+def _canonical(data: Any) -> bytes:
+    try:
+        return canonical_json(data)
+    except UnsignableValueError as e:
+        raise SpecError(
+            FieldProblem("data", f"cannot be written as canonical JSON (RFC 8785): {e}")
+        ) from None
+
+
 def store_upload(
     store: Store, data: Any, owner: str, *, max_bytes: int, max_datasets: int
 ) -> tuple[DatasetRecord, bool]:
-    """Validate and store ``owner``'s upload; ``(dataset, created)`` (False: it was there)."""
+    """Validate and store ``owner``'s upload; ``(dataset, created)`` (False: it was there).
+    Data this owner already has (the same canonical JSON) is not validated again."""
+    if isinstance(data, Mapping):
+        known = store.get_dataset(owner, dataset_id(_canonical(data)))
+        if known is not None:
+            return known, False
     upload = prepare_upload(data, max_bytes)
     s = upload.shape
     return store.create_dataset(

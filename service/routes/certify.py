@@ -152,7 +152,8 @@ async def create_certification(
     ] = None,
 ) -> JSONResponse:
     """Validate the spec (every problem listed at once, 422), store a job, answer 202 with
-    ``Location: /jobs/{id}``. The job is on disk before the answer is sent."""
+    ``Location: /jobs/{id}``. The job is on disk before the answer is sent. ``data:
+    {"dataset": id}`` is replaced by this client's uploaded dataset first (the job keeps it)."""
     body = await json_body(request)
     try:
         job, created = await run_in_threadpool(

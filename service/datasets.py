@@ -51,6 +51,14 @@ class Upload:
 def prepare_upload(data: Any, max_bytes: int) -> Upload:
     """Validate an uploaded data object (SpecError naming ``data.*`` fields) and canonicalize
     it; DatasetTooLargeError when its canonical JSON exceeds ``max_bytes``."""
+    if isinstance(data, Mapping) and "dataset" in data:
+        raise SpecError(
+            FieldProblem(
+                "data.dataset",
+                "a dataset is data, not a reference to another dataset: upload the data "
+                "itself (x and y; x, xdot and u; or csv)",
+            )
+        )
     shape = data_shape(data)  # every accepted data form, in one place (certify.spec)
     canonical = _canonical(data)
     if len(canonical) > max_bytes:

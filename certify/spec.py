@@ -14,7 +14,7 @@ import io
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
@@ -31,6 +31,8 @@ from pydantic import (
     model_validator,
 )
 
+from certify import derivatives
+from certify.derivatives import DerivativeRecord, DerivativeRule, Run, RunIssue
 from certify.errors import ArgumentError, FieldProblem, SpecError
 from certify.gp import Hyperparameters
 
@@ -45,7 +47,9 @@ __all__ = [
     "BetaBound",
     "BoundSpec",
     "DataSection",
+    "DataShape",
     "DataSpec",
+    "DerivativeSpec",
     "FunnelSection",
     "FunnelSpec",
     "GPSection",
@@ -64,12 +68,16 @@ __all__ = [
     "Spec",
     "SystemSection",
     "SystemSpec",
+    "TrajectorySpec",
     "ValidationSection",
     "ValidationSpec",
+    "data_shape",
     "default_grid",
     "load_spec_file",
     "parse_csv",
     "parse_spec",
+    "parse_trajectory_csv",
+    "trajectory_csv",
 ]
 
 Array = NDArray[np.float64]
@@ -139,6 +147,65 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
+#: Strict numbers of the trajectory form: no "1.5" strings, no true/false (not coerced).
+StrictFinite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+StrictCount = Annotated[int, Field(strict=True, ge=1)]
+
+
+class TrajectorySpec(_Model):
+    """One logged run: sample times t (strictly increasing), states x and inputs u per sample."""
+
+    t: list[StrictFinite]
+    x: list[list[StrictFinite]]
+    u: list[list[StrictFinite]]
+
+
+class DerivativeSpec(_Model):
+    """``data.derivative``: how ẋ is estimated from trajectories (certify.derivatives)."""
+
+    method: Literal["savgol", "spline"] | None = Field(
+        None,
+        description="'savgol' (Savitzky–Golay, uniform sampling) or 'spline' (smoothing "
+        "spline); default: savgol when every run is uniformly sampled, else spline",
+    )
+    window: Annotated[int, Field(strict=True, ge=3)] | None = Field(
+        None, description="Savitzky–Golay window (odd); default: the plug-in rule"
+    )
+    polyorder: Annotated[int, Field(strict=True, ge=1, le=6)] | None = Field(
+        None,
+        description=f"Savitzky–Golay polynomial order (default {derivatives.DEFAULT_POLYORDER})",
+    )
+    lam: Annotated[float, Field(strict=True, ge=0, allow_inf_nan=False)] | None = Field(
+        None, description="smoothing-spline penalty λ; default: chosen by GCV"
+    )
+    stride: StrictCount | None = Field(
+        None,
+        description="keep one derivative per this many samples; default: the Savitzky–Golay "
+        "window (independent errors), 1 for the spline",
+    )
+
+    @model_validator(mode="after")
+    def _parameters_of_the_method(self) -> DerivativeSpec:
+        sg = [k for k in ("window", "polyorder") if getattr(self, k) is not None]
+        if sg and self.method != "savgol":
+            raise ValueError(
+                f'{" and ".join(sg)} are Savitzky–Golay parameters: set "method": "savgol"'
+            )
+        if self.lam is not None and self.method != "spline":
+            raise ValueError('lam is the smoothing-spline penalty: set "method": "spline"')
+        if self.window is not None:
+            p = derivatives.DEFAULT_POLYORDER if self.polyorder is None else self.polyorder
+            if self.window % 2 == 0 or self.window <= p:
+                raise ValueError(
+                    f"window must be an odd number of samples larger than polyorder {p}, got "
+                    f"{self.window}"
+                )
+        return self
+
+    def rule(self) -> DerivativeRule:
+        return DerivativeRule(self.method, self.window, self.polyorder, self.lam, self.stride)
+
+
 class DataSpec(_Model):
     x: list[list[Finite]] | None = None
     y: list[list[Finite]] | None = None
@@ -146,22 +213,37 @@ class DataSpec(_Model):
     u: list[list[Finite]] | None = None
     csv: str | None = Field(
         None,
-        description="CSV text with a header: x1..xn then y1..yn, or xdot1..xdotn and u1..um",
+        description="CSV text with a header: x1..xn then y1..yn, or xdot1..xdotn and u1..um, "
+        "or run,t,x1..xn,u1..um (trajectories)",
     )
+    trajectories: list[TrajectorySpec] | None = Field(
+        None, description="logged runs {t, x, u}; ẋ is estimated (data.derivative)"
+    )
+    derivative: DerivativeSpec | None = None
 
     @model_validator(mode="after")
     def _one_form(self) -> DataSpec:
+        arrays = [k for k in ("x", "y", "xdot", "u") if getattr(self, k) is not None]
+        if self.trajectories is not None:
+            if arrays or self.csv is not None:
+                raise ValueError("give `trajectories` alone, not with `csv` or arrays")
+            return self
+        if self.derivative is not None and self.csv is None:
+            raise ValueError(
+                "`derivative` applies to trajectories: give `trajectories` (or a CSV with "
+                "columns run,t,x1..xn,u1..um)"
+            )
         if self.y is not None and (self.xdot is not None or self.u is not None):
             raise ValueError("give `y`, or `xdot` and `u`, not both forms")
         has_xy = self.x is not None and self.y is not None and self.xdot is None
         has_xu = self.x is not None and self.xdot is not None and self.u is not None
         if self.csv is not None:
-            if any(v is not None for v in (self.x, self.y, self.xdot, self.u)):
+            if arrays:
                 raise ValueError("give either `csv` or arrays, not both")
         elif not (has_xy or has_xu) or (has_xy and self.u is not None):
             raise ValueError(
                 "give `x` and `y` (y = f(x) + noise), or `x`, `xdot` and `u` (y = xdot − g u), "
-                "or `csv`"
+                "`trajectories` (t, x, u per run), or `csv`"
             )
         return self
 
@@ -265,14 +347,32 @@ class Spec(_Model):
 # The validated problem: the spec's sections, as immutable values
 
 
+DataForm = Literal["pairs", "xdot", "trajectories"]
+
+
+@dataclass(frozen=True)
+class DataShape:
+    """What a data object holds: its form (``pairs``: x, y; ``xdot``: x, ẋ, u;
+    ``trajectories``: runs of t, x, u), its rows (samples as sent), n states and m inputs
+    (0 for pairs, which carry none)."""
+
+    form: DataForm
+    rows: int
+    n: int
+    m: int
+
+
 @dataclass(frozen=True, eq=False)
 class DataSection:
     """``data``: the N×n inputs and outputs y = f(x) + w; ``source`` is the JSON object
-    digested as the certificate's subject."""
+    digested as the certificate's subject. ``shape`` says what was sent (its rows may exceed
+    N); ``derivative`` records how ẋ was estimated from trajectories (None for other forms)."""
 
     x: Array
     y: Array
     source: Mapping[str, Any]
+    shape: DataShape | None = None
+    derivative: DerivativeRecord | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -414,6 +514,8 @@ _FIXES = {
     "float_parsing": "give a number",
     "int_parsing": "give an integer",
     "int_from_float": "give an integer",
+    "int_type": "give an integer (not a string, true/false or 2.0)",
+    "float_type": "give a number (not a string or true/false)",
     "list_type": "give a JSON list",
     "model_type": "give a JSON object",
 }
@@ -448,37 +550,60 @@ def _box(rows: list[list[float]], name: str, n: int, problems: list[FieldProblem
     return box
 
 
-def _matrix(rows: list[list[float]], name: str, cols: int | None) -> tuple[Array, str | None]:
-    if not rows:
-        return np.zeros((0, cols or 0)), f"{name} is empty; give at least one row"
-    widths = {len(r) for r in rows}
-    if len(widths) != 1:
-        return np.zeros((0, 0)), f"{name} rows have different lengths {sorted(widths)}"
-    a = np.asarray(rows, dtype=float)
+def _matrix(rows: Any, name: str, cols: int | None) -> tuple[Array, str | None]:
+    """Rows (lists, or an already rectangular array) as an array; a message if they are not."""
+    if isinstance(rows, np.ndarray) and rows.ndim == 2 and len(rows):
+        a = np.asarray(rows, dtype=float)
+    else:
+        if not len(rows):
+            return np.zeros((0, cols or 0)), f"{name} is empty; give at least one row"
+        widths = {len(r) for r in rows}
+        if len(widths) != 1:
+            return np.zeros((0, 0)), f"{name} rows have different lengths {sorted(widths)}"
+        a = np.asarray(rows, dtype=float)
     if cols is not None and a.shape[1] != cols:
         return a, f"{name} has {a.shape[1]} columns, expected {cols}"
     return a, None
 
 
-def parse_csv(text: str) -> dict[str, list[list[float]]]:
-    """CSV with a header row x1..xn and either y1..yn or xdot1..xdotn, u1..um → array form."""
+#: The CSV forms' headers: numbered column groups, and the trajectory form's two named columns.
+_CSV_GROUPS = ("x", "y", "xdot", "u")
+_CSV_NAMED = ("run", "t")
+_CSV_FORMS = (
+    "name the columns x1..xn then y1..yn (or xdot1..xdotn and u1..um; or run,t,x1..xn,u1..um "
+    "for trajectories)"
+)
+
+
+def _csv_rows(text: str) -> list[list[str]]:
     rows = list(csv.reader(io.StringIO(text.strip())))
     if len(rows) < 2:
         raise SpecError(FieldProblem("data.csv", "needs a header row and at least one data row"))
-    header = [h.strip().lower() for h in rows[0]]
+    return rows
+
+
+def _csv_groups(header: list[str]) -> dict[str, list[int]]:
+    """Column indices per group (x, y, xdot, u in numbered order; run and t alone)."""
     groups: dict[str, list[int]] = {}
     for j, h in enumerate(header):
+        if h in _CSV_NAMED:
+            if h in groups:
+                raise SpecError(FieldProblem("data.csv", f"header column '{h}' appears twice"))
+            groups[h] = [j]
+            continue
         prefix = h.rstrip("0123456789")
-        if prefix not in ("x", "y", "xdot", "u") or prefix == h:
+        if prefix not in _CSV_GROUPS or prefix == h:
             raise SpecError(
                 FieldProblem(
                     "data.csv",
-                    f"header column {j + 1} '{h}' is not x<i>, y<i>, xdot<i> or u<i>; name the "
-                    "columns x1..xn then y1..yn (or xdot1..xdotn and u1..um)",
+                    f"header column {j + 1} '{h}' is not x<i>, y<i>, xdot<i>, u<i>, run or t; "
+                    + _CSV_FORMS,
                 )
             )
         groups.setdefault(prefix, []).append(j)
     for prefix, cols in groups.items():
+        if prefix in _CSV_NAMED:
+            continue
         # columns may come in any order; each group must be exactly <prefix>1..<prefix>k
         index = {int(header[j][len(prefix) :]): j for j in cols}
         if sorted(index) != list(range(1, len(cols) + 1)) or len(index) != len(cols):
@@ -491,24 +616,50 @@ def parse_csv(text: str) -> dict[str, list[list[float]]]:
                 )
             )
         groups[prefix] = [index[i] for i in range(1, len(cols) + 1)]
+    return groups
+
+
+def _csv_header(rows: list[list[str]]) -> list[str]:
+    return [h.strip().lower() for h in rows[0]]
+
+
+def _is_trajectory_csv(text: str) -> bool:
+    """A CSV whose header names a ``run`` or ``t`` column is the trajectory form."""
+    first = next(csv.reader(io.StringIO(text.strip())), [])
+    return any(h.strip().lower() in _CSV_NAMED for h in first)
+
+
+def _csv_values(row: list[str], width: int, line: int, skip: int | None = None) -> list[float]:
+    """The numbers of one CSV line (column ``skip``, a label, reads as NaN); a SpecError
+    naming the line otherwise."""
+    if len(row) != width:
+        raise SpecError(
+            FieldProblem("data.csv", f"line {line} has {len(row)} values, the header has {width}")
+        )
+    try:
+        return [math.nan if j == skip else float(c) for j, c in enumerate(row)]
+    except ValueError:
+        raise SpecError(
+            FieldProblem("data.csv", f"line {line} has a value that is not a number")
+        ) from None
+
+
+def parse_csv(text: str) -> dict[str, list[list[float]]]:
+    """CSV with a header row x1..xn and either y1..yn or xdot1..xdotn, u1..um → array form."""
+    rows = _csv_rows(text)
+    header = _csv_header(rows)
+    groups = _csv_groups(header)
+    if any(k in groups for k in _CSV_NAMED):
+        raise SpecError(
+            FieldProblem("data.csv", "run and t columns are the trajectory form: run,t,x..,u..")
+        )
     if "y" in groups and ("xdot" in groups or "u" in groups):
         raise SpecError(FieldProblem("data.csv", "give y columns, or xdot and u, not both"))
     out: dict[str, list[list[float]]] = {k: [] for k in groups}
     for line, row in enumerate(rows[1:], start=2):
         if not any(c.strip() for c in row):
             continue
-        if len(row) != len(header):
-            raise SpecError(
-                FieldProblem(
-                    "data.csv", f"line {line} has {len(row)} values, the header has {len(header)}"
-                )
-            )
-        try:
-            values = [float(c) for c in row]
-        except ValueError:
-            raise SpecError(
-                FieldProblem("data.csv", f"line {line} has a value that is not a number")
-            ) from None
+        values = _csv_values(row, len(header), line)
         if not all(math.isfinite(v) for v in values):
             raise SpecError(
                 FieldProblem("data.csv", f"line {line} has NaN/inf; give finite numbers")
@@ -516,6 +667,154 @@ def parse_csv(text: str) -> dict[str, list[list[float]]]:
         for k, cols in groups.items():
             out[k].append([values[j] for j in cols])
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Trajectories: runs of (t, x, u), from JSON or CSV, become (x, ẋ, u) by certify.derivatives
+
+
+@dataclass(frozen=True)
+class _TrajectoryTable:
+    """Runs in the JSON form, with what names a row of one in a problem: for CSV the run's
+    label and the line of each of its rows (None for the JSON form, named by index)."""
+
+    runs: tuple[Mapping[str, list[Any]], ...]
+    labels: tuple[str, ...] | None = None
+    lines: tuple[tuple[int, ...], ...] | None = None
+
+    def problem(self, issue: RunIssue) -> FieldProblem:
+        """The FieldProblem of a run's issue, in the words of the form the runs came in."""
+        if self.labels is None or self.lines is None:
+            field = f"data.trajectories[{issue.run}].{issue.column}"
+            if issue.row is None:
+                return FieldProblem(field, issue.message)
+            return FieldProblem(field, f"row {issue.row}: {issue.message}")
+        label = self.labels[issue.run]
+        if issue.row is None:
+            return FieldProblem("data.csv", f"run {label!r} ({issue.column}): {issue.message}")
+        line = self.lines[issue.run][issue.row]
+        return FieldProblem(
+            "data.csv",
+            f"line {line} (run {label!r}, row {issue.row}, {issue.column}): {issue.message}",
+        )
+
+    @property
+    def input_field(self) -> str:
+        return "data.csv" if self.lines is not None else "data.trajectories[0].u"
+
+
+def _trajectory_table(text: str) -> _TrajectoryTable:
+    """A CSV of header run,t,x1..xn,u1..um: each run's rows (contiguous or not) in file order."""
+    rows = _csv_rows(text)
+    header = _csv_header(rows)
+    groups = _csv_groups(header)
+    missing = [k for k in ("run", "t", "x", "u") if k not in groups]
+    if missing or "y" in groups or "xdot" in groups:
+        raise SpecError(
+            FieldProblem(
+                "data.csv",
+                "a trajectory CSV has exactly the columns run,t,x1..xn,u1..um"
+                + (f"; missing: {', '.join(missing)}" if missing else ""),
+            )
+        )
+    by_run: dict[str, dict[str, list[Any]]] = {}
+    lines: dict[str, list[int]] = {}
+    jrun, jt = groups["run"][0], groups["t"][0]
+    for line, row in enumerate(rows[1:], start=2):
+        if not any(c.strip() for c in row):
+            continue
+        values = _csv_values(row, len(header), line, skip=jrun)
+        label = row[jrun].strip()
+        if not label:
+            raise SpecError(FieldProblem("data.csv", f"line {line} has an empty run label"))
+        run = by_run.setdefault(label, {"t": [], "x": [], "u": []})
+        run["t"].append(values[jt])
+        run["x"].append([values[j] for j in groups["x"]])
+        run["u"].append([values[j] for j in groups["u"]])
+        lines.setdefault(label, []).append(line)
+    if not by_run:
+        raise SpecError(FieldProblem("data.csv", "needs at least one data row"))
+    return _TrajectoryTable(
+        tuple(by_run.values()),
+        tuple(by_run),
+        tuple(tuple(lines[k]) for k in by_run),
+    )
+
+
+def parse_trajectory_csv(text: str) -> list[dict[str, list[Any]]]:
+    """A CSV with header run,t,x1..xn,u1..um → the ``data.trajectories`` form: one entry per
+    run label in order of first appearance, its rows in file order (they need not be
+    contiguous)."""
+    return [dict(r) for r in _trajectory_table(text).runs]
+
+
+def trajectory_csv(
+    trajectories: Sequence[Mapping[str, Any]], labels: Sequence[str] | None = None
+) -> str:
+    """The CSV form (header run,t,x1..xn,u1..um) of trajectories {t, x, u}: the inverse of
+    :func:`parse_trajectory_csv`; runs are labelled by ``labels`` (default 0, 1, …).
+    Numbers are written with repr, so they read back exactly."""
+    if not trajectories:
+        raise ArgumentError("trajectory_csv: no trajectories")
+    n, m = len(trajectories[0]["x"][0]), len(trajectories[0]["u"][0])
+    names = [str(i) for i in range(len(trajectories))] if labels is None else list(labels)
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(["run", "t", *(f"x{i + 1}" for i in range(n)), *(f"u{i + 1}" for i in range(m))])
+    for name, run in zip(names, trajectories, strict=True):
+        for t, x, u in zip(run["t"], run["x"], run["u"], strict=True):
+            w.writerow([name, repr(float(t)), *(repr(float(v)) for v in (*x, *u))])
+    return out.getvalue()
+
+
+def _runs(table: _TrajectoryTable) -> tuple[list[Run], list[RunIssue]]:
+    """The table's runs as arrays; ragged or empty runs are issues naming run and row."""
+    runs, issues = [], []
+    for i, r in enumerate(table.runs):
+        mine = []
+        if not r["t"]:
+            mine.append(RunIssue(i, None, "t", "is empty; a run needs samples"))
+        columns: tuple[Literal["x", "u"], ...] = ("x", "u")
+        for column in columns:
+            rows = r[column]
+            widths = [len(row) for row in rows]
+            bad = [k for k, w in enumerate(widths) if w != widths[0]]
+            if bad:
+                k = bad[0]
+                mine.append(
+                    RunIssue(i, k, column, f"has {widths[k]} values, row 0 has {widths[0]}")
+                )
+        issues.extend(mine)
+        if not mine:
+            runs.append(Run.of(r["t"], r["x"], r["u"]))
+    return runs, issues
+
+
+def _checked_runs(data: DataSpec, table: _TrajectoryTable) -> tuple[list[Run], DerivativeRule]:
+    """The table's runs and the derivative rule, or a SpecError naming every run issue."""
+    rule = data.derivative.rule() if data.derivative is not None else DerivativeRule()
+    runs, issues = _runs(table)
+    issues = issues or derivatives.run_issues(runs, rule)
+    if issues:
+        raise SpecError([table.problem(i) for i in issues])
+    return runs, rule
+
+
+def _table(data: DataSpec) -> _TrajectoryTable | None:
+    """The runs of the trajectory form (JSON or CSV); None for the other forms."""
+    if data.trajectories is not None:
+        return _TrajectoryTable(tuple({"t": r.t, "x": r.x, "u": r.u} for r in data.trajectories))
+    if data.csv is not None and _is_trajectory_csv(data.csv):
+        return _trajectory_table(data.csv)
+    if data.derivative is not None:
+        raise SpecError(
+            FieldProblem(
+                "data.derivative",
+                "applies to trajectories only; give data.trajectories or a CSV with columns "
+                "run,t,x1..xn,u1..um, or remove data.derivative",
+            )
+        )
+    return None
 
 
 def _check_signable(obj: Mapping[str, Any]) -> None:
@@ -559,11 +858,16 @@ class LimitRule:
         )
 
 
-def _limit_rules(spec: Spec, n: int, N: int, m: int, grid: tuple[int, ...]) -> list[LimitRule]:
+def _limit_rules(
+    spec: Spec, n: int, N: int, m: int, grid: tuple[int, ...], data_field: str = "data.x"
+) -> list[LimitRule]:
     """Every size limit of a spec, as data: (field, size, limit, fix)."""
+    fewer = "subsample the data" + (
+        " (or raise data.derivative.stride)" if data_field != "data.x" else ""
+    )
     return [
-        LimitRule("data.x", "dimension n", n, "max_dimension", "reduce the state dimension"),
-        LimitRule("data.x", "N (data points)", N, "max_points", "subsample the data"),
+        LimitRule(data_field, "dimension n", n, "max_dimension", "reduce the state dimension"),
+        LimitRule(data_field, "N (data points)", N, "max_points", fewer),
         LimitRule("system.g", "m (inputs)", m, "max_inputs", "use fewer inputs"),
         LimitRule("gp.restarts", "restarts", spec.gp.restarts, "max_restarts", "use fewer"),
         LimitRule(
@@ -590,24 +894,85 @@ def _limit_rules(spec: Spec, n: int, N: int, m: int, grid: tuple[int, ...]) -> l
     ]
 
 
-def _arrays(data: DataSpec) -> dict[str, list[list[float]] | None]:
-    """The data arrays of either form (inline arrays or CSV text)."""
+@dataclass(frozen=True, eq=False)
+class _Parsed:
+    """The data of any form as arrays (x with y, or x with xdot and u), and what was sent:
+    the form, its rows, and for trajectories the runs' table and the derivative estimate."""
+
+    arrays: Mapping[str, Any]
+    form: DataForm
+    rows: int
+    table: _TrajectoryTable | None = None
+    derivative: DerivativeRecord | None = None
+
+    @property
+    def field(self) -> str:
+        """The field naming the data as a whole (in a size limit's problem)."""
+        if self.table is None:
+            return "data.x"
+        return "data.csv" if self.table.lines is not None else "data.trajectories"
+
+
+def _arrays(data: DataSpec) -> _Parsed:
+    """The data arrays of any form (inline arrays, CSV text, trajectories: ẋ estimated)."""
+    table = _table(data)
+    if table is not None:
+        runs, rule = _checked_runs(data, table)
+        est = derivatives.estimate(runs, rule)
+        arrays: dict[str, Any] = {"x": est.x, "y": None, "xdot": est.xdot, "u": est.u}
+        return _Parsed(arrays, "trajectories", est.record.rows, table, est.record)
     if data.csv is None:
-        return {"x": data.x, "y": data.y, "xdot": data.xdot, "u": data.u}
-    parsed = parse_csv(data.csv)
-    arrays = {k: parsed.get(k) for k in ("x", "y", "xdot", "u")}
-    if arrays["x"] is None or not (
-        arrays["y"] is not None or (arrays["xdot"] is not None and arrays["u"] is not None)
-    ):
+        arrays = {"x": data.x, "y": data.y, "xdot": data.xdot, "u": data.u}
+    else:
+        parsed = parse_csv(data.csv)
+        arrays = {k: parsed.get(k) for k in ("x", "y", "xdot", "u")}
+        if arrays["x"] is None or not (
+            arrays["y"] is not None or (arrays["xdot"] is not None and arrays["u"] is not None)
+        ):
+            raise SpecError(
+                FieldProblem("data.csv", "needs columns x1..xn and y1..yn (or xdot.., u..)")
+            )
+    form: DataForm = "pairs" if arrays["y"] is not None else "xdot"
+    return _Parsed(arrays, form, len(arrays["x"] or []))
+
+
+def data_shape(data: Any) -> DataShape:
+    """What a ``data`` object holds (form, rows as sent, n, m) after the checks that need no
+    other section: its structure, and for trajectories every run issue (no ẋ is estimated).
+    Raises SpecError naming the field, like :func:`parse_spec`."""
+    try:
+        spec = DataSpec.model_validate(data)
+    except ValidationError as e:
         raise SpecError(
-            FieldProblem("data.csv", "needs columns x1..xn and y1..yn (or xdot.., u..)")
-        )
-    return arrays
+            [FieldProblem(_prefixed(p.field), p.message) for p in _problems_from(e)]
+        ) from None
+    table = _table(spec)
+    if table is not None:
+        runs, _ = _checked_runs(spec, table)
+        rows = sum(len(r) for r in runs)
+        return DataShape("trajectories", rows, runs[0].x.shape[1], runs[0].u.shape[1])
+    parsed = _arrays(spec)
+    x = _inputs(parsed.arrays)
+    m = 0
+    if parsed.form == "xdot":
+        u, msg = _matrix(parsed.arrays["u"] or [], "data.u", None)
+        if msg:
+            raise SpecError(FieldProblem("data.u", msg))
+        m = u.shape[1]
+    return DataShape(parsed.form, parsed.rows, x.shape[1], m)
+
+
+def _prefixed(field: str) -> str:
+    return "data" if field == "spec" else "data" + ("" if field.startswith("[") else ".") + field
+
+
+def _or_empty(rows: Any) -> Any:
+    return [] if rows is None else rows
 
 
 def _inputs(arrays: Mapping[str, list[list[float]] | None]) -> Array:
     """data.x as an N×n array; anything else is fatal (every later rule needs n)."""
-    x, msg = _matrix(arrays["x"] or [], "data.x", None)
+    x, msg = _matrix(_or_empty(arrays["x"]), "data.x", None)
     if msg:
         raise SpecError(FieldProblem("data.x", msg))
     if x.shape[1] == 0:
@@ -659,6 +1024,28 @@ def _data(
         problems.append(FieldProblem("data.u", msg2 or f"has {len(u)} rows, data.x has {N}"))
     y = xdot - u @ g.T if not (msg or msg2) and len(xdot) == len(u) == N else xdot
     return DataSection(x, np.asarray(y, dtype=float), source)
+
+
+def _trajectory_data(
+    parsed: _Parsed, g: Array, source: Mapping[str, Any], problems: list[FieldProblem]
+) -> DataSection:
+    """y = ẋ − g u at the kept samples of the runs (docs/method.md §1)."""
+    assert parsed.table is not None and parsed.derivative is not None
+    x, xdot, u = (np.asarray(parsed.arrays[k], dtype=float) for k in ("x", "xdot", "u"))
+    m = g.shape[1]
+    y = xdot
+    if u.shape[1] != m:
+        problems.append(
+            FieldProblem(
+                parsed.table.input_field,
+                f"u has {u.shape[1]} inputs per sample; system.g has m = {m} columns, one per "
+                "input",
+            )
+        )
+    else:
+        y = xdot - u @ g.T
+    shape = DataShape("trajectories", parsed.rows, x.shape[1], u.shape[1])
+    return DataSection(x, y, source, shape, parsed.derivative)
 
 
 def _sets(sets: SetsSpec, x: Array, problems: list[FieldProblem]) -> SetsSection:
@@ -788,12 +1175,17 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
     except ValidationError as e:
         raise SpecError(_problems_from(e)) from None
     _check_signable(obj)
-    arrays = _arrays(spec.data)
-    x = _inputs(arrays)
+    parsed = _arrays(spec.data)
+    x = _inputs(parsed.arrays)
     N, n = x.shape
     problems: list[FieldProblem] = []
     system = _system(spec.system, n, problems)
-    data = _data(arrays, x, system.g, obj["data"], problems)
+    if parsed.table is not None:
+        data = _trajectory_data(parsed, system.g, obj["data"], problems)
+    else:
+        data = _data(parsed.arrays, x, system.g, obj["data"], problems)
+        m = 0 if parsed.form == "pairs" else system.g.shape[1]
+        data = replace(data, shape=DataShape(parsed.form, parsed.rows, n, m))
     sets = _sets(spec.sets, x, problems)
     gp = _gp(spec.gp, n, problems)
     bound = _bound(spec.bound, n, problems)
@@ -802,7 +1194,7 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
     funnel = _funnel(spec.funnel, sets.target, problems)
     validation = ValidationSection(spec.validation.starts, spec.validation.seed)
     problems.extend(_stop_problems(spec))
-    for rule in _limit_rules(spec, n, N, system.g.shape[1], montecarlo.grid):
+    for rule in _limit_rules(spec, n, N, system.g.shape[1], montecarlo.grid, parsed.field):
         problem = rule.check(limits)
         problems.extend([problem] if problem else [])
     if problems:

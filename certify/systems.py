@@ -27,6 +27,47 @@ SAMPLES_PER_RUN = 3
 SAMPLE_PERIOD = 0.1
 #: Sinusoids per input channel of the excitation.
 EXCITATION_TONES = 3
+#: Trajectory logs (:meth:`System.log_runs`): sample rate (Hz), run length (s), runs, and the
+#: fewest samples a kept run has (a run leaving X sooner is discarded and another one drawn).
+LOG_SAMPLE_RATE = 100.0
+LOG_DURATION = 2.0
+LOG_RUNS = 12
+LOG_MIN_SAMPLES = 60
+#: The multisine of a log: tones per input channel, their frequency band (rad/s).
+LOG_TONES = 5
+LOG_BAND = (0.3, 6.0)
+
+
+@dataclass(frozen=True, eq=False)
+class LoggedRun:
+    """One logged run: sample times t (L,), measured states x (L×n: the true state plus white
+    noise), the logged inputs u (L×m, exact) and, for checking, the true state and ẋ."""
+
+    t: Array
+    x: Array
+    u: Array
+    x_true: Array
+    xdot_true: Array
+
+    def to_json(self) -> dict[str, list[Any]]:
+        """The ``data.trajectories`` entry of this run (what a user would send)."""
+        return {"t": self.t.tolist(), "x": self.x.tolist(), "u": self.u.tolist()}
+
+
+def multisine(rng: np.random.Generator, m: int, amplitude: float) -> Callable[[Array], Array]:
+    """A seeded exciting input u(t) of m channels: per channel LOG_TONES sinusoids of
+    amplitude ``amplitude``/√LOG_TONES (so each channel has the RMS of one sinusoid of
+    amplitude ``amplitude``), log-uniform frequencies in LOG_BAND and random phases."""
+    lo, hi = np.log(LOG_BAND[0]), np.log(LOG_BAND[1])
+    omega = np.exp(rng.uniform(lo, hi, (m, LOG_TONES)))
+    phase = rng.uniform(0, 2 * np.pi, (m, LOG_TONES))
+    a = amplitude / np.sqrt(LOG_TONES)
+
+    def u(t: Array) -> Array:
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        return a * np.sin(omega[None] * t[:, None, None] + phase[None]).sum(axis=2)
+
+    return u
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,16 +160,99 @@ class System:
         y = self.f(x) + sigma * rng.standard_normal(x.shape)
         return x, y
 
+    def log_runs(
+        self,
+        runs: int = LOG_RUNS,
+        *,
+        seed: int = 0,
+        sample_rate: float = LOG_SAMPLE_RATE,
+        duration: float = LOG_DURATION,
+        noise_std: float | None = None,
+        min_samples: int = LOG_MIN_SAMPLES,
+    ) -> tuple[LoggedRun, ...]:
+        """Logs of ``runs`` simulated runs, as a test rig would record them.
+
+        Each run starts at a random state of X (a seeded Latin hypercube, then uniform draws),
+        is driven by its own :func:`multisine` (amplitude ``excitation``), is sampled at
+        ``sample_rate`` for ``duration`` seconds and stops when it leaves X (the rig's safety
+        stop); a run with fewer than ``min_samples`` samples is discarded and another drawn.
+        The logged x carries white noise of std ``noise_std`` (default: the system's).
+        """
+        if runs <= 0 or not sample_rate > 0 or not duration > 0 or min_samples < 1:
+            raise ValueError("runs, sample_rate, duration and min_samples must be positive")
+        sigma = self.noise_std if noise_std is None else float(noise_std)
+        rng = np.random.default_rng(seed)
+        X = self.state
+        starts = X[:, 0] + (X[:, 1] - X[:, 0]) * qmc.LatinHypercube(self.n, seed=rng).random(runs)
+        t_eval = np.arange(0.0, duration + 0.5 / sample_rate, 1.0 / sample_rate)
+        out: list[LoggedRun] = []
+        for attempt in range(50 * runs):
+            if len(out) == runs:
+                break
+            x0 = (
+                starts[attempt]
+                if attempt < runs
+                else X[:, 0] + (X[:, 1] - X[:, 0]) * rng.random(self.n)
+            )
+            u = multisine(rng, self.m, self.excitation)
+            run = self._simulate_log(x0, u, t_eval)
+            if run is not None and len(run[0]) >= min_samples:
+                t, x = run
+                ut = u(t)
+                xdot = self.f(x) + ut @ self.g.T
+                noisy = x + sigma * rng.standard_normal(x.shape)
+                out.append(LoggedRun(t, noisy, ut, x, xdot))
+        if len(out) < runs:
+            raise ValueError(
+                f"only {len(out)} of {runs} runs stayed {min_samples} samples in X; shorten "
+                "min_samples or the excitation"
+            )
+        return tuple(out)
+
+    def _simulate_log(
+        self, x0: Array, u: Callable[[Array], Array], t_eval: Array
+    ) -> tuple[Array, Array] | None:
+        X = self.state
+
+        def rhs(t: float, x: Array) -> Array:
+            return self.f(x[None, :])[0] + self.g @ u(np.array([t]))[0]
+
+        def leave(t: float, x: Array) -> float:
+            return float(-np.max(np.maximum(X[:, 0] - x, x - X[:, 1])))
+
+        leave.terminal = True  # type: ignore[attr-defined]
+        sol = scipy.integrate.solve_ivp(
+            rhs, (0.0, t_eval[-1]), x0, t_eval=t_eval, events=leave, rtol=1e-9, atol=1e-11
+        )
+        x = sol.y.T
+        inside = np.all((x >= X[:, 0]) & (x <= X[:, 1]), axis=1)
+        k = len(x) if inside.all() else int(np.argmin(inside))
+        return (sol.t[:k], x[:k]) if k else None
+
+    def trajectory_spec(
+        self, logs: tuple[LoggedRun, ...], noise_std: float, seed: int = 0, **overrides: Any
+    ) -> dict[str, Any]:
+        """A complete spec from logs alone (``data.trajectories``; ẋ estimated by the library);
+        ``noise_std`` is the std of the estimated ẋ's error (the GP's output noise), and
+        ``overrides`` replace whole top-level sections as in :meth:`spec`."""
+        data = {"trajectories": [r.to_json() for r in logs]}
+        return self._spec(data, float(noise_std), seed, overrides)
+
     def spec(self, N: int | None = None, seed: int = 0, **overrides: Any) -> dict[str, Any]:
         """A complete spec (CONTRACT, version 1) for this system; ``overrides`` replace whole
         top-level sections (e.g. ``montecarlo={...}``), never merge into them."""
         x, y = self.generate_dataset(N, seed=seed)
+        return self._spec({"x": x.tolist(), "y": y.tolist()}, self.noise_std, seed, overrides)
+
+    def _spec(
+        self, data: dict[str, Any], noise_std: float, seed: int, overrides: Mapping[str, Any]
+    ) -> dict[str, Any]:
         n = self.n
         out: dict[str, Any] = {
             "version": 1,
-            "data": {"x": x.tolist(), "y": y.tolist()},
+            "data": data,
             "system": {"g": self.g.tolist()},
-            "noise_std": self.noise_std,
+            "noise_std": noise_std,
             "sets": {
                 "state": self.state.tolist(),
                 "initial": self.initial.tolist(),

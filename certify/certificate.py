@@ -110,6 +110,60 @@ class GPSection(Section):
 
 
 # --------------------------------------------------------------------------------------------
+# data
+
+
+class DerivativeSection(Section):
+    """How ẋ was estimated from trajectories (certify.derivatives)."""
+
+    method: Literal["savgol", "spline"]
+    method_source: Literal["given", "default"] = Field(
+        description="default: savgol when every run is uniformly sampled, else spline"
+    )
+    window: list[int] | None = Field(
+        None, exclude_if=_absent_if_none, description="Savitzky–Golay window per state"
+    )
+    window_source: Literal["given", "plug-in"] | None = OMIT_IF_NONE
+    polyorder: int | None = OMIT_IF_NONE
+    dt: Interval | None = Field(
+        None, exclude_if=_absent_if_none, description="least and largest sample period"
+    )
+    lam: float | None = OMIT_IF_NONE
+    lam_source: Literal["given", "gcv"] | None = OMIT_IF_NONE
+    stride: int = Field(description="one derivative kept per this many samples")
+    gap_factor: float = Field(description="a step above this many median steps splits a run")
+    edges: str
+    measurement_noise_std: Vector | None = Field(
+        None, exclude_if=_absent_if_none, description="estimated from third differences"
+    )
+    derivative_error_std: Vector | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="predicted RMS error of ẋ (noise through the filter and leading bias)",
+    )
+
+
+class DropSection(Section):
+    reason: str
+    rows: int
+    runs: int
+
+
+class DataRecordSection(Section):
+    """What was sent and what the GP was conditioned on."""
+
+    form: Literal["pairs", "xdot", "trajectories"]
+    rows: int = Field(description="rows (samples) as sent")
+    points: int = Field(description="pairs (x, y) the GP is conditioned on")
+    runs: int | None = OMIT_IF_NONE
+    pieces: int | None = Field(
+        None, exclude_if=_absent_if_none, description="runs split at gaps into this many"
+    )
+    derivative: DerivativeSection | None = OMIT_IF_NONE
+    dropped: list[DropSection] | None = OMIT_IF_NONE
+
+
+# --------------------------------------------------------------------------------------------
 # probabilistic_bound
 
 
@@ -355,6 +409,7 @@ class Predicate(Section):
     validation: ValidationSection
     sets: SetsSection
     guarantee: str
+    data: DataRecordSection | None = OMIT_IF_NONE
     # Added by attest.build_statement when the statement is made:
     spec_digest: str | None = OMIT_IF_NONE
     software: Software | None = OMIT_IF_NONE
@@ -442,6 +497,49 @@ def _gp(problem: Problem, fit: Sequence[FitReport], sb: Sequence[SigmaBar]) -> G
         ],
         data_points=problem.N,
     )
+
+
+def data_record_section(problem: Problem) -> DataRecordSection | None:
+    """The data as sent (form, rows) and, for trajectories, how ẋ was estimated."""
+    data = problem.data
+    if data.shape is None:
+        return None
+    rec = data.derivative
+    if rec is None:
+        return DataRecordSection(form=data.shape.form, rows=data.shape.rows, points=problem.N)
+    if rec.method == "savgol":
+        h = (max(rec.window or (1,)) - 1) // 2
+        edges = f"trimmed: {h} samples at each end of each stretch (no centred window fits)"
+    else:
+        edges = "kept: the spline's derivative is less accurate at the first and last samples"
+    derivative = DerivativeSection(
+        method=rec.method,
+        method_source=rec.method_source,
+        window=None if rec.window is None else list(rec.window),
+        window_source=rec.window_source,
+        polyorder=rec.polyorder,
+        dt=None if rec.dt is None else list(rec.dt),
+        lam=rec.lam,
+        lam_source=rec.lam_source,
+        stride=rec.stride,
+        gap_factor=rec.gap_factor,
+        edges=edges,
+        measurement_noise_std=_optional_list(rec.measurement_noise_std),
+        derivative_error_std=_optional_list(rec.derivative_error_std),
+    )
+    return DataRecordSection(
+        form=data.shape.form,
+        rows=data.shape.rows,
+        points=problem.N,
+        runs=rec.runs,
+        pieces=rec.pieces,
+        derivative=derivative,
+        dropped=[DropSection(reason=d.reason, rows=d.rows, runs=d.runs) for d in rec.drops],
+    )
+
+
+def _optional_list(v: Sequence[float] | None) -> list[float] | None:
+    return None if v is None else [float(a) for a in v]
 
 
 def _dimension(d: DimensionBound) -> DimensionBoundSection:
@@ -846,6 +944,7 @@ def build_predicate(
             target=problem.sets.target.tolist(),
         ),
         guarantee=guarantee_text(problem, probabilistic, params.reach_time, box, sequential),
+        data=data_record_section(problem),
     )
 
 

@@ -277,9 +277,9 @@ def _gate_exit(statement: Mapping[str, Any], console: Console) -> int:
 
 
 def cmd_demo(args: argparse.Namespace, console: Console) -> int:
-    from certify.demo import run_demo
+    from certify.demo import run_demo, run_trajectory_demo
 
-    summary = run_demo(
+    summary = (run_trajectory_demo if args.trajectories else run_demo)(
         Path(args.out),
         realizations=args.realizations,
         signer=_signer(args.key),
@@ -533,7 +533,13 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--debug", action="store_true", help="print the traceback of an error")
 
     s = sub.add_parser("demo", help="the paper's case study end to end")
-    s.add_argument("--out", default="demo-out")
+    s.add_argument("--out", default="demo-out", help="output folder (default: demo-out)")
+    s.add_argument(
+        "--trajectories",
+        action="store_true",
+        help="log noisy runs of the plant, write OUT/trajectories.csv and OUT/spec.json naming "
+        "it, and certify from them (xdot estimated from the log)",
+    )
     s.add_argument("--realizations", type=int, default=100_000, help="paper: 1000000")
     s.add_argument("--key", help="signing key PEM (default: CERTIFY_SIGNING_KEY or dev key)")
     s.add_argument("--jobs", type=int, help="Monte-Carlo worker processes")

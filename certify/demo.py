@@ -1,4 +1,9 @@
-"""``certify demo``: the paper's case study end to end, and figures from any statement."""
+"""``certify demo``: the paper's case study end to end, and figures from any statement.
+
+``certify demo --trajectories`` goes the way of real data instead: it logs noisy runs of the
+case-study plant (:meth:`certify.systems.System.log_runs`), writes them as a CSV beside a spec
+that names it, and certifies from that spec alone (ẋ estimated by certify.derivatives).
+"""
 
 from __future__ import annotations
 
@@ -10,19 +15,26 @@ from typing import Any
 
 import numpy as np
 
-from certify import attest, stats
+from certify import attest, derivatives, stats
 from certify.certificate import controller_from_predicate
 from certify.errors import ConvergenceWarning
 from certify.keys import public_pem
 from certify.pipeline import CertificationResult, Progress, RunOptions, certify
 from certify.simulate import validate
+from certify.spec import load_spec_file, trajectory_csv
 from certify.stats import ConfidenceInterval, round_outward
-from certify.systems import get_system
+from certify.systems import LoggedRun, get_system
 
 #: The paper's reported σ̄ and band (docs/method.md §3, §5), printed beside ours.
 PAPER_SIGMA_BAR = (0.022, 0.0616)
 PAPER_BAND = (0.04, 0.04)
 DEMO_PROBABILITY = 0.99
+#: The trajectory demo's log: runs of the case-study plant at 100 Hz (certify.systems.LOG_*).
+TRAJECTORY_RUNS = 20
+TRAJECTORY_CSV = "trajectories.csv"
+#: One derivative kept per 40 samples (0.4 s; more than the window, so errors stay
+#: independent): N ≈ 150 points keeps the demo within a minute or two.
+TRAJECTORY_STRIDE = 40
 
 
 def demo_spec(realizations: int, seed: int = 0) -> dict[str, Any]:
@@ -85,6 +97,107 @@ def run_demo(
     for note in result.warnings:
         info(f"warning: {note}")
     return summary
+
+
+def trajectory_noise_std(logs: tuple[LoggedRun, ...]) -> float:
+    """The GP's output noise for estimated derivatives: the largest predicted RMS error of ẋ
+    over the states (:class:`certify.derivatives.DerivativeRecord`), rounded up to 2 digits."""
+    runs = [derivatives.Run(r.t, r.x, r.u) for r in logs]
+    rec = derivatives.estimate(runs, derivatives.DerivativeRule()).record
+    worst = max(rec.derivative_error_std or (0.0,))
+    digits = 1 - int(np.floor(np.log10(worst)))
+    return float(np.ceil(worst * 10**digits) / 10**digits)
+
+
+def trajectory_demo_spec(
+    logs: tuple[LoggedRun, ...], realizations: int, seed: int = 0
+) -> dict[str, Any]:
+    """The case study's task certified from logs: the spec names the CSV (``data.file``); the
+    bound asks for the smallest common β certified at probability ≥ 0.99, as the demo does."""
+    spec = get_system("paper").trajectory_spec(
+        logs,
+        trajectory_noise_std(logs),
+        seed=seed,
+        gp={"hyperparameters": None, "restarts": 3},
+        bound={"probability": DEMO_PROBABILITY},
+        montecarlo={
+            "realizations": realizations,
+            "confidence": 1.0 - 1e-10,
+            "grid": [101, 101],
+            "seed": seed,
+        },
+        validation={"starts": 16, "seed": seed},
+    )
+    spec["data"] = {"file": TRAJECTORY_CSV, "derivative": {"stride": TRAJECTORY_STRIDE}}
+    return spec
+
+
+def run_trajectory_demo(
+    out: Path,
+    *,
+    realizations: int,
+    signer: Any,
+    runs: int = TRAJECTORY_RUNS,
+    progress: Progress | None = None,
+    info: Callable[[str], None] = print,
+    options: RunOptions | None = None,
+) -> dict[str, Any]:
+    """Log ``runs`` runs of the case-study plant, write OUT/trajectories.csv and OUT/spec.json
+    (which names the CSV), certify from the spec file alone; return a summary."""
+    system = get_system("paper")
+    logs = system.log_runs(runs, seed=0)
+    out.mkdir(parents=True, exist_ok=True)
+    labels = [f"run{i + 1:02d}" for i in range(len(logs))]
+    csv_path = out / TRAJECTORY_CSV
+    csv_path.write_text(trajectory_csv([r.to_json() for r in logs], labels), encoding="utf-8")
+    spec_path = _write(out / "spec.json", trajectory_demo_spec(logs, realizations))
+    spec = load_spec_file(spec_path)  # the CSV comes in through data.file, as for any user
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)  # reported through `info` below
+        result = certify(spec, signer=signer, progress=progress, options=options, truth=system.f)
+    written = attest.write_certificate_files(out, result.statement, result.envelope)
+    files = [csv_path, spec_path, *written.values()]
+    if result.envelope is not None:
+        (out / "public-key.pem").write_bytes(public_pem(signer))
+        files.append(out / "public-key.pem")
+    figures = figures_for(result, out / "figures", truth=system.f)
+    summary = demo_summary(result)
+    summary["data"] = result.predicate["data"]
+    summary["noise_std"] = result.problem.noise_std
+    summary["files"] = [str(p) for p in files]
+    summary["figures"] = [str(p) for p in figures]
+    summary["warnings"] = list(result.warnings)
+    for line in trajectory_summary_text(summary, csv_path, spec_path):
+        info(line)
+    for note in result.warnings:
+        info(f"warning: {note}")
+    return summary
+
+
+def trajectory_summary_text(s: Mapping[str, Any], csv_path: Path, spec_path: Path) -> list[str]:
+    d = s["data"]
+    der = d["derivative"]
+    if der["method"] == "savgol":
+        how = (
+            f"Savitzky-Golay, window {', '.join(map(str, der['window']))} ({der['window_source']}),"
+            f" order {der['polyorder']}, dt {der['dt'][0]:.4g} s, stride {der['stride']}"
+        )
+    else:
+        how = f"smoothing spline, lam {der.get('lam', 'by GCV')}, stride {der['stride']}"
+    err = ", ".join(f"{v:.3g}" for v in der.get("derivative_error_std", []))
+    lines = summary_text(s)
+    lines[1] = "paper case study (docs/method.md §5) certified from logged trajectories"
+    return [
+        lines[0],
+        lines[1],
+        f"  log                {csv_path} ({d['runs']} runs, {d['rows']} rows: run,t,x1,x2,u1,u2)",
+        f"  spec               {spec_path} (data.file names the CSV; rerun: certify run "
+        f"{spec_path})",
+        f"  derivative         {how}",
+        f"  data points        {d['points']} pairs (x, y = xdot - g u) of {d['rows']} rows; "
+        f"noise_std {s['noise_std']:.3g} (predicted xdot error {err})",
+        *lines[2:],
+    ]
 
 
 def figures_for(result: CertificationResult, out: Path, *, truth: Any = None) -> list[Path]:

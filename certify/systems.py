@@ -30,9 +30,12 @@ EXCITATION_TONES = 3
 #: Trajectory logs (:meth:`System.log_runs`): sample rate (Hz), run length (s), runs, and the
 #: fewest samples a kept run has (a run leaving X sooner is discarded and another one drawn).
 LOG_SAMPLE_RATE = 100.0
-LOG_DURATION = 2.0
+LOG_DURATION = 4.0
 LOG_RUNS = 12
 LOG_MIN_SAMPLES = 60
+#: The identification experiment: tracking-loop gain (1/s) and seconds per set point.
+LOG_TRACKING_GAIN = 8.0
+LOG_HOLD = 1.0
 #: The multisine of a log: tones per input channel, their frequency band (rad/s).
 LOG_TONES = 5
 LOG_BAND = (0.3, 6.0)
@@ -68,6 +71,32 @@ def multisine(rng: np.random.Generator, m: int, amplitude: float) -> Callable[[A
         return a * np.sin(omega[None] * t[:, None, None] + phase[None]).sum(axis=2)
 
     return u
+
+
+def _setpoints(points: Array, hold: float) -> Callable[[Array], Array]:
+    """r(t): ``points[k]`` at t = k·hold, joined by half-cosine transitions (C¹ in time)."""
+
+    def r(t: Array) -> Array:
+        s = np.clip(np.asarray(t, dtype=float) / hold, 0.0, len(points) - 1.0)
+        k = np.minimum(np.floor(s).astype(int), len(points) - 2)
+        w = (0.5 - 0.5 * np.cos(np.pi * (s - k)))[:, None]
+        return points[k] * (1.0 - w) + points[k + 1] * w
+
+    return r
+
+
+@dataclass(frozen=True, eq=False)
+class _Experiment:
+    """The input of an identification run: u = g⁺ k (r(t) − x) + w(t)."""
+
+    g: Array
+    reference: Callable[[Array], Array]
+    gain: float
+    excitation: Callable[[Array], Array]
+
+    def u(self, t: Array, x: Array) -> Array:
+        feedback = self.gain * (self.reference(t) - x) @ np.linalg.pinv(self.g).T
+        return feedback + self.excitation(t)
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,54 +197,70 @@ class System:
         sample_rate: float = LOG_SAMPLE_RATE,
         duration: float = LOG_DURATION,
         noise_std: float | None = None,
+        tracking: float = LOG_TRACKING_GAIN,
+        hold: float = LOG_HOLD,
         min_samples: int = LOG_MIN_SAMPLES,
     ) -> tuple[LoggedRun, ...]:
-        """Logs of ``runs`` simulated runs, as a test rig would record them.
+        """Logs of ``runs`` simulated identification experiments, as a test rig records them.
 
-        Each run starts at a random state of X (a seeded Latin hypercube, then uniform draws),
-        is driven by its own :func:`multisine` (amplitude ``excitation``), is sampled at
-        ``sample_rate`` for ``duration`` seconds and stops when it leaves X (the rig's safety
-        stop); a run with fewer than ``min_samples`` samples is discarded and another drawn.
-        The logged x carries white noise of std ``noise_std`` (default: the system's).
+        Each run starts at a random state of X and follows random set points in X (the
+        starts and set points of all runs form one seeded Latin hypercube of X), one per
+        ``hold`` seconds, joined by smooth (C¹) transitions, under a proportional tracking loop
+        of gain ``tracking`` (1/s; an unstable plant like the case study's can only be logged
+        for long that way) plus its own :func:`multisine` of amplitude ``excitation``:
+        u = g⁺ k (r(t) − x) + w(t), g⁺ the pseudo-inverse of g. The commanded u is logged
+        exactly, the state with white noise of std ``noise_std`` (default: the system's), at
+        ``sample_rate`` for ``duration`` seconds; a run stops when it leaves X (the rig's safety
+        stop), and one with fewer than ``min_samples`` samples is discarded and another drawn.
+        ``tracking=0`` logs the open loop.
         """
         if runs <= 0 or not sample_rate > 0 or not duration > 0 or min_samples < 1:
             raise ValueError("runs, sample_rate, duration and min_samples must be positive")
+        if tracking < 0 or not hold > 0:
+            raise ValueError("tracking must be ≥ 0 and hold > 0")
         sigma = self.noise_std if noise_std is None else float(noise_std)
         rng = np.random.default_rng(seed)
         X = self.state
-        starts = X[:, 0] + (X[:, 1] - X[:, 0]) * qmc.LatinHypercube(self.n, seed=rng).random(runs)
+        per = int(duration / hold) + 2  # set points per run, the start included
+        width = X[:, 1] - X[:, 0]
+        design = X[:, 0] + width * qmc.LatinHypercube(self.n, seed=rng).random(runs * per)
         t_eval = np.arange(0.0, duration + 0.5 / sample_rate, 1.0 / sample_rate)
         out: list[LoggedRun] = []
         for attempt in range(50 * runs):
             if len(out) == runs:
                 break
-            x0 = (
-                starts[attempt]
-                if attempt < runs
-                else X[:, 0] + (X[:, 1] - X[:, 0]) * rng.random(self.n)
+            if attempt < runs:  # the runs' starts and set points: one Latin hypercube of X
+                points = design[attempt * per : (attempt + 1) * per]
+            else:  # runs discarded as too short: top up with uniform draws
+                points = X[:, 0] + width * rng.random((per, self.n))
+            x0 = points[0]
+            law = _Experiment(
+                self.g,
+                _setpoints(points, hold),
+                tracking,
+                multisine(rng, self.m, self.excitation),
             )
-            u = multisine(rng, self.m, self.excitation)
-            run = self._simulate_log(x0, u, t_eval)
+            run = self._simulate_log(x0, law, t_eval)
             if run is not None and len(run[0]) >= min_samples:
                 t, x = run
-                ut = u(t)
+                ut = law.u(t, x)
                 xdot = self.f(x) + ut @ self.g.T
                 noisy = x + sigma * rng.standard_normal(x.shape)
                 out.append(LoggedRun(t, noisy, ut, x, xdot))
         if len(out) < runs:
             raise ValueError(
-                f"only {len(out)} of {runs} runs stayed {min_samples} samples in X; shorten "
-                "min_samples or the excitation"
+                f"only {len(out)} of {runs} runs stayed {min_samples} samples in X; lower "
+                "min_samples or the excitation, or raise the tracking gain"
             )
         return tuple(out)
 
     def _simulate_log(
-        self, x0: Array, u: Callable[[Array], Array], t_eval: Array
+        self, x0: Array, law: _Experiment, t_eval: Array
     ) -> tuple[Array, Array] | None:
         X = self.state
 
         def rhs(t: float, x: Array) -> Array:
-            return self.f(x[None, :])[0] + self.g @ u(np.array([t]))[0]
+            return self.f(x[None, :])[0] + self.g @ law.u(np.array([t]), x[None, :])[0]
 
         def leave(t: float, x: Array) -> float:
             return float(-np.max(np.maximum(X[:, 0] - x, x - X[:, 1])))

@@ -279,14 +279,17 @@ def _gate_exit(statement: Mapping[str, Any], console: Console) -> int:
 def cmd_demo(args: argparse.Namespace, console: Console) -> int:
     from certify.demo import run_demo, run_trajectory_demo
 
-    summary = (run_trajectory_demo if args.trajectories else run_demo)(
-        Path(args.out),
-        realizations=args.realizations,
-        signer=_signer(args.key),
-        progress=console.progress,
-        info=console.info,
-        options=_run_options(args),
-    )
+    common = {
+        "realizations": args.realizations,
+        "signer": _signer(args.key),
+        "progress": console.progress,
+        "info": console.info,
+        "options": _run_options(args),
+    }
+    if args.trajectories:
+        summary = run_trajectory_demo(Path(args.out), runs=args.runs, **common)
+    else:
+        summary = run_demo(Path(args.out), **common)
     if args.report:
         from certify.attest import CERTIFICATE_FILE
         from certify.keys import load_public_key
@@ -539,6 +542,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="log noisy runs of the plant, write OUT/trajectories.csv and OUT/spec.json naming "
         "it, and certify from them (xdot estimated from the log)",
+    )
+    s.add_argument(
+        "--runs", type=int, default=20, help="with --trajectories: runs logged (default 20)"
     )
     s.add_argument("--realizations", type=int, default=100_000, help="paper: 1000000")
     s.add_argument("--key", help="signing key PEM (default: CERTIFY_SIGNING_KEY or dev key)")

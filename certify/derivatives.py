@@ -198,8 +198,7 @@ def run_issues(runs: Sequence[Run], rule: DerivativeRule) -> list[RunIssue]:
     issues: list[RunIssue] = []
     if not runs:
         return [RunIssue(0, None, "t", "no runs: give at least one trajectory")]
-    n = runs[0].x.shape[1] if runs[0].x.ndim == 2 else -1
-    m = runs[0].u.shape[1] if runs[0].u.ndim == 2 else -1
+    n, m = _usual_width([r.x for r in runs]), _usual_width([r.u for r in runs])
     for i, run in enumerate(runs):
         issues.extend(_shape_issues(i, run, n, m))
     if issues:
@@ -210,6 +209,13 @@ def run_issues(runs: Sequence[Run], rule: DerivativeRule) -> list[RunIssue]:
         if not found:
             issues.extend(_length_issues(i, run, rule))
     return issues or _piece_issues(runs, rule)
+
+
+def _usual_width(arrays: Sequence[Array]) -> int:
+    """The most common row length over the runs (the first run's on a tie): the odd run out
+    is the one named."""
+    widths = [a.shape[1] if a.ndim == 2 else -1 for a in arrays]
+    return max(dict.fromkeys(widths), key=widths.count)
 
 
 def _shape_issues(i: int, run: Run, n: int, m: int) -> list[RunIssue]:
@@ -226,7 +232,7 @@ def _shape_issues(i: int, run: Run, n: int, m: int) -> list[RunIssue]:
         elif a.shape[1] != width:
             what = "states" if column == "x" else "inputs"
             out.append(
-                RunIssue(i, None, column, f"rows have {a.shape[1]} {what}, run 0 has {width}")
+                RunIssue(i, None, column, f"rows have {a.shape[1]} {what}, the other runs {width}")
             )
     return out
 

@@ -891,6 +891,25 @@ def montecarlo_section(
     )
 
 
+def derivative_text(d: Mapping[str, Any]) -> str:
+    """How ẋ was estimated, in one line: the method and its parameters."""
+    method = d.get("method")
+    if method == "savgol":
+        dt = d.get("dt")
+        if isinstance(dt, list) and len(dt) == 2 and is_number(dt[0]) and dt[1] == dt[0]:
+            dt = dt[0]
+        text = (
+            f"Savitzky–Golay, window {g6(d.get('window'))} ({g6(d.get('window_source'))}), "
+            f"polynomial order {g6(d.get('polyorder'))}, sample period {g6(dt)} s"
+        )
+    elif method == "spline":
+        lam = d.get("lam")
+        text = "smoothing spline, λ " + (g6(lam) if lam is not None else "by GCV")
+    else:
+        text = g6(method)
+    return f"{text}, stride {g6(d.get('stride'))}; edges {g6(d.get('edges'))}"
+
+
 def data_section(statement: Mapping[str, Any], pred: Mapping[str, Any]) -> Markup:
     digest = dataset_digest(statement)
     data = section_of(pred, "data")
@@ -903,8 +922,19 @@ def data_section(statement: Mapping[str, Any], pred: Mapping[str, Any]) -> Marku
     items += [
         (str(k), g6(v))
         for k, v in data.items()
-        if k not in ("rows", "form") and not isinstance(v, Mapping)
+        if k not in ("rows", "form", "dropped") and not isinstance(v, Mapping)
     ]
+    derivative = section_of(data, "derivative")
+    if derivative:
+        items.append(("derivative", derivative_text(derivative)))
+    drops = [d for d in list_of(data, "dropped") if isinstance(d, Mapping)]
+    if drops:
+        items.append(
+            (
+                "dropped",
+                "; ".join(f"{g6(d.get('rows'))} rows: {g6(d.get('reason'))}" for d in drops),
+            )
+        )
     return _section(
         "data",
         "Data",

@@ -368,3 +368,12 @@ def test_demo_trajectories_end_to_end(tmp_path):
     assert statement["subject"][0]["digest"]["sha256"] == attest.dataset_digest(
         {"csv": csv_path.read_text(), "derivative": spec["data"]["derivative"]}
     )
+
+
+def test_the_point_limit_names_the_trajectories():
+    from certify.spec import Limits
+
+    with pytest.raises(SpecError) as e:
+        parse_spec(spec_with({"trajectories": runs_json()}), Limits(max_points=3))
+    (problem,) = e.value.problems
+    assert problem.field == "data.trajectories" and "data.derivative.stride" in problem.message

@@ -84,7 +84,10 @@ class DatasetPublic(BaseModel):
     rows: int = Field(description="data rows N", examples=[400])
     n: int = Field(description="state dimension", examples=[2])
     m: int = Field(description="input columns of the data (0 for the x_y form)", examples=[0])
-    form: DataForm = Field(description="x_y: outputs y given; x_xdot_u: y = xdot − g u")
+    form: DataForm = Field(
+        description="x_y: outputs y given; x_xdot_u: y = xdot − g u; trajectories: runs of "
+        "t, x, u (xdot estimated, data.derivative)"
+    )
     encoding: DataEncoding = Field(description="arrays, or the `csv` text form")
     bytes: int = Field(description="size of the canonical JSON", examples=[18250])
     created: str

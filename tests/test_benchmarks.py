@@ -27,6 +27,7 @@ EXPECTED = {
     "report.py": "whole page (render_report)",
     "sequential.py": "(goal <= 1.3)",
     "datasets.py": "by reference / inline",
+    "derivatives.py": "relative RMS error of the estimated xdot",
 }
 
 

@@ -93,6 +93,14 @@ def test_include_data_gives_back_data_whose_digest_is_the_id(client) -> None:
     assert_problem(bad, 422, "request-invalid")
 
 
+#: One uniformly sampled run of a scalar state (logged trajectories: ẋ is estimated at use).
+_RUN = {
+    "t": [0.01 * k for k in range(12)],
+    "x": [[0.1 * k] for k in range(12)],
+    "u": [[0.0] for _ in range(12)],
+}
+
+
 @pytest.mark.parametrize(
     "data,shape",
     [
@@ -100,6 +108,9 @@ def test_include_data_gives_back_data_whose_digest_is_the_id(client) -> None:
          ("x_xdot_u", 2, 1, 2, "json")),
         ({"csv": "x1,x2,y1,y2\n1,2,3,4\n5,6,7,8\n-1,0,1,2\n"}, ("x_y", 3, 2, 0, "csv")),
         ({"csv": "x1,xdot1,u1\n0.5,1,2\n"}, ("x_xdot_u", 1, 1, 1, "csv")),
+        ({"trajectories": [_RUN, _RUN]}, ("trajectories", 2 * len(_RUN["t"]), 1, 1, "json")),
+        ({"csv": "run,t,x1,u1\n" + "".join(f"a,{0.01 * k},{k},0\n" for k in range(9))},
+         ("trajectories", 9, 1, 1, "csv")),
     ],
 )  # fmt: skip
 def test_every_data_form_is_recognised(client, data: dict, shape: tuple) -> None:

@@ -33,6 +33,13 @@ from pydantic import (
 
 from certify.errors import ArgumentError, FieldProblem, SpecError
 from certify.gp import Hyperparameters
+from certify.userfiles import (
+    MAX_DATA_FILE_BYTES,
+    MAX_SPEC_FILE_BYTES,
+    UserFileError,
+    read_bounded_file,
+    read_user_file,
+)
 
 __all__ = [
     "DEFAULT_CONFIDENCE",
@@ -460,26 +467,42 @@ def _matrix(rows: list[list[float]], name: str, cols: int | None) -> tuple[Array
     return a, None
 
 
+def _csv_rows(text: str) -> list[list[str]]:
+    """The rows of CSV text; a malformed line is named by its number, never quoted."""
+    reader = csv.reader(io.StringIO(text.strip()))
+    try:
+        return list(reader)
+    except csv.Error as e:
+        # csv's messages are fixed wordings ("line contains NUL", "field larger than ...")
+        raise SpecError(
+            FieldProblem("data.csv", f"line {reader.line_num} is not valid CSV ({e})")
+        ) from None
+
+
 def parse_csv(text: str) -> dict[str, list[list[float]]]:
-    """CSV with a header row x1..xn and either y1..yn or xdot1..xdotn, u1..um → array form."""
-    rows = list(csv.reader(io.StringIO(text.strip())))
+    """CSV with a header row x1..xn and either y1..yn or xdot1..xdotn, u1..um → array form.
+
+    Errors cite line and column numbers, never the values: the text may come from a file the
+    user did not mean to share (see :mod:`certify.userfiles`)."""
+    rows = _csv_rows(text)
     if len(rows) < 2:
         raise SpecError(FieldProblem("data.csv", "needs a header row and at least one data row"))
     header = [h.strip().lower() for h in rows[0]]
     groups: dict[str, list[int]] = {}
     for j, h in enumerate(header):
         prefix = h.rstrip("0123456789")
-        if prefix not in ("x", "y", "xdot", "u") or prefix == h:
+        if prefix not in ("x", "y", "xdot", "u") or prefix == h or not h.isascii():
             raise SpecError(
                 FieldProblem(
                     "data.csv",
-                    f"header column {j + 1} '{h}' is not x<i>, y<i>, xdot<i> or u<i>; name the "
-                    "columns x1..xn then y1..yn (or xdot1..xdotn and u1..um)",
+                    f"header (line 1) column {j + 1} is not x<i>, y<i>, xdot<i> or u<i>; name "
+                    "the columns x1..xn then y1..yn (or xdot1..xdotn and u1..um)",
                 )
             )
         groups.setdefault(prefix, []).append(j)
     for prefix, cols in groups.items():
         # columns may come in any order; each group must be exactly <prefix>1..<prefix>k
+        # (the names are checked above to be <prefix><digits>: quoting them shows no data)
         index = {int(header[j][len(prefix) :]): j for j in cols}
         if sorted(index) != list(range(1, len(cols) + 1)) or len(index) != len(cols):
             names = ", ".join(header[j] for j in cols)
@@ -503,19 +526,25 @@ def parse_csv(text: str) -> dict[str, list[list[float]]]:
                     "data.csv", f"line {line} has {len(row)} values, the header has {len(header)}"
                 )
             )
-        try:
-            values = [float(c) for c in row]
-        except ValueError:
-            raise SpecError(
-                FieldProblem("data.csv", f"line {line} has a value that is not a number")
-            ) from None
-        if not all(math.isfinite(v) for v in values):
-            raise SpecError(
-                FieldProblem("data.csv", f"line {line} has NaN/inf; give finite numbers")
-            )
+        values = [_csv_number(c, line, col) for col, c in enumerate(row, start=1)]
         for k, cols in groups.items():
             out[k].append([values[j] for j in cols])
     return out
+
+
+def _csv_number(cell: str, line: int, column: int) -> float:
+    """One CSV cell as a finite float; the error names line and column, not the cell."""
+    try:
+        value = float(cell)
+    except ValueError:
+        raise SpecError(
+            FieldProblem("data.csv", f"line {line} column {column} is not a number")
+        ) from None
+    if not math.isfinite(value):
+        raise SpecError(
+            FieldProblem("data.csv", f"line {line} column {column} is NaN/inf; give finite numbers")
+        )
+    return value
 
 
 def _check_signable(obj: Mapping[str, Any]) -> None:
@@ -849,28 +878,65 @@ def _stop_problems(spec: Spec) -> list[FieldProblem]:
     return out
 
 
+def _decode_text(raw: bytes, field: str, name: str) -> str:
+    """UTF-8 text of a file; the error cites the byte offset, never the bytes."""
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise SpecError(
+            FieldProblem(
+                field, f"{name} is not UTF-8 text (byte offset {e.start}); save it as UTF-8"
+            )
+        ) from None
+
+
+def _parse_spec_text(text: str, yaml_form: bool, name: str) -> Any:
+    """JSON or YAML; errors give the line and column, never the text found there."""
+    try:
+        return yaml.safe_load(text) if yaml_form else json.loads(text)
+    except json.JSONDecodeError as e:
+        # e.msg is json's fixed wording ("Expecting ',' delimiter"), never the document
+        raise SpecError(
+            FieldProblem(
+                "spec", f"{name} is not valid JSON: {e.msg} at line {e.lineno} column {e.colno}"
+            )
+        ) from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1} column {mark.column + 1}" if mark is not None else ""
+        raise SpecError(
+            FieldProblem(
+                "spec", f"{name} is not valid YAML{where}; check the indentation and quoting there"
+            )
+        ) from None
+
+
 def load_spec_file(path: str | Path) -> dict[str, Any]:
-    """Read a spec from JSON or YAML. ``data: {file: "x.csv"}`` is read relative to the spec."""
+    """Read a spec from JSON or YAML (at most ``MAX_SPEC_FILE_BYTES``).
+
+    ``data: {file: "x.csv"}`` is read with :func:`certify.userfiles.read_user_file`: a regular
+    file inside the spec's folder (no absolute path, no ``..``, no symlink out of it), at most
+    ``MAX_DATA_FILE_BYTES``. Errors name the field and never quote the files' contents.
+    """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as e:
-        raise SpecError(FieldProblem("spec", f"cannot read {path.name}: {e.strerror}")) from None
-    try:
-        if path.suffix.lower() in (".yaml", ".yml"):
-            obj = yaml.safe_load(text)
-        else:
-            obj = json.loads(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as e:
-        raise SpecError(FieldProblem("spec", f"{path.name} is not valid JSON/YAML: {e}")) from None
+        raw = read_bounded_file(path, "spec", MAX_SPEC_FILE_BYTES)
+    except UserFileError as e:
+        raise SpecError(FieldProblem("spec", e.message)) from None
+    text = _decode_text(raw, "spec", path.name)
+    obj = _parse_spec_text(text, path.suffix.lower() in (".yaml", ".yml"), path.name)
     if isinstance(obj, dict) and isinstance(obj.get("data"), dict) and "file" in obj["data"]:
         data = dict(obj["data"])
-        csv_path = (path.parent / str(data.pop("file"))).resolve()
-        try:
-            data["csv"] = csv_path.read_text(encoding="utf-8")
-        except OSError as e:
+        relative = data.pop("file")
+        if "csv" in data:
+            raise SpecError(FieldProblem("data.file", "give data.file or data.csv, not both"))
+        content = read_user_file(path.parent, relative, "data.file", MAX_DATA_FILE_BYTES)
+        data["csv"] = _decode_text(content, "data.file", repr(relative))
+        try:  # the user wrote data.file: its problems are named so (with the file's lines)
+            parse_csv(data["csv"])
+        except SpecError as e:
             raise SpecError(
-                FieldProblem("data.file", f"cannot read {csv_path.name}: {e.strerror}")
+                [FieldProblem("data.file", f"{relative!r}: {p.message}") for p in e.problems]
             ) from None
         obj = {**obj, "data": data}
     return obj

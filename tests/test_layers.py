@@ -20,6 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
 #: library), below the CLI.
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"errors", "arrays", "stats", "gaussian"}),
+    frozenset({"userfiles"}),
     frozenset({"canonical", "grid", "gp", "keys", "funnel", "systems", "confseq"}),
     frozenset({"spec", "montecarlo", "simulate", "attest", "fieldlaw"}),
     frozenset({"bounds", "config", "plots", "daskrun", "sdk_core", "kacrice", "sequential"}),

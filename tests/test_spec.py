@@ -244,10 +244,12 @@ def test_csv_data_equals_arrays(tmp_path):
 @pytest.mark.parametrize(
     ("text", "match"),
     [
-        ("x1,x2,z1,y2\n0,0,0,0\n", "z1"),
+        ("x1,x2,z1,y2\n0,0,0,0\n", "column 3"),
         ("x1,x2,y1,y2\n0,0,0\n", "line 2"),
-        ("x1,x2,y1,y2\n0,0,a,0\n", "line 2"),
-        ("x1,x2,y1,y2\n0,0,nan,0\n", "NaN"),
+        ("x1,x2,y1,y2\n0,0,a,0\n", "line 2 column 3"),
+        ("x1,x2,y1,y2\n0,0,nan,0\n", "line 2 column 3 is NaN"),
+        ("x1,x2,y1,y2\n0,0,\x00,0\n", "line 2 column 3 is not a number"),
+        ("x1,x2,y1,y2\n0,0,0,0\n0,0,0," + "1" * 200_000 + "\n", "line 3 is not valid CSV"),
     ],
 )
 def test_csv_errors_name_line(text, match):

@@ -39,9 +39,10 @@ from certify.errors import (
     MalformedSignatureError,
     MissingSignatureError,
     PayloadTypeError,
+    RevokedKeyError,
     SignatureMismatchError,
 )
-from certify.keys import KeyRing, PrivateKey, PublicKey
+from certify.keys import KeyRing, PrivateKey, PublicKey, TrustedKeys
 
 PAYLOAD_TYPE = "application/vnd.in-toto+json"
 STATEMENT_TYPE = "https://in-toto.io/Statement/v1"
@@ -378,35 +379,52 @@ KeySource = (
     PublicKey
     | PrivateKey
     | KeyRing
+    | TrustedKeys
     | Mapping[str, Any]
     | Sequence[PublicKey | PrivateKey | Mapping[str, Any]]
 )
 
 
-def verification_keys(keys: KeySource) -> tuple[PublicKey, ...]:
-    """The public keys of: one key, a KeyRing, a JWKS `{"keys": [...]}`, or a sequence of keys
-    (cryptography public/private keys or JWK objects)."""
-    if isinstance(keys, KeyRing):
-        return keys.public_keys()
-    if isinstance(keys, ec.EllipticCurvePublicKey | ec.EllipticCurvePrivateKey):
-        items: list[Any] = [keys]
+def trusted_keys(keys: KeySource) -> TrustedKeys:
+    """What ``keys`` trusts and refuses: one key, a KeyRing (its revoked keys refused), a
+    :class:`TrustedKeys`, a JWKS `{"keys": [...]}` or a sequence of keys or JWK objects (JWKs
+    with ``status: revoked`` refused, see :mod:`certify.keys`)."""
+    if isinstance(keys, TrustedKeys):
+        trust = keys
+    elif isinstance(keys, KeyRing):
+        trust = keys.trusted()
     elif isinstance(keys, Mapping):
-        return _keys.jwks_to_public_keys(keys)
+        trust = _keys.jwks_trusted_keys(keys)
     else:
-        items = list(keys)
-    out: list[PublicKey] = []
-    for k in items:
-        if isinstance(k, Mapping):
-            out.append(_keys.jwk_to_public_key(k))
-        elif isinstance(k, ec.EllipticCurvePrivateKey):
-            out.append(k.public_key())
-        elif isinstance(k, ec.EllipticCurvePublicKey):
-            out.append(k)
-        else:
-            raise KeyLoadError(f"not a verification key: {type(k).__name__}")
-    if not out:
+        items: list[Any] = (
+            [keys]
+            if isinstance(keys, ec.EllipticCurvePublicKey | ec.EllipticCurvePrivateKey)
+            else list(keys)
+        )
+        accepted: list[PublicKey] = []
+        revoked: list[PublicKey] = []
+        for k in items:
+            if isinstance(k, Mapping):
+                bucket = revoked if _keys.jwk_status(k) == "revoked" else accepted
+                bucket.append(_keys.jwk_to_public_key(k))
+            elif isinstance(k, ec.EllipticCurvePrivateKey):
+                accepted.append(k.public_key())
+            elif isinstance(k, ec.EllipticCurvePublicKey):
+                accepted.append(k)
+            else:
+                raise KeyLoadError(f"not a verification key: {type(k).__name__}")
+        trust = TrustedKeys(tuple(accepted), tuple(revoked))
+    if not trust.accepted and not trust.revoked:
         raise KeyLoadError("no public key given to verify with")
-    return tuple(out)
+    return trust
+
+
+def verification_keys(keys: KeySource) -> tuple[PublicKey, ...]:
+    """The public keys that ``keys`` accepts (revoked ones left out; see :func:`trusted_keys`)."""
+    accepted = trusted_keys(keys).accepted
+    if not accepted:
+        raise KeyLoadError("no public key given to verify with (every given key is revoked)")
+    return accepted
 
 
 def _ecdsa_verifies(key: PublicKey, sig: bytes, message: bytes) -> bool:
@@ -436,10 +454,12 @@ def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeyS
             f"payloadType is {env['payloadType']!r}; a funnel-certify certificate has "
             f"{PAYLOAD_TYPE!r}"
         )
-    candidates = verification_keys(public_keys)
+    trust = trusted_keys(public_keys)
+    candidates = trust.accepted
     by_id = {_keys.keyid(k): k for k in candidates}
     message = pae(env["payloadType"], payload)
     malformed: list[str] = []
+    well_formed: list[bytes] = []
     for i, s in enumerate(env["signatures"]):
         try:
             sig = b64decode_any(s.get("sig"))
@@ -447,6 +467,7 @@ def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeyS
         except (ValueError, TypeError) as exc:
             malformed.append(f"signatures[{i}]: {exc}")
             continue
+        well_formed.append(sig)
         hinted = by_id.get(s.get("keyid", ""))
         order = [hinted] if hinted is not None else []
         order += [k for k in candidates if k is not hinted]
@@ -462,6 +483,14 @@ def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeyS
         raise MalformedSignatureError(
             "no signature is a base64 DER ECDSA signature: " + "; ".join(malformed)
         )
+    # No trusted key verifies. Say so by name when a revoked one does: the signature is
+    # genuine, but its key must not be trusted any more (certify.keys, key status).
+    for key in trust.revoked:
+        if any(_ecdsa_verifies(key, sig, message) for sig in well_formed):
+            raise RevokedKeyError(
+                f"the certificate is signed by key {_keys.keyid(key)}, which is revoked; it is "
+                "not trusted (ask its issuer for a certificate signed by a current key)"
+            )
     raise SignatureMismatchError(
         f"no signature verifies with the {len(candidates)} given key(s) "
         f"({', '.join(sorted(by_id))}): the certificate was changed or signed by another key"

@@ -306,18 +306,17 @@ def _verification_keys(key: str | None) -> Any:
     from certify.config import Settings
     from certify.keys import (
         DEV_KEY_RELPATH,
-        jwks_to_public_keys,
+        TrustedKeys,
+        jwks_file_keys,
         load_public_key,
         load_retired_keys,
+        load_revoked_keys,
     )
 
     if key:
         path = Path(key)
         if path.suffix.lower() == ".json":
-            try:
-                return jwks_to_public_keys(json.loads(path.read_text(encoding="utf-8")))
-            except (OSError, json.JSONDecodeError) as e:
-                raise KeyLoadError(f"--key {key}: not a readable JWKS file ({e})") from None
+            return jwks_file_keys(path)
         return (load_public_key(path),)
     settings = Settings()
     if settings.signing_key:
@@ -330,7 +329,10 @@ def _verification_keys(key: str | None) -> Any:
             "no verification key: pass --key PUBLIC.pem (or a JWKS .json from GET /keys), or set "
             "CERTIFY_SIGNING_KEY"
         )
-    return (load_public_key(existing[0]), *load_retired_keys(settings.data_dir))
+    return TrustedKeys(
+        (load_public_key(existing[0]), *load_retired_keys(settings.data_dir)),
+        load_revoked_keys(settings.data_dir),
+    )
 
 
 def cmd_verify(args: argparse.Namespace, console: Console) -> int:
@@ -366,11 +368,14 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
 
 
 def _read_certificate(path: str) -> bytes:
-    """The bytes of a certificate file; not a file or not JSON at all is bad input (exit 2)."""
+    """The bytes of a certificate file (a regular file of at most MAX_CERTIFICATE_BYTES); not
+    a file, too large or not JSON at all is bad input (exit 2)."""
+    from certify.userfiles import MAX_CERTIFICATE_BYTES, UserFileError, read_bounded_file
+
     try:
-        raw = Path(path).read_bytes()
-    except OSError as e:
-        raise CertificateFileError(f"CERT: cannot read {path}: {e.strerror}") from None
+        raw = read_bounded_file(path, "CERT", MAX_CERTIFICATE_BYTES)
+    except UserFileError as e:
+        raise CertificateFileError(str(e)) from None
     try:
         json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError):

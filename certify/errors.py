@@ -24,6 +24,7 @@ __all__ = [
     "MissingSignatureError",
     "ModelError",
     "PayloadTypeError",
+    "RevokedKeyError",
     "SignatureError",
     "SignatureMismatchError",
     "SimulationError",
@@ -124,6 +125,10 @@ class MalformedSignatureError(SignatureError):
 
 class SignatureMismatchError(SignatureError):
     """No signature of the envelope verifies with any of the given public keys."""
+
+
+class RevokedKeyError(SignatureError):
+    """The only signature that verifies is by a revoked key: the certificate is not trusted."""
 
 
 class UnsignableValueError(SignatureError, ValueError):

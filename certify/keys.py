@@ -4,6 +4,19 @@ A key id is the hex SHA-256 of the DER SubjectPublicKeyInfo of the public key (t
 `keyid`). Private keys are written PKCS#8 PEM, unencrypted, with mode 0600 from the first byte on
 disk; the public key goes beside it as `<name>.pub.pem`. Private key material is never logged,
 returned in a JWK, or shown in a repr.
+
+Key status (the ``status`` member of the service's JWKs; :data:`KEY_STATUSES`):
+
+- ``current``: the key the service signs with now; verifies.
+- ``retired``: a key it signed with before a rotation; still verifies the certificates signed
+  with it (they stay valid).
+- ``revoked``: a key that must no longer be trusted (e.g. leaked); **never verifies**, whatever
+  the certificate's date, so a signature by it is refused (``RevokedKeyError``) even if it is
+  mathematically valid. A key listed as revoked anywhere is revoked everywhere: revocation
+  wins over any other listing of the same key.
+
+The rule is applied in one place, :class:`TrustedKeys`, which the CLI, the SDK (``GET /keys``)
+and ``POST /verify`` all hand to :func:`certify.attest.verify_envelope`.
 """
 
 from __future__ import annotations
@@ -25,6 +38,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 
 from certify.errors import KeyFileExistsError, KeyLoadError, UnsupportedKeyError
+from certify.userfiles import MAX_JWKS_BYTES, MAX_KEY_BYTES, UserFileError, read_bounded_file
 
 logger = logging.getLogger(__name__)
 
@@ -33,6 +47,9 @@ PublicKey = ec.EllipticCurvePublicKey
 
 DEV_KEY_RELPATH = Path("keys") / "dev-signing.pem"
 RETIRED_RELDIR = Path("keys") / "retired"
+REVOKED_RELDIR = Path("keys") / "revoked"
+#: The ``status`` of a JWK: current and retired keys verify, revoked ones never do.
+KEY_STATUSES = ("current", "retired", "revoked")
 _COORDINATE_BYTES = 32  # P-256 field elements are 32 bytes (RFC 7518 §6.2.1.2)
 
 
@@ -161,17 +178,19 @@ def write_keypair(
     return priv_path, pub_path
 
 
-def _read(path: Path, what: str) -> bytes:
-    try:
-        return path.read_bytes()
-    except FileNotFoundError:
+def _read(path: Path, what: str, max_bytes: int = MAX_KEY_BYTES) -> bytes:
+    """A key file's bytes: a regular file of at most ``max_bytes`` (a FIFO or /dev/zero is
+    refused before a byte is read)."""
+    if not path.exists() and not path.is_symlink():
         raise KeyLoadError(
             f"{path}: no such file; give the path of a PEM {what} (create one with "
             "`certify keygen --out key.pem`)."
-        ) from None
-    except OSError as exc:
+        )
+    try:
+        return read_bounded_file(path, str(path), max_bytes)
+    except UserFileError as exc:
         raise KeyLoadError(
-            f"{path}: cannot read the {what} ({exc.strerror}); check the path and its permissions."
+            f"{exc}; give the {what} file (check the path and its permissions)."
         ) from None
 
 
@@ -288,17 +307,15 @@ def jwk_to_public_key(jwk: Mapping[str, Any]) -> PublicKey:
         raise KeyLoadError(f"{where}: the point (x, y) is not on the P-256 curve.") from None
 
 
-def jwks_to_public_keys(jwks: Mapping[str, Any]) -> tuple[PublicKey, ...]:
-    """All public keys of a JWKS `{"keys": [...]}` (e.g. the service's `GET /keys`)."""
-    keys = jwks.get("keys") if isinstance(jwks, Mapping) else None
-    if not isinstance(keys, list):
-        raise KeyLoadError('JWKS: expected a JSON object {"keys": [...]}.')
-    return tuple(jwk_to_public_key(j) for j in keys)
-
-
-# ----------------------------------------------------------------------------------------------
-# Key ring
-# ----------------------------------------------------------------------------------------------
+def jwk_status(jwk: Mapping[str, Any]) -> str:
+    """The JWK's ``status`` (absent: ``current``); anything but :data:`KEY_STATUSES` is refused
+    rather than guessed, so an unknown word never makes a key trusted."""
+    status = jwk.get("status", "current") if isinstance(jwk, Mapping) else "current"
+    if status not in KEY_STATUSES:
+        raise KeyLoadError(
+            f"JWK {jwk.get('kid', '?')}: status {status!r} is not one of {', '.join(KEY_STATUSES)}"
+        )
+    return str(status)
 
 
 def _dedupe(keys: Iterable[PublicKey], exclude: Iterable[str] = ()) -> tuple[PublicKey, ...]:
@@ -313,17 +330,97 @@ def _dedupe(keys: Iterable[PublicKey], exclude: Iterable[str] = ()) -> tuple[Pub
 
 
 @dataclass(frozen=True)
+class TrustedKeys:
+    """What a verifier trusts: the keys that verify (current and retired) and the revoked keys
+    that never do. Keys are compared by key id (their material), never by a claimed ``kid``; a
+    key that is both accepted and revoked is revoked."""
+
+    accepted: tuple[PublicKey, ...]
+    revoked: tuple[PublicKey, ...] = ()
+
+    def __post_init__(self) -> None:
+        revoked = _dedupe(self.revoked)
+        object.__setattr__(self, "revoked", revoked)
+        object.__setattr__(
+            self, "accepted", _dedupe(self.accepted, exclude=(keyid(k) for k in revoked))
+        )
+
+    @property
+    def revoked_ids(self) -> frozenset[str]:
+        return frozenset(keyid(k) for k in self.revoked)
+
+
+def jwks_trusted_keys(jwks: Mapping[str, Any]) -> TrustedKeys:
+    """The keys of a JWKS `{"keys": [...]}` (e.g. the service's `GET /keys`) by status."""
+    keys = jwks.get("keys") if isinstance(jwks, Mapping) else None
+    if not isinstance(keys, list):
+        raise KeyLoadError('JWKS: expected a JSON object {"keys": [...]}.')
+    return jwk_list_trusted_keys(keys)
+
+
+def jwk_list_trusted_keys(jwks: Iterable[Mapping[str, Any]]) -> TrustedKeys:
+    """A list of JWKs, split into the accepted and the revoked ones by their ``status``."""
+    accepted: list[PublicKey] = []
+    revoked: list[PublicKey] = []
+    for j in jwks:
+        status = jwk_status(j)
+        (revoked if status == "revoked" else accepted).append(jwk_to_public_key(j))
+    return TrustedKeys(tuple(accepted), tuple(revoked))
+
+
+def jwks_to_public_keys(jwks: Mapping[str, Any]) -> tuple[PublicKey, ...]:
+    """The public keys of a JWKS that verify: current and retired ones; revoked ones are left
+    out (use :func:`jwks_trusted_keys` to refuse them by name)."""
+    return jwks_trusted_keys(jwks).accepted
+
+
+def jwks_file_keys(path: str | Path) -> TrustedKeys:
+    """The keys of a JWKS file (``GET /keys`` saved), a regular file of at most
+    ``MAX_JWKS_BYTES``."""
+    import json
+
+    p = Path(path)
+    raw = _read(p, "JWKS", MAX_JWKS_BYTES)
+    try:
+        doc = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise KeyLoadError(
+            f"--key {p}: not a JSON JWKS file; give the document of GET /keys"
+        ) from None
+    return jwks_trusted_keys(doc)
+
+
+# ----------------------------------------------------------------------------------------------
+# Key ring
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
 class KeyRing:
-    """The current signing key and the public keys of retired ones (still accepted to verify)."""
+    """The current signing key, the public keys of retired ones (still accepted to verify) and
+    of revoked ones (published as revoked, never accepted)."""
 
     signing: PrivateKey = field(repr=False)
     retired: tuple[PublicKey, ...] = ()
+    revoked: tuple[PublicKey, ...] = ()
 
     def __post_init__(self) -> None:
         _require_p256(self.signing, "KeyRing.signing")
-        for k in self.retired:
-            _require_p256(k, "KeyRing.retired")
-        object.__setattr__(self, "retired", _dedupe(self.retired, exclude=(keyid(self.signing),)))
+        for k in (*self.retired, *self.revoked):
+            _require_p256(k, "KeyRing.retired/revoked")
+        revoked = _dedupe(self.revoked)
+        revoked_ids = {keyid(k) for k in revoked}
+        if keyid(self.signing) in revoked_ids:
+            raise KeyLoadError(
+                f"the signing key {keyid(self.signing)} is revoked (it is in keys/revoked); "
+                "configure a new key with CERTIFY_SIGNING_KEY (`certify keygen --out key.pem`)"
+            )
+        object.__setattr__(self, "revoked", revoked)
+        object.__setattr__(
+            self,
+            "retired",
+            _dedupe(self.retired, exclude=(keyid(self.signing), *revoked_ids)),
+        )
 
     @property
     def keyid(self) -> str:
@@ -334,14 +431,23 @@ class KeyRing:
         """Current public key first, then the retired ones."""
         return (self.signing.public_key(), *self.retired)
 
+    def trusted(self) -> TrustedKeys:
+        """The ring as a verifier sees it: current and retired accepted, revoked refused."""
+        return TrustedKeys(self.public_keys(), self.revoked)
+
     def jwks(self) -> dict[str, list[dict[str, str]]]:
-        """`{"keys": [...]}`: current key first (status "current"), then retired ("retired")."""
+        """`{"keys": [...]}`: current key first (status "current"), then retired ("retired"),
+        then revoked ("revoked": published so that verifiers refuse them)."""
         current = {**public_jwk(self.signing), "status": "current"}
         retired = [{**public_jwk(k), "status": "retired"} for k in self.retired]
-        return {"keys": [current, *retired]}
+        revoked = [{**public_jwk(k), "status": "revoked"} for k in self.revoked]
+        return {"keys": [current, *retired, *revoked]}
 
     def __repr__(self) -> str:
-        return f"KeyRing(keyid={self.keyid!r}, retired={[keyid(k) for k in self.retired]!r})"
+        return (
+            f"KeyRing(keyid={self.keyid!r}, retired={[keyid(k) for k in self.retired]!r}, "
+            f"revoked={[keyid(k) for k in self.revoked]!r})"
+        )
 
 
 def dev_signing_key(data_dir: str | Path) -> PrivateKey:
@@ -373,18 +479,29 @@ def dev_signing_key(data_dir: str | Path) -> PrivateKey:
     return key
 
 
-def load_retired_keys(data_dir: str | Path) -> tuple[PublicKey, ...]:
-    """Public keys of `data_dir/keys/retired/*.pem` (public or private PEM), sorted by file name."""
-    directory = Path(data_dir) / RETIRED_RELDIR
+def _load_key_dir(directory: Path) -> tuple[PublicKey, ...]:
     if not directory.is_dir():
         return ()
     return _dedupe(load_public_key(p) for p in sorted(directory.glob("*.pem")))
 
 
+def load_retired_keys(data_dir: str | Path) -> tuple[PublicKey, ...]:
+    """Public keys of `data_dir/keys/retired/*.pem` (public or private PEM), sorted by file name."""
+    return _load_key_dir(Path(data_dir) / RETIRED_RELDIR)
+
+
+def load_revoked_keys(data_dir: str | Path) -> tuple[PublicKey, ...]:
+    """Public keys of `data_dir/keys/revoked/*.pem`: never accepted, published as revoked."""
+    return _load_key_dir(Path(data_dir) / REVOKED_RELDIR)
+
+
 def load_keyring(signing_key_path: str | Path | None, data_dir: str | Path) -> KeyRing:
-    """The service's key ring: the configured key (or the dev key if none) plus retired keys."""
+    """The service's key ring: the configured key (or the dev key if none), retired and revoked
+    keys. Raises KeyLoadError if the signing key itself is revoked."""
     if signing_key_path is None or str(signing_key_path) == "":
         signing = dev_signing_key(data_dir)
     else:
         signing = load_private_key(signing_key_path)
-    return KeyRing(signing=signing, retired=load_retired_keys(data_dir))
+    return KeyRing(
+        signing=signing, retired=load_retired_keys(data_dir), revoked=load_revoked_keys(data_dir)
+    )

@@ -3,8 +3,8 @@
 Environment variables carry the prefix ``CERTIFY_`` (``CERTIFY_HOST``, ``CERTIFY_QUEUE_SIZE``,
 ...); ``certify serve`` flags override them. :meth:`ServiceSettings.check`, run by the model's
 validator, refuses insecure combinations when the settings are made, before anything listens:
-no tokens off loopback, ``no_auth`` off loopback, and outside development a development signing
-key or short tokens.
+no tokens, ``no_auth`` off loopback, and — off loopback in every environment, and in production
+everywhere — the development signing key and tokens shorter than :data:`MIN_TOKEN_CHARS`.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import ipaddress
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -21,7 +22,9 @@ from certify.errors import CertifyError
 
 ROLES = ("submit", "admin")
 Role = Literal["submit", "admin"]
-MIN_TOKEN_CHARS_PRODUCTION = 24
+#: Shortest token accepted off loopback (and in production): 24 characters of
+#: ``secrets.token_urlsafe()`` or ``openssl rand -hex 24`` (48) are well above it.
+MIN_TOKEN_CHARS = 24
 
 
 class InsecureSettingsError(CertifyError):
@@ -90,12 +93,29 @@ class ServiceSettings(Settings):
     """Deployment settings of the service (env ``CERTIFY_*``); see :meth:`check`."""
 
     environment: Literal["development", "production"] = Field(
-        "development", description="production refuses the dev signing key and short tokens"
+        "development",
+        description="production refuses the dev signing key and short tokens even on loopback "
+        "(off loopback they are refused in every environment)",
     )
     host: str = Field("127.0.0.1", description="address to bind")
     port: int = Field(8000, ge=0, le=65535)
     no_auth: bool = Field(False, description="no bearer tokens; allowed only on loopback")
     max_body_bytes: int = Field(8 * 1024 * 1024, gt=0, description="larger bodies → 413")
+    body_timeout_s: float = Field(
+        60.0,
+        gt=0,
+        le=3600,
+        description="the whole request body must arrive within this many seconds → else 408",
+    )
+    max_header_bytes: int = Field(
+        16 * 1024,
+        ge=1024,
+        le=1024 * 1024,
+        description="largest request line + header block (uvicorn's h11 limit) → else 400",
+    )
+    keep_alive_s: int = Field(
+        5, ge=1, le=3600, description="an idle keep-alive connection is closed after this"
+    )
     queue_size: int = Field(
         64, gt=0, description="most unfinished (queued + running) jobs; one more → 429"
     )
@@ -145,7 +165,14 @@ class ServiceSettings(Settings):
         return parse_tokens(self.api_tokens)
 
     def check(self) -> None:
-        """Refuse to start insecurely. Raises InsecureSettingsError naming the fix."""
+        """Refuse to start insecurely. Raises InsecureSettingsError naming the fix.
+
+        Everywhere: tokens (or ``no_auth`` on loopback). Off loopback, in every environment,
+        and in production also on loopback: each token at least :data:`MIN_TOKEN_CHARS`
+        characters and a configured signing key that is not the development key (a
+        development key proves nothing to anyone else, and a short token can be guessed by
+        whoever reaches the port).
+        """
         loopback = is_loopback(self.host)
         tokens = self.tokens()
         production = self.environment == "production"
@@ -166,21 +193,35 @@ class ServiceSettings(Settings):
                 "no API tokens: set CERTIFY_API_TOKENS='submit:TOKEN,admin:TOKEN' (or, on "
                 "127.0.0.1 only, start with --no-auth)"
             )
-        if production:
-            if self.signing_key is None:
-                raise InsecureSettingsError(
-                    "CERTIFY_ENVIRONMENT=production needs CERTIFY_SIGNING_KEY (a PEM from "
-                    "`certify keygen`); the development key is refused"
-                )
-            check_token_lengths(self.api_tokens)
+        if loopback and not production:
+            return
+        where = "in production" if loopback else f"off loopback (host {self.host!r})"
+        check_signing_key(self.signing_key, self.data_dir, where)
+        check_token_lengths(self.api_tokens, where)
 
 
-def check_token_lengths(api_tokens: str) -> None:
-    """Outside development every token needs MIN_TOKEN_CHARS_PRODUCTION characters."""
+def check_signing_key(signing_key: Path | None, data_dir: Path, where: str) -> None:
+    """A configured signing key that is not the development key (``DATA_DIR/keys/dev-...``)."""
+    from certify.keys import DEV_KEY_RELPATH
+
+    fix = "set CERTIFY_SIGNING_KEY to a PEM from `certify keygen --out key.pem`"
+    if signing_key is None or str(signing_key) == "":
+        raise InsecureSettingsError(
+            f"{where} the service needs CERTIFY_SIGNING_KEY; the development key is refused: {fix}"
+        )
+    dev = Path(data_dir) / DEV_KEY_RELPATH
+    if Path(signing_key).resolve() == dev.resolve():
+        raise InsecureSettingsError(
+            f"{where} CERTIFY_SIGNING_KEY must not be the development key {dev}: {fix}"
+        )
+
+
+def check_token_lengths(api_tokens: str, where: str = "in production") -> None:
+    """Every token needs :data:`MIN_TOKEN_CHARS` characters (off loopback or in production)."""
     for i, raw in enumerate(p.strip() for p in api_tokens.split(",")):
         token = raw.partition(":")[2].strip()
-        if raw and len(token) < MIN_TOKEN_CHARS_PRODUCTION:
+        if raw and len(token) < MIN_TOKEN_CHARS:
             raise InsecureSettingsError(
-                f"CERTIFY_API_TOKENS entry {i + 1} is shorter than {MIN_TOKEN_CHARS_PRODUCTION} "
+                f"{where}, CERTIFY_API_TOKENS entry {i + 1} is shorter than {MIN_TOKEN_CHARS} "
                 "characters; use e.g. `python -c 'import secrets; print(secrets.token_urlsafe())'`"
             )

@@ -9,12 +9,15 @@ from __future__ import annotations
 __all__ = [
     "AuthRequiredError",
     "ForbiddenError",
+    "HeadersTooLargeError",
     "IdempotencyConflictError",
+    "InvalidBodyError",
     "JobFinishedError",
     "MalformedBodyError",
     "NotFoundError",
     "PayloadTooLargeError",
     "QueueFullError",
+    "RequestTimeoutError",
     "ServiceError",
     "StoreUnavailableError",
     "UnsupportedMediaTypeError",
@@ -29,6 +32,26 @@ class MalformedBodyError(ServiceError):
     """The request body is not JSON (or not a JSON object)."""
 
 
+class InvalidBodyError(ServiceError):
+    """The body is JSON but not of the shape the endpoint reads (e.g. an array where an object
+    is required); ``problems`` name the parts, as ``(field, message)`` pairs."""
+
+    def __init__(self, problems: list[tuple[str, str]]) -> None:
+        self.problems = tuple(problems)
+        super().__init__("; ".join(f"{f}: {m}" for f, m in self.problems))
+
+
+class RequestTimeoutError(ServiceError):
+    """The request body did not arrive in full within ``body_timeout_s`` seconds."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = seconds
+        super().__init__(
+            f"the request body did not arrive within {seconds:g} s; send it at once (or "
+            "raise CERTIFY_BODY_TIMEOUT_S)"
+        )
+
+
 class UnsupportedMediaTypeError(ServiceError):
     """The request body has a Content-Type the endpoint does not read."""
 
@@ -39,6 +62,14 @@ class PayloadTooLargeError(ServiceError):
     def __init__(self, limit: int) -> None:
         self.limit = limit
         super().__init__(f"the request body exceeds {limit} bytes; send a smaller spec")
+
+
+class HeadersTooLargeError(ServiceError):
+    """The request line and headers exceed ``max_header_bytes``."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        super().__init__(f"the request line and headers exceed {limit} bytes")
 
 
 class AuthRequiredError(ServiceError):

@@ -32,8 +32,14 @@ from service.jobs import (
     ThreadJobExecutor,
 )
 from service.metrics import ServiceMetrics
-from service.middleware import BodyLimitMiddleware, RequestContextMiddleware
-from service.routes import certificates, jobs, meta, reports, verify
+from service.middleware import (
+    BodyDeadlineMiddleware,
+    BodyLimitMiddleware,
+    HeaderLimitMiddleware,
+    RequestContextMiddleware,
+)
+from service.openapi_doc import conform_responses
+from service.routes import certificates, docs, jobs, meta, reports, verify
 from service.routes import certify as certify_routes
 from service.schemas import EnvelopePublic
 from service.settings import InsecureSettingsError, ServiceSettings
@@ -87,6 +93,7 @@ def _openapi(app: FastAPI) -> Any:
         )
         schemas.update(statement.pop("$defs", {}))
         schemas["Statement"] = statement
+        conform_responses(doc)
         app.openapi_schema = doc
         return doc
 
@@ -172,6 +179,11 @@ def create_app(
         description=DESCRIPTION,
         lifespan=lifespan,
         debug=False,
+        # /docs is served from local assets with a strict CSP (service/routes/docs.py); no
+        # ReDoc page, which would load its script and fonts from CDNs
+        docs_url=None,
+        redoc_url=None,
+        swagger_ui_oauth2_redirect_url=None,
     )
     app.state.certify = AppState(
         settings=settings,
@@ -183,9 +195,11 @@ def create_app(
         limits=limits,
     )
     problems.install(app)
+    app.add_middleware(BodyDeadlineMiddleware, seconds=settings.body_timeout_s)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_header_bytes)
     app.add_middleware(RequestContextMiddleware, metrics=metrics)
-    for module in (certify_routes, jobs, certificates, reports, verify, meta):
+    for module in (certify_routes, jobs, certificates, reports, verify, meta, docs):
         app.include_router(module.router)
     app.openapi = _openapi(app)  # type: ignore[method-assign]
     return app
@@ -218,4 +232,8 @@ def serve(
         log_config=logs.logging_config(settings.log_level, settings.log_json),
         server_header=False,
         timeout_graceful_shutdown=10,
+        # h11 always (not httptools when installed): its limit bounds the header block
+        http="h11",
+        h11_max_incomplete_event_size=settings.max_header_bytes,
+        timeout_keep_alive=settings.keep_alive_s,
     )

@@ -9,9 +9,10 @@ errors answer a generic 500 with a request id that the log line carries as well.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
-from collections.abc import Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,12 +37,15 @@ from certify.errors import (
 from service.errors import (
     AuthRequiredError,
     ForbiddenError,
+    HeadersTooLargeError,
     IdempotencyConflictError,
+    InvalidBodyError,
     JobFinishedError,
     MalformedBodyError,
     NotFoundError,
     PayloadTooLargeError,
     QueueFullError,
+    RequestTimeoutError,
     ServiceError,
     StoreUnavailableError,
     UnsupportedMediaTypeError,
@@ -51,13 +55,16 @@ __all__ = [
     "PROBLEM_JSON",
     "AuthRequiredError",
     "ForbiddenError",
+    "HeadersTooLargeError",
     "IdempotencyConflictError",
+    "InvalidBodyError",
     "JobFinishedError",
     "MalformedBodyError",
     "NotFoundError",
     "PayloadTooLargeError",
     "Problem",
     "QueueFullError",
+    "RequestTimeoutError",
     "ServiceError",
     "StoreUnavailableError",
     "UnsupportedMediaTypeError",
@@ -115,8 +122,11 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (SimulationError, 500, "simulation-failed", "The closed-loop simulation failed"),
     (SignatureError, 422, "signature-invalid", "The certificate is not valid"),
     (MalformedBodyError, 400, "malformed-body", "The request body is not valid JSON"),
+    (InvalidBodyError, 422, "request-invalid", "The request is invalid"),
+    (RequestTimeoutError, 408, "request-timeout", "The request body arrived too slowly"),
     (UnsupportedMediaTypeError, 415, "unsupported-media-type", "Unsupported media type"),
     (PayloadTooLargeError, 413, "payload-too-large", "The request body is too large"),
+    (HeadersTooLargeError, 431, "headers-too-large", "The request headers are too large"),
     (AuthRequiredError, 401, "unauthorized", "A valid bearer token is required"),
     (ForbiddenError, 403, "forbidden", "This token's role may not do this"),
     (NotFoundError, 404, "not-found", "Not found"),
@@ -175,9 +185,15 @@ def problem_for(exc: BaseException) -> Problem:
         extra = {"retry_after": exc.retry_after, "pending": exc.pending, "limit": exc.limit}
     if isinstance(exc, StoreUnavailableError):
         headers["Retry-After"] = "5"
+    if isinstance(exc, RequestTimeoutError):
+        headers["Connection"] = "close"
     for cls, status, slug, title in _TABLE:
         if isinstance(exc, cls):
-            errors = exc.problems if isinstance(exc, SpecError) else ()
+            errors: tuple[FieldProblem, ...] = ()
+            if isinstance(exc, SpecError):
+                errors = exc.problems
+            elif isinstance(exc, InvalidBodyError):
+                errors = tuple(FieldProblem(f, m) for f, m in exc.problems)
             detail = str(exc) or title
             if isinstance(exc, SpecError):
                 detail = f"{len(errors)} problem(s) in the spec; each names its field and the fix"
@@ -220,8 +236,36 @@ def _request_id(request: Request) -> str | None:
     return getattr(request.state, "request_id", None)
 
 
+def _plain_routes(routes: Iterable[Any]) -> Iterator[Any]:
+    """The routes of the app, included routers opened (FastAPI ≥ 0.16x keeps an included
+    router as one ``_IncludedRouter`` entry; our routers carry their prefix themselves)."""
+    for route in routes:
+        original = getattr(route, "original_router", None)
+        if original is not None:
+            yield from _plain_routes(original.routes)
+        else:
+            yield route
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route serves at this path (Starlette's own 405 names only the first
+    route that matched the path, e.g. GET but not DELETE of ``/jobs/{id}``)."""
+    from starlette.routing import Match, Route
+
+    methods: set[str] = set()
+    for route in _plain_routes(request.app.router.routes):
+        if isinstance(route, Route) and route.methods:
+            match, _ = route.matches({**request.scope, "method": "\x00"})  # never a method
+            if match is not Match.NONE:
+                methods |= route.methods
+    return sorted(methods)
+
+
 async def _handle(request: Request, exc: Exception) -> JSONResponse:
     problem = problem_for(exc)
+    if problem.status == 405:
+        allow = ", ".join(allowed_methods(request))
+        problem = dataclasses.replace(problem, headers={**problem.headers, "Allow": allow})
     if problem.status == 503:  # the store is down: said once by the job manager, not per request
         logger.warning("answered 503", extra={"path": request.url.path, "detail": problem.detail})
     elif problem.status >= 500:

@@ -8,11 +8,12 @@ from fastapi.concurrency import run_in_threadpool
 from certify.attest import verify_envelope
 from certify.errors import SignatureError
 from service.deps import State, json_body
-from service.problems import PROBLEM_JSON
+from service.problems import PROBLEM_JSON, InvalidBodyError
 from service.schemas import ProblemPublic, VerifyPublic
 
 router = APIRouter(tags=["certificates"])
 _PROBLEM = {"model": ProblemPublic, "content": {PROBLEM_JSON: {}}}
+_JSON_KINDS = {list: "an array", str: "a string", bool: "a boolean", type(None): "null"}
 
 
 def verify(envelope: object, keys: object) -> dict:
@@ -32,19 +33,39 @@ def verify(envelope: object, keys: object) -> dict:
 @router.post(
     "/verify",
     response_model=VerifyPublic,
-    responses={400: _PROBLEM, 413: _PROBLEM},
+    responses={
+        400: {**_PROBLEM, "description": "the body is not JSON"},
+        413: {**_PROBLEM, "description": "the body is too large"},
+        415: {**_PROBLEM, "description": "the body is not application/json"},
+        422: {**_PROBLEM, "description": "the body is JSON but not an object"},
+    },
     summary="Verify a certificate",
     openapi_extra={
         "requestBody": {
             "required": True,
             "content": {
-                "application/json": {"schema": {"$ref": "#/components/schemas/EnvelopePublic"}}
+                "application/json": {
+                    # any object is answered (a malformed envelope with valid: false and the
+                    # reason); only a body that is not an object is refused (422)
+                    "schema": {
+                        "type": "object",
+                        "description": "a DSSE envelope (schema EnvelopePublic); any other "
+                        "object is answered with valid: false and the reason",
+                    }
+                }
             },
         }
     },
 )
 async def verify_certificate(request: Request, state: State) -> dict:
     """``valid: true`` with the signer's keyid and the statement, or ``valid: false`` with the
-    named reason (e.g. SignatureMismatchError). Answers 200 either way."""
+    named reason (e.g. SignatureMismatchError, RevokedKeyError: a certificate signed by a key
+    of ``GET /keys`` with ``status: revoked``). Answers 200 for any JSON object; a body that is
+    not an object is refused with 422."""
     body = await json_body(request)
+    if not isinstance(body, dict):
+        # an envelope is an object (EnvelopePublic): an array, a string or a number is a
+        # malformed request, not a certificate that fails to verify
+        got = _JSON_KINDS.get(type(body), "a number")
+        raise InvalidBodyError([("body", f"must be a JSON object (a DSSE envelope), not {got}")])
     return await run_in_threadpool(verify, body, state.keyring)

@@ -72,7 +72,7 @@ def test_report_endpoint_auth_link_and_browser(tmp_path) -> None:
         page = httpx.get(url, headers=bearer(OWNER), timeout=60)
         assert page.status_code == 200
         assert page.headers["content-type"].startswith("text/html")
-        assert page.headers["content-security-policy"] == CSP
+        assert page.headers["content-security-policy"] == f"{CSP}; frame-ancestors 'none'"
         assert page.headers["x-content-type-options"] == "nosniff"
         jwks = httpx.get(f"{svc.url}/keys").json()
         assert keyid(jwks_to_public_keys(jwks)[0]) == keyid(key) == done.keyid

@@ -27,10 +27,12 @@ _PROBLEM = {"model": ProblemPublic, "content": {PROBLEM_JSON: {}}}
 
 #: Pages kept in memory (each about 1 MB for a 2-D case).
 CACHE_SIZE = 16
-#: Headers of every report: the page's own policy, no referrer, private cache (the middleware
-#: adds nosniff to every response).
+#: The page's own policy (also in its <meta>), plus what only a header can say: no framing.
+REPORT_CSP = f"{CSP}; frame-ancestors 'none'"
+#: Headers of every report: that policy, no referrer, private cache (the middleware adds
+#: nosniff and X-Frame-Options to every response).
 HEADERS = {
-    "Content-Security-Policy": CSP,
+    "Content-Security-Policy": REPORT_CSP,
     "Referrer-Policy": "no-referrer",
     "Cache-Control": "private",
 }

@@ -215,6 +215,7 @@ def serve(
     import uvicorn
 
     from service import logs
+    from service.protocol import protocol_class
 
     overrides: dict[str, Any] = {
         "host": host,
@@ -232,8 +233,9 @@ def serve(
         log_config=logs.logging_config(settings.log_level, settings.log_json),
         server_header=False,
         timeout_graceful_shutdown=10,
-        # h11 always (not httptools when installed): its limit bounds the header block
-        http="h11",
+        # h11 always (not httptools when installed): its limit bounds the header block, and
+        # the headers of every request have a deadline (service/protocol.py)
+        http=protocol_class(settings.header_timeout_s),
         h11_max_incomplete_event_size=settings.max_header_bytes,
         timeout_keep_alive=settings.keep_alive_s,
     )

@@ -113,6 +113,13 @@ class ServiceSettings(Settings):
         le=1024 * 1024,
         description="largest request line + header block (uvicorn's h11 limit) → else 400",
     )
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        le=3600,
+        description="the request line and headers must arrive within this many seconds of the "
+        "connection (or the previous response) → else the connection is closed",
+    )
     keep_alive_s: int = Field(
         5, ge=1, le=3600, description="an idle keep-alive connection is closed after this"
     )

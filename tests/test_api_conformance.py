@@ -6,8 +6,9 @@
   and an operation that answers without its token;
 - every undocumented method of every path answers 405 naming all the documented ones;
 - bodies that are JSON but not objects are 422 at ``/verify`` (generated with hypothesis);
-- a body sent slowly is cut off with 408 at the deadline (raw socket), an oversized header
-  block is refused, and neither costs the server anything;
+- a body sent slowly is cut off with 408 at the deadline, headers sent slowly (or never) close
+  the connection at theirs, an oversized header block is refused (raw sockets), and none of
+  it costs the server anything;
 - ``/docs`` loads nothing from outside (assets served here, a strict CSP), checked in the page
   source and in headless Chromium.
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import json
 import re
+import select
 import socket
 import subprocess
 import sys
@@ -37,6 +39,7 @@ pytestmark = pytest.mark.slow
 
 SUBMIT, ADMIN = "conformance-submit-" + "s" * 16, "conformance-admin-" + "a" * 16
 BODY_TIMEOUT_S = 1.5
+HEADER_TIMEOUT_S = 5.0  # = uvicorn's keep-alive: the schemathesis client's idle reuse is unaffected
 #: Small limits: whatever the generator submits stays a job of a second or two.
 ENV = {
     "CERTIFY_N_JOBS": "1",
@@ -47,6 +50,7 @@ ENV = {
     "CERTIFY_MAX_VALIDATION_STARTS": "16",
     "CERTIFY_QUEUE_SIZE": "4",
     "CERTIFY_BODY_TIMEOUT_S": str(BODY_TIMEOUT_S),
+    "CERTIFY_HEADER_TIMEOUT_S": str(HEADER_TIMEOUT_S),
     "CERTIFY_PROGRESS_INTERVAL_S": "0.05",
 }
 #: The checks the schemathesis run enforces (see `schemathesis run --help`).
@@ -226,14 +230,11 @@ def test_a_slow_body_is_cut_off_with_408_at_the_deadline(server, trickle: bool) 
     started = time.monotonic()
     s.sendall(head.encode() + b'{"payload"')
     if trickle:
-        s.setblocking(True)
-        answer = b""
         for _ in range(40):
-            time.sleep(0.2)
-            try:
-                s.sendall(b" ")
-            except OSError:  # the server closed the connection after its answer
+            readable, _, _ = select.select([s], [], [], 0.2)
+            if readable:  # the answer is there: stop writing (a write after it would reset)
                 break
+            s.sendall(b" ")
         answer = _read_response(s, 5)
     else:
         answer = _read_response(s, BODY_TIMEOUT_S + 5)
@@ -246,6 +247,32 @@ def test_a_slow_body_is_cut_off_with_408_at_the_deadline(server, trickle: bool) 
     assert json.loads(body)["status"] == 408
     assert BODY_TIMEOUT_S - 0.1 <= elapsed <= BODY_TIMEOUT_S + 3.0, elapsed
     assert httpx.get(f"{server.url}/healthz").status_code == 200
+
+
+@pytest.mark.parametrize("when", ["idle", "slow headers", "slow headers after a response"])
+def test_slow_or_missing_headers_close_the_connection_at_the_deadline(server, when) -> None:
+    """uvicorn alone would hold these connections for ever (slowloris)."""
+    s = _raw(server)
+    if when == "slow headers after a response":
+        s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        first = b""
+        while b'"status"' not in first:  # the whole (small) answer
+            first += s.recv(65536)
+        assert first.startswith(b"HTTP/1.1 200 ")
+    started = time.monotonic()
+    closed = False
+    if when == "idle":
+        closed = _read_response(s, HEADER_TIMEOUT_S + 5) == b""
+    else:
+        for _ in range(int(4 * (HEADER_TIMEOUT_S + 5))):
+            readable, _, _ = select.select([s], [], [], 0.25)
+            if readable:
+                closed = s.recv(1) == b""
+                break
+            s.sendall(b"X")  # a header line that never ends
+    elapsed = time.monotonic() - started
+    s.close()
+    assert closed and HEADER_TIMEOUT_S - 0.2 <= elapsed <= HEADER_TIMEOUT_S + 3, (closed, elapsed)
 
 
 @pytest.mark.parametrize("size", [20 * 1024, 200 * 1024])

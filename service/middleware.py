@@ -13,6 +13,7 @@ import asyncio
 import re
 import time
 import uuid
+from collections.abc import Mapping
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -130,26 +131,31 @@ class HeaderLimitMiddleware:
 
 
 class BodyLimitMiddleware:
-    """Refuse bodies over ``max_bytes`` with 413: by Content-Length at once, or while reading."""
+    """Refuse bodies over ``max_bytes`` with 413: by Content-Length at once, or while reading.
+    ``per_path`` gives some paths (exactly matched) a limit of their own."""
 
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+    def __init__(
+        self, app: ASGIApp, max_bytes: int, per_path: Mapping[str, int] | None = None
+    ) -> None:
         self.app, self.max_bytes = app, max_bytes
+        self.per_path = dict(per_path or {})
 
-    async def _reject(self, scope: Scope, send: Send) -> None:
-        await send_problem_and_close(problem_for(PayloadTooLargeError(self.max_bytes)), scope, send)
+    async def _reject(self, scope: Scope, send: Send, limit: int) -> None:
+        await send_problem_and_close(problem_for(PayloadTooLargeError(limit)), scope, send)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        limit = self.per_path.get(scope.get("path", ""), self.max_bytes)
         for name, value in scope.get("headers", ()):
             if name == b"content-length":
                 try:
-                    too_large = int(value) > self.max_bytes
+                    too_large = int(value) > limit
                 except ValueError:
                     too_large = False
                 if too_large:
-                    await self._reject(scope, send)
+                    await self._reject(scope, send, limit)
                     return
         seen = 0
         started = False
@@ -159,7 +165,7 @@ class BodyLimitMiddleware:
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
-                if seen > self.max_bytes:
+                if seen > limit:
                     raise _BodyTooLargeError
             return message
 
@@ -173,7 +179,7 @@ class BodyLimitMiddleware:
             await self.app(scope, limited_receive, tracking_send)
         except _BodyTooLargeError:
             if not started:
-                await self._reject(scope, send)
+                await self._reject(scope, send, limit)
 
 
 #: On every response that does not set its own: no MIME sniffing, no framing, no referrer,

@@ -36,6 +36,8 @@ from certify.errors import (
 )
 from service.errors import (
     AuthRequiredError,
+    DatasetQuotaError,
+    DatasetTooLargeError,
     ForbiddenError,
     HeadersTooLargeError,
     IdempotencyConflictError,
@@ -54,6 +56,8 @@ from service.errors import (
 __all__ = [
     "PROBLEM_JSON",
     "AuthRequiredError",
+    "DatasetQuotaError",
+    "DatasetTooLargeError",
     "ForbiddenError",
     "HeadersTooLargeError",
     "IdempotencyConflictError",
@@ -127,6 +131,8 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (UnsupportedMediaTypeError, 415, "unsupported-media-type", "Unsupported media type"),
     (PayloadTooLargeError, 413, "payload-too-large", "The request body is too large"),
     (HeadersTooLargeError, 431, "headers-too-large", "The request headers are too large"),
+    (DatasetTooLargeError, 413, "dataset-too-large", "The dataset is too large"),
+    (DatasetQuotaError, 409, "dataset-quota", "Too many datasets"),
     (AuthRequiredError, 401, "unauthorized", "A valid bearer token is required"),
     (ForbiddenError, 403, "forbidden", "This token's role may not do this"),
     (NotFoundError, 404, "not-found", "Not found"),
@@ -187,6 +193,8 @@ def problem_for(exc: BaseException) -> Problem:
         headers["Retry-After"] = "5"
     if isinstance(exc, RequestTimeoutError):
         headers["Connection"] = "close"
+    if isinstance(exc, DatasetTooLargeError | DatasetQuotaError):
+        extra = {"limit": exc.limit, "setting": exc.setting}
     for cls, status, slug, title in _TABLE:
         if isinstance(exc, cls):
             errors: tuple[FieldProblem, ...] = ()

@@ -10,6 +10,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from certify.spec import DataEncoding, DataForm
 from service.store import DatasetRecord, JobRecord
 
+#: Largest ``offset`` of a listing: SQL's 64-bit integer (SQLite and PostgreSQL refuse more,
+#: which surfaced as a 500).
+MAX_OFFSET = 2**63 - 1
+
 
 class FieldErrorPublic(BaseModel):
     field: str = Field(examples=["sets.initial[0]"])

@@ -16,7 +16,13 @@ from fastapi.responses import JSONResponse
 from service.datasets import store_upload
 from service.deps import Caller, State, json_body
 from service.problems import PROBLEM_JSON, NotFoundError
-from service.schemas import DatasetListPublic, DatasetPublic, ProblemPublic, dataset_public
+from service.schemas import (
+    MAX_OFFSET,
+    DatasetListPublic,
+    DatasetPublic,
+    ProblemPublic,
+    dataset_public,
+)
 
 logger = logging.getLogger("service.routes.datasets")
 router = APIRouter(prefix="/datasets", tags=["datasets"])
@@ -104,7 +110,7 @@ def list_datasets(
     state: State,
     caller: Caller,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
 ) -> JSONResponse:
     """This client's datasets without their data, oldest first."""
     found = state.store.list_datasets(caller.identity, limit=limit, offset=offset)

@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse
 
 from service.deps import Admin, Caller, State, visible_job
 from service.problems import PROBLEM_JSON, JobFinishedError, NotFoundError
-from service.schemas import JobListPublic, JobPublic, ProblemPublic, job_public
+from service.schemas import MAX_OFFSET, JobListPublic, JobPublic, ProblemPublic, job_public
 
 logger = logging.getLogger("service.routes.jobs")
 router = APIRouter(prefix="/jobs", tags=["jobs"])
@@ -24,7 +24,7 @@ def list_jobs(
     caller: Caller,
     status: Literal["queued", "running", "succeeded", "failed", "canceled"] | None = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
 ) -> dict:
     """The caller's jobs (an admin sees every job), oldest first."""
     owner = None if caller.is_admin else caller.identity

@@ -35,6 +35,13 @@ from certify import derivatives
 from certify.derivatives import DerivativeRecord, DerivativeRule, Run, RunIssue
 from certify.errors import ArgumentError, FieldProblem, SpecError
 from certify.gp import Hyperparameters
+from certify.userfiles import (
+    MAX_DATA_FILE_BYTES,
+    MAX_SPEC_FILE_BYTES,
+    UserFileError,
+    read_bounded_file,
+    read_user_file,
+)
 
 __all__ = [
     "DATASET_ID",
@@ -605,7 +612,18 @@ _CSV_FORMS = (
 
 
 def _csv_rows(text: str) -> list[list[str]]:
-    rows = list(csv.reader(io.StringIO(text.strip())))
+    """The rows of CSV text; a malformed line is named by its number, never quoted.
+
+    Errors of the CSV forms cite line and column numbers, never the values: the text may come
+    from a file the user did not mean to share (see :mod:`certify.userfiles`)."""
+    reader = csv.reader(io.StringIO(text.strip()))
+    try:
+        rows = list(reader)
+    except csv.Error as e:
+        # csv's messages are fixed wordings ("line contains NUL", "field larger than ...")
+        raise SpecError(
+            FieldProblem("data.csv", f"line {reader.line_num} is not valid CSV ({e})")
+        ) from None
     if len(rows) < 2:
         raise SpecError(FieldProblem("data.csv", "needs a header row and at least one data row"))
     return rows
@@ -621,11 +639,11 @@ def _csv_groups(header: list[str]) -> dict[str, list[int]]:
             groups[h] = [j]
             continue
         prefix = h.rstrip("0123456789")
-        if prefix not in _CSV_GROUPS or prefix == h:
+        if prefix not in _CSV_GROUPS or prefix == h or not h.isascii():
             raise SpecError(
                 FieldProblem(
                     "data.csv",
-                    f"header column {j + 1} '{h}' is not x<i>, y<i>, xdot<i>, u<i>, run or t; "
+                    f"header (line 1) column {j + 1} is not x<i>, y<i>, xdot<i>, u<i>, run or t; "
                     + _CSV_FORMS,
                 )
             )
@@ -634,6 +652,7 @@ def _csv_groups(header: list[str]) -> dict[str, list[int]]:
         if prefix in _CSV_NAMED:
             continue
         # columns may come in any order; each group must be exactly <prefix>1..<prefix>k
+        # (the names are checked above to be <prefix><digits>: quoting them shows no data)
         index = {int(header[j][len(prefix) :]): j for j in cols}
         if sorted(index) != list(range(1, len(cols) + 1)) or len(index) != len(cols):
             names = ", ".join(header[j] for j in cols)
@@ -665,12 +684,15 @@ def _csv_values(row: list[str], width: int, line: int, skip: int | None = None) 
         raise SpecError(
             FieldProblem("data.csv", f"line {line} has {len(row)} values, the header has {width}")
         )
-    try:
-        return [math.nan if j == skip else float(c) for j, c in enumerate(row)]
-    except ValueError:
-        raise SpecError(
-            FieldProblem("data.csv", f"line {line} has a value that is not a number")
-        ) from None
+    values = []
+    for j, c in enumerate(row):
+        try:
+            values.append(math.nan if j == skip else float(c))
+        except ValueError:
+            raise SpecError(
+                FieldProblem("data.csv", f"line {line} column {j + 1} is not a number")
+            ) from None
+    return values
 
 
 def parse_csv(text: str) -> dict[str, list[list[float]]]:
@@ -689,10 +711,13 @@ def parse_csv(text: str) -> dict[str, list[list[float]]]:
         if not any(c.strip() for c in row):
             continue
         values = _csv_values(row, len(header), line)
-        if not all(math.isfinite(v) for v in values):
-            raise SpecError(
-                FieldProblem("data.csv", f"line {line} has NaN/inf; give finite numbers")
-            )
+        for col, v in enumerate(values, start=1):
+            if not math.isfinite(v):
+                raise SpecError(
+                    FieldProblem(
+                        "data.csv", f"line {line} column {col} is NaN/inf; give finite numbers"
+                    )
+                )
         for k, cols in groups.items():
             out[k].append([values[j] for j in cols])
     return out
@@ -1306,28 +1331,68 @@ def _stop_problems(spec: Spec) -> list[FieldProblem]:
     return out
 
 
+def _decode_text(raw: bytes, field: str, name: str) -> str:
+    """UTF-8 text of a file; the error cites the byte offset, never the bytes."""
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise SpecError(
+            FieldProblem(
+                field, f"{name} is not UTF-8 text (byte offset {e.start}); save it as UTF-8"
+            )
+        ) from None
+
+
+def _parse_spec_text(text: str, yaml_form: bool, name: str) -> Any:
+    """JSON or YAML; errors give the line and column, never the text found there."""
+    try:
+        return yaml.safe_load(text) if yaml_form else json.loads(text)
+    except json.JSONDecodeError as e:
+        # e.msg is json's fixed wording ("Expecting ',' delimiter"), never the document
+        raise SpecError(
+            FieldProblem(
+                "spec", f"{name} is not valid JSON: {e.msg} at line {e.lineno} column {e.colno}"
+            )
+        ) from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1} column {mark.column + 1}" if mark is not None else ""
+        raise SpecError(
+            FieldProblem(
+                "spec", f"{name} is not valid YAML{where}; check the indentation and quoting there"
+            )
+        ) from None
+
+
 def load_spec_file(path: str | Path) -> dict[str, Any]:
-    """Read a spec from JSON or YAML. ``data: {file: "x.csv"}`` is read relative to the spec."""
+    """Read a spec from JSON or YAML (at most ``MAX_SPEC_FILE_BYTES``).
+
+    ``data: {file: "x.csv"}`` is read with :func:`certify.userfiles.read_user_file`: a regular
+    file inside the spec's folder (no absolute path, no ``..``, no symlink out of it), at most
+    ``MAX_DATA_FILE_BYTES``. Errors name the field and never quote the files' contents.
+    """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as e:
-        raise SpecError(FieldProblem("spec", f"cannot read {path.name}: {e.strerror}")) from None
-    try:
-        if path.suffix.lower() in (".yaml", ".yml"):
-            obj = yaml.safe_load(text)
-        else:
-            obj = json.loads(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as e:
-        raise SpecError(FieldProblem("spec", f"{path.name} is not valid JSON/YAML: {e}")) from None
+        raw = read_bounded_file(path, "spec", MAX_SPEC_FILE_BYTES)
+    except UserFileError as e:
+        raise SpecError(FieldProblem("spec", e.message)) from None
+    text = _decode_text(raw, "spec", path.name)
+    obj = _parse_spec_text(text, path.suffix.lower() in (".yaml", ".yml"), path.name)
     if isinstance(obj, dict) and isinstance(obj.get("data"), dict) and "file" in obj["data"]:
         data = dict(obj["data"])
-        csv_path = (path.parent / str(data.pop("file"))).resolve()
-        try:
-            data["csv"] = csv_path.read_text(encoding="utf-8")
-        except OSError as e:
+        relative = data.pop("file")
+        if "csv" in data:
+            raise SpecError(FieldProblem("data.file", "give data.file or data.csv, not both"))
+        content = read_user_file(path.parent, relative, "data.file", MAX_DATA_FILE_BYTES)
+        data["csv"] = _decode_text(content, "data.file", repr(relative))
+        try:  # the user wrote data.file: its problems are named so (with the file's lines)
+            if _is_trajectory_csv(data["csv"]):
+                _trajectory_table(data["csv"])
+            else:
+                parse_csv(data["csv"])
+        except SpecError as e:
             raise SpecError(
-                FieldProblem("data.file", f"cannot read {csv_path.name}: {e.strerror}")
+                [FieldProblem("data.file", f"{relative!r}: {p.message}") for p in e.problems]
             ) from None
         obj = {**obj, "data": data}
     return obj

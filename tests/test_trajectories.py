@@ -168,7 +168,7 @@ def test_csv_errors_name_the_line_run_and_row():
     for text_, match in [
         ("run,t,x1,x2\nA,0,1,2\n", "missing: u"),
         ("run,t,x1,x2,u1,u2\n,0,1,2,0,0\n", "line 2 has an empty run label"),
-        ("run,t,x1,x2,u1,u2\nA,0,1,zz,0,0\n", "line 2 has a value that is not a number"),
+        ("run,t,x1,x2,u1,u2\nA,0,1,zz,0,0\n", "line 2 column 4 is not a number"),
         ("run,t,t,x1,u1\nA,0,0,1,0\n", "appears twice"),
     ]:
         ((field, msg),) = problems(spec_with({"csv": text_}))

@@ -28,6 +28,7 @@ from certify.sdk_core import (
     headers_for,
     job_id_from_location,
     jobs_params,
+    json_of,
     load_spec,
     submit_headers,
     verified,
@@ -86,7 +87,7 @@ class AsyncClient:
 
     async def _json(self, method: str, url: str, **kw: Any) -> Any:
         response = await self.request(method, url, **kw)
-        return response.json()
+        return json_of(response)
 
     # -- endpoints
 
@@ -104,8 +105,8 @@ class AsyncClient:
         if r.status_code == 201:
             url = r.headers.get("location", "")
             jwks = await self.keys()
-            return verified(job_id_from_location(url), url, r.json(), jwks)
-        return JobInfo.from_json(r.json())
+            return verified(job_id_from_location(url), url, json_of(r), jwks)
+        return JobInfo.from_json(json_of(r))
 
     @overload
     async def certify(

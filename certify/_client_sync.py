@@ -25,6 +25,7 @@ from certify.sdk_core import (
     headers_for,
     job_id_from_location,
     jobs_params,
+    json_of,
     load_spec,
     submit_headers,
     verified,
@@ -83,7 +84,7 @@ class Client:
 
     def _json(self, method: str, url: str, **kw: Any) -> Any:
         response = self.request(method, url, **kw)
-        return response.json()
+        return json_of(response)
 
     # -- endpoints
 
@@ -101,8 +102,8 @@ class Client:
         if r.status_code == 201:
             url = r.headers.get("location", "")
             jwks = self.keys()
-            return verified(job_id_from_location(url), url, r.json(), jwks)
-        return JobInfo.from_json(r.json())
+            return verified(job_id_from_location(url), url, json_of(r), jwks)
+        return JobInfo.from_json(json_of(r))
 
     @overload
     def certify(

@@ -30,6 +30,7 @@ from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.hazmat.primitives.asymmetric.utils import decode_dss_signature
 
+from certify import jsonio
 from certify import keys as _keys
 from certify.canonical import canonical_json
 from certify.errors import (
@@ -281,22 +282,10 @@ class Verified:
     payload: bytes
 
 
-def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in pairs:
-        if k in out:
-            raise ValueError(f"duplicate key {k!r}")
-        out[k] = v
-    return out
-
-
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"{name} is not JSON")
-
-
 def _strict_json(data: str | bytes) -> Any:
-    """json.loads that rejects duplicate keys and NaN/Infinity."""
-    return json.loads(data, object_pairs_hook=_no_duplicate_keys, parse_constant=_reject_constant)
+    """The one strict JSON reader (:func:`certify.jsonio.loads`): no duplicate keys, no
+    NaN/Infinity, bounded depth and size. ``certify verify`` and ``POST /verify`` both use it."""
+    return jsonio.loads(data)
 
 
 def envelope_from_bytes(data: str | bytes | Mapping[str, Any]) -> dict[str, Any]:

@@ -18,15 +18,19 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from certify import jsonio
 from certify.errors import (
     CanceledError,
     CertifyError,
     ConvergenceWarning,
     InfeasibleError,
+    JSONInputError,
     KeyLoadError,
+    MalformedJSONError,
     ModelError,
     SignatureError,
     SpecError,
+    StageError,
 )
 
 EXIT_OK, EXIT_BELOW, EXIT_INPUT, EXIT_SIGNATURE, EXIT_UNREACHABLE = 0, 1, 2, 3, 4
@@ -46,7 +50,15 @@ def exit_code_for(err: BaseException) -> int:
         return EXIT_BELOW
     if isinstance(err, SignatureError):
         return EXIT_SIGNATURE
-    bad_input = (SpecError, CertificateFileError, InfeasibleError, ModelError, KeyLoadError)
+    bad_input = (
+        SpecError,
+        CertificateFileError,
+        InfeasibleError,
+        ModelError,
+        KeyLoadError,
+        JSONInputError,
+        StageError,
+    )
     if isinstance(err, (*bad_input, CanceledError)):
         return EXIT_INPUT
     try:
@@ -292,7 +304,7 @@ def cmd_demo(args: argparse.Namespace, console: Console) -> int:
         from certify.keys import load_public_key
 
         out = Path(args.out)
-        envelope = json.loads((out / CERTIFICATE_FILE).read_text(encoding="utf-8"))
+        envelope = jsonio.loads((out / CERTIFICATE_FILE).read_bytes())
         path = _report_beside(out, envelope, (load_public_key(out / "public-key.pem"),))
         summary["report"] = str(path)
         if not args.json:
@@ -315,8 +327,8 @@ def _verification_keys(key: str | None) -> Any:
         path = Path(key)
         if path.suffix.lower() == ".json":
             try:
-                return jwks_to_public_keys(json.loads(path.read_text(encoding="utf-8")))
-            except (OSError, json.JSONDecodeError) as e:
+                return jwks_to_public_keys(jsonio.loads(path.read_bytes()))
+            except (OSError, JSONInputError) as e:
                 raise KeyLoadError(f"--key {key}: not a readable JWKS file ({e})") from None
         return (load_public_key(path),)
     settings = Settings()
@@ -366,16 +378,20 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
 
 
 def _read_certificate(path: str) -> bytes:
-    """The bytes of a certificate file; not a file or not JSON at all is bad input (exit 2)."""
+    """The bytes of a certificate file; not a file or not strict JSON is bad input (exit 2).
+
+    The one strict parser (certify.jsonio) decides, as for ``POST /verify``: a repeated key
+    (DuplicateKeyError, naming its JSON path), too deep or too large is refused here too.
+    """
     try:
         raw = Path(path).read_bytes()
     except OSError as e:
         raise CertificateFileError(f"CERT: cannot read {path}: {e.strerror}") from None
     try:
-        json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError):
+        jsonio.loads(raw)
+    except MalformedJSONError as e:
         raise CertificateFileError(
-            f"CERT: {path} is not JSON; give a certificate.dsse.json"
+            f"CERT: {path} is not JSON ({e}); give a certificate.dsse.json"
         ) from None
     return raw
 
@@ -457,7 +473,7 @@ def cmd_plot(args: argparse.Namespace, console: Console) -> int:
     from certify.demo import plot_statement
 
     raw = _read_certificate(args.cert)
-    obj = json.loads(raw)
+    obj = jsonio.loads(raw)
     if "payload" in obj:
         statement = (
             attest.verify_envelope(raw, _verification_keys(args.key)).statement

@@ -14,12 +14,17 @@ __all__ = [
     "CanceledError",
     "CertifyError",
     "ConvergenceWarning",
+    "DuplicateKeyError",
     "FieldProblem",
     "InfeasibleError",
     "InvalidStatementError",
+    "JSONDepthError",
+    "JSONInputError",
+    "JSONSizeError",
     "KeyFileExistsError",
     "KeyLoadError",
     "MalformedEnvelopeError",
+    "MalformedJSONError",
     "MalformedSignatureError",
     "MissingSignatureError",
     "ModelError",
@@ -28,6 +33,7 @@ __all__ = [
     "SignatureMismatchError",
     "SimulationError",
     "SpecError",
+    "StageError",
     "UnsignableValueError",
     "UnsupportedKeyError",
 ]
@@ -83,6 +89,18 @@ class BoxBoundError(ModelError):
     degenerate gradient on a face of X); ``montecarlo.domain = "grid"`` still works."""
 
 
+class StageError(CertifyError, RuntimeError):
+    """A stage of :func:`certify.pipeline.certify` failed on a spec that passed validation.
+
+    ``stage`` is one of ``pipeline.STAGES``; ``reason`` says why in words (the unexpected
+    exception's class is kept as ``__cause__`` for the logs, never shown as the error itself).
+    """
+
+    def __init__(self, stage: str, reason: str) -> None:
+        self.stage, self.reason = stage, reason
+        super().__init__(f"stage '{stage}' failed: {reason}")
+
+
 class InfeasibleError(CertifyError, ValueError):
     """The reach-avoid task admits no funnel controller with the given parameters."""
 
@@ -128,6 +146,46 @@ class SignatureMismatchError(SignatureError):
 
 class UnsignableValueError(SignatureError, ValueError):
     """A value cannot be put in canonical JSON (RFC 8785), so it cannot be signed (e.g. NaN)."""
+
+
+# --- Strict JSON/YAML input (certify.jsonio): every reader of JSON text raises these. ---
+
+
+class JSONInputError(CertifyError, ValueError):
+    """Text is not acceptable JSON (or YAML): the base of the strict parser's rejections."""
+
+
+class MalformedJSONError(JSONInputError):
+    """Not JSON at all, not UTF-8, a NaN/Infinity literal, or a number float64 cannot hold."""
+
+
+class JSONDepthError(JSONInputError):
+    """Arrays/objects nested deeper than the parser's ``max_depth``."""
+
+    def __init__(self, depth: int, limit: int) -> None:
+        self.depth, self.limit = depth, limit
+        super().__init__(f"nested {depth} levels deep; at most {limit} are accepted")
+
+
+class JSONSizeError(JSONInputError):
+    """The text is longer than the parser's ``max_bytes`` (or, for YAML, expands to more
+    nodes than ``max_nodes``)."""
+
+    def __init__(self, size: int, limit: int, unit: str = "bytes") -> None:
+        self.size, self.limit = size, limit
+        super().__init__(f"{size} {unit} exceed the limit of {limit} {unit}")
+
+
+class DuplicateKeyError(JSONInputError):
+    """An object has the same key twice. ``path`` is the key's JSON path (``a.b[0].key``);
+    ``problems`` names it like a spec field, so every shell reports it the same way."""
+
+    def __init__(self, path: str, line: int | None = None) -> None:
+        self.path = path
+        where = f" (line {line})" if line is not None else ""
+        message = f"duplicate key{where}: give each key once (a repeated key is never merged)"
+        self.problems: tuple[FieldProblem, ...] = (FieldProblem(path, message),)
+        super().__init__(f"{path}: {message}")
 
 
 # --- Key errors. ---

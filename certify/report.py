@@ -259,11 +259,9 @@ def read_certificate(
     With ``keys`` the envelope must verify (a bad signature raises SignatureError: no report
     is made of a forged certificate); without, the statement is read unverified.
     """
-    import json
+    from certify import attest, jsonio
 
-    from certify import attest
-
-    obj = json.loads(certificate) if isinstance(certificate, str | bytes) else certificate
+    obj = jsonio.loads(certificate) if isinstance(certificate, str | bytes) else certificate
     if isinstance(obj, Mapping) and "payload" in obj:
         if keys is not None:
             v = attest.verify_envelope(certificate, keys)

@@ -258,6 +258,14 @@ def error_for(response: httpx.Response) -> ServiceError:
     return RequestRejectedError(message, **kw)
 
 
+def json_of(response: httpx.Response) -> Any:
+    """A response's body through the one strict parser (certify.jsonio), as the service reads
+    requests: an envelope or JWKS with a repeated key is refused, never read last-wins."""
+    from certify import jsonio
+
+    return jsonio.loads(response.content)
+
+
 def load_spec(spec: SpecLike) -> dict[str, Any]:
     if isinstance(spec, str | Path):
         from certify.spec import load_spec_file

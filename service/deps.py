@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from certify import jsonio
 from service.auth import Authenticator, Principal
 from service.jobs import JobManager
 from service.metrics import ServiceMetrics
@@ -62,23 +62,14 @@ def visible_job(job: JobRecord | None, caller: Principal, job_id: str) -> JobRec
     return job
 
 
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"{name} is not valid JSON")
-
-
 async def json_body(request: Request) -> Any:
-    """The body parsed as strict JSON (no NaN/Infinity). 415 if it is declared as non-JSON."""
+    """The body parsed by the one strict parser (:func:`certify.jsonio.loads`, as the CLI):
+    415 if declared as non-JSON; 400 if not JSON or nested too deeply; 413 over the size limit;
+    422 for a repeated key (named by its JSON path). Every route reads its body here."""
     ctype = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
     if ctype != "application/json" and not ctype.endswith("+json"):
         raise UnsupportedMediaTypeError(f"send the body as application/json, not {ctype}")
     raw = await request.body()
     if not raw.strip():
         raise MalformedBodyError("the body is empty; send a JSON object")
-    try:
-        return json.loads(raw, parse_constant=_reject_constant)
-    except UnicodeDecodeError:
-        raise MalformedBodyError("the body is not UTF-8 text") from None
-    except json.JSONDecodeError as e:
-        raise MalformedBodyError(f"not JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
-    except ValueError as e:
-        raise MalformedBodyError(str(e)) from None
+    return jsonio.loads(raw, max_bytes=get_state(request).settings.max_body_bytes)

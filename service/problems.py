@@ -25,13 +25,18 @@ from certify.errors import (
     BoxBoundError,
     CanceledError,
     CertifyError,
+    DuplicateKeyError,
     FieldProblem,
     InfeasibleError,
+    JSONDepthError,
+    JSONSizeError,
     KeyLoadError,
+    MalformedJSONError,
     ModelError,
     SignatureError,
     SimulationError,
     SpecError,
+    StageError,
 )
 from service.errors import (
     AuthRequiredError,
@@ -112,9 +117,15 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (BoxBoundError, 422, "box-bound-unavailable", "No box statement for this model"),
     (ModelError, 422, "model-error", "The GP cannot be built from this data"),
     (CanceledError, 409, "canceled", "The job was canceled"),
+    (StageError, 422, "stage-failed", "A certification stage failed on this spec"),
     (SimulationError, 500, "simulation-failed", "The closed-loop simulation failed"),
     (SignatureError, 422, "signature-invalid", "The certificate is not valid"),
     (MalformedBodyError, 400, "malformed-body", "The request body is not valid JSON"),
+    # the strict parser (certify.jsonio) of every body: the same rules as the CLI's
+    (MalformedJSONError, 400, "malformed-body", "The request body is not valid JSON"),
+    (JSONDepthError, 400, "json-too-deep", "The request body is nested too deeply"),
+    (JSONSizeError, 413, "payload-too-large", "The request body is too large"),
+    (DuplicateKeyError, 422, "duplicate-key", "The request body repeats a key"),
     (UnsupportedMediaTypeError, 415, "unsupported-media-type", "Unsupported media type"),
     (PayloadTooLargeError, 413, "payload-too-large", "The request body is too large"),
     (AuthRequiredError, 401, "unauthorized", "A valid bearer token is required"),
@@ -175,9 +186,11 @@ def problem_for(exc: BaseException) -> Problem:
         extra = {"retry_after": exc.retry_after, "pending": exc.pending, "limit": exc.limit}
     if isinstance(exc, StoreUnavailableError):
         headers["Retry-After"] = "5"
+    if isinstance(exc, StageError):
+        extra = {"stage": exc.stage}
     for cls, status, slug, title in _TABLE:
         if isinstance(exc, cls):
-            errors = exc.problems if isinstance(exc, SpecError) else ()
+            errors = exc.problems if isinstance(exc, SpecError | DuplicateKeyError) else ()
             detail = str(exc) or title
             if isinstance(exc, SpecError):
                 detail = f"{len(errors)} problem(s) in the spec; each names its field and the fix"

@@ -20,7 +20,8 @@ ROOT = Path(__file__).resolve().parent.parent
 #: library), below the CLI.
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"errors", "arrays", "stats", "gaussian"}),
-    frozenset({"canonical", "grid", "gp", "keys", "funnel", "systems", "confseq"}),
+    frozenset({"canonical", "grid", "gp", "keys", "funnel", "systems", "confseq", "jsonio"}),
+    frozenset({"spec_ranges"}),
     frozenset({"spec", "montecarlo", "simulate", "attest", "fieldlaw"}),
     frozenset({"bounds", "config", "plots", "daskrun", "sdk_core", "kacrice", "sequential"}),
     frozenset({"boxstatement"}),

@@ -16,6 +16,8 @@ logger = logging.getLogger("service.routes.jobs")
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 _PROBLEM: dict[str, Any] = {"model": ProblemPublic, "content": {PROBLEM_JSON: {}}}
 _ERRORS: dict[int | str, dict[str, Any]] = {401: _PROBLEM, 404: _PROBLEM}
+#: Largest listing offset: 2^53 − 1, exact in every JSON reader and inside the stores' int64.
+MAX_OFFSET = 2**53 - 1
 
 
 @router.get("", response_model=JobListPublic, responses={401: _PROBLEM}, summary="List jobs")
@@ -24,7 +26,7 @@ def list_jobs(
     caller: Caller,
     status: Literal["queued", "running", "succeeded", "failed", "canceled"] | None = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
 ) -> dict:
     """The caller's jobs (an admin sees every job), oldest first."""
     owner = None if caller.is_admin else caller.identity

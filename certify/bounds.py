@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,8 +95,9 @@ def rkhs_norm_bound(L: float, post: GPPosterior) -> float:
 
 
 def beta_tilde_radicand(B: float, post: GPPosterior) -> float:
-    """Lemma 5 radicand: B_i² − y_iᵀ (K_i + σ_f² I)⁻¹ y_i + N."""
-    return B**2 - post.quad_y() + len(post.y)
+    """Lemma 5 radicand: B_i² − y_iᵀ (K_i + σ_f² I)⁻¹ y_i + N (inf, never OverflowError, when
+    B² exceeds float64)."""
+    return B * B - post.quad_y() + len(post.y)
 
 
 def estimate_lipschitz(X: Array, Y: Array, noise_std: float, block: int = 256) -> Array:
@@ -156,14 +158,24 @@ def deterministic_bound(
     B = tuple(rkhs_norm_bound(Li, o) for Li, o in zip(L, model.outputs, strict=True))
     rad = tuple(beta_tilde_radicand(Bi, o) for Bi, o in zip(B, model.outputs, strict=True))
     bad = [i for i, r in enumerate(rad) if not r > 0]
-    if bad:
+    # an estimated L from two nearly equal inputs can be so large that B² overflows float64
+    huge = [i for i, r in enumerate(rad) if r > 0 and not math.isfinite(r * sigma_bar_values[i])]
+    if bad or huge:
         error = "; ".join(
-            f"output {i}: radicand B² − yᵀ(K + σ_f² I)⁻¹y + N = {rad[i]:.6g} ≤ 0, so "
-            f"L = {L[i]:.6g} ({source}) is inconsistent with the data (Lemma 5); give a larger "
-            "rkhs.lipschitz"
-            for i in bad
+            [
+                f"output {i}: radicand B² − yᵀ(K + σ_f² I)⁻¹y + N = {rad[i]:.6g} ≤ 0, so "
+                f"L = {L[i]:.6g} ({source}) is inconsistent with the data (Lemma 5); give a "
+                "larger rkhs.lipschitz"
+                for i in bad
+            ]
+            + [
+                f"output {i}: B = {B[i]:.6g} from L = {L[i]:.6g} ({source}) is so large that B² "
+                "(or β̃ σ̄) overflows float64 (the bound says nothing); give rkhs.lipschitz"
+                for i in huge
+            ]
         )
-        return DeterministicBound(L, source, method, B, rad, None, None, error)
+        shown = tuple(min(r, sys.float_info.max) for r in rad)  # JSON has no inf; see error
+        return DeterministicBound(L, source, method, B, shown, None, None, error)
     bt = tuple(math.sqrt(r) for r in rad)  # Lemma 5
     return DeterministicBound(
         L,

@@ -102,6 +102,32 @@ def reach_time(rho0: Array, rho_inf: Array, rho_star_: Array, decay: Array) -> A
     return np.maximum(0.0, np.log(rho0 / (rho_star_ - rho_inf)) / decay)
 
 
+def loop_gain(rho_inf: Array, c: Array, d: Array, decay: Array) -> float:
+    """max_i J_i + ε̄ with J_i = ∂ξ_i/∂x_i = (1/ρ_i)(1/c_i + 1/d_i) at x̂ = 0, largest as
+    ρ_i → ρ_i∞: the fastest rate of the closed loop near η (it sets the integrator's step)."""
+    return float(np.max((1.0 / rho_inf) * (1.0 / c + 1.0 / d))) + float(np.max(decay))
+
+
+def horizon(reach_time_: float) -> float:
+    """1.5 T + 1: the simulated time, long enough to see X_b reached by T and kept afterwards."""
+    return 1.5 * reach_time_ + 1.0
+
+
+#: Largest step of the closed-loop integrator (certify.simulate: the fixed step of the pure
+#: sign, and of the fallback of an adaptive run that crawls; the adaptive max_step is larger).
+FIXED_STEP = 0.01
+
+
+def integration_steps(p: FunnelParameters) -> float:
+    """Steps of the fixed-step integrator over the horizon: horizon / min(FIXED_STEP, 1/gain).
+
+    An upper bound on the steps of every path of :mod:`certify.simulate` (an adaptive run
+    takes fewer, or falls back to exactly this); inf when T is not finite.
+    """
+    gain = loop_gain(p.rho_inf, p.c, p.d, p.decay)
+    return horizon(p.reach_time) * max(1.0 / FIXED_STEP, gain)
+
+
 def pseudo_inverse(g: Array) -> Array:
     """gᵀ (g gᵀ)⁻¹ (m × n), the right inverse of a full-row-rank g used in eq. (13)."""
     return np.asarray(np.linalg.solve(g @ g.T, g).T, dtype=np.float64)

@@ -36,15 +36,15 @@ from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_limits
 
 from certify.errors import ArgumentError, SimulationError
-from certify.funnel import Controller, Model
+from certify.funnel import FIXED_STEP, Controller, Model, horizon, loop_gain
 
 Array = NDArray[np.float64]
 Plant = Callable[[Array], Array]
 
 #: Adaptive tolerances used when every boundary layer is positive.
 RTOL, ATOL, ADAPTIVE_MAX_STEP = 1e-6, 1e-8, 0.05
-#: Fixed step used with the paper's pure sign (φ_i = 0 on some axis).
-FIXED_STEP = 0.01
+# FIXED_STEP, the step used with the paper's pure sign (φ_i = 0 on some axis), is defined in
+# certify.funnel, so the spec's horizon rule (certify.spec_ranges) can count the steps.
 #: Points of the start-state set drawn uniformly, besides the corners and the centre.
 DEFAULT_RANDOM_STARTS = 16
 
@@ -108,8 +108,7 @@ def fixed_step(controller: Controller) -> float:
     stability region (≈ 3.3 on the negative real axis for Dormand–Prince).
     """
     p = controller.params
-    gain = float(np.max((1.0 / p.rho_inf) * (1.0 / p.c + 1.0 / p.d))) + p.decay_max
-    return min(FIXED_STEP, 1.0 / gain)
+    return min(FIXED_STEP, 1.0 / loop_gain(p.rho_inf, p.c, p.d, p.decay))
 
 
 def _options(controller: Controller, method: str | None, max_step: float | None) -> dict[str, Any]:
@@ -411,7 +410,7 @@ class ValidationResult:
 
 def default_t_final(controller: Controller) -> float:
     """1.5 T + 1: long enough to see X_b reached by T and kept afterwards."""
-    return 1.5 * controller.params.reach_time + 1.0
+    return horizon(controller.params.reach_time)
 
 
 def validate(

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
@@ -19,7 +18,6 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-import yaml
 from numpy.typing import NDArray
 from pydantic import (
     BaseModel,
@@ -31,7 +29,8 @@ from pydantic import (
     model_validator,
 )
 
-from certify.errors import ArgumentError, FieldProblem, SpecError
+from certify import jsonio, spec_ranges
+from certify.errors import ArgumentError, DuplicateKeyError, FieldProblem, JSONInputError, SpecError
 from certify.gp import Hyperparameters
 
 __all__ = [
@@ -136,7 +135,10 @@ Seed = Annotated[int, NoBool, Field(ge=0, le=2**53 - 1)]
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    """Strict: a JSON type is never coerced ("2000" or true is not a number, 2.0 is not an
+    integer); integers are accepted where numbers are (JSON does not tell 1 from 1.0)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 class DataSpec(_Model):
@@ -414,8 +416,13 @@ _FIXES = {
     "float_parsing": "give a number",
     "int_parsing": "give an integer",
     "int_from_float": "give an integer",
+    "float_type": "give a JSON number within ±1.8e308 (not a string, not true/false)",
+    "int_type": "give a JSON integer like 2000 (not a string, not true/false, not 2e3 or 2000.0)",
+    "string_type": "give a JSON string",
+    "bool_type": "give true or false",
     "list_type": "give a JSON list",
     "model_type": "give a JSON object",
+    "dict_type": "give a JSON object",
 }
 
 
@@ -789,6 +796,10 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
         raise SpecError(_problems_from(e)) from None
     _check_signable(obj)
     arrays = _arrays(spec.data)
+    # every number in its computable range before any arithmetic on it (certify.spec_ranges)
+    out_of_range = spec_ranges.range_problems({**spec.model_dump(exclude={"data"}), "data": arrays})
+    if out_of_range:
+        raise SpecError(out_of_range)
     x = _inputs(arrays)
     N, n = x.shape
     problems: list[FieldProblem] = []
@@ -805,6 +816,8 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
     for rule in _limit_rules(spec, n, N, system.g.shape[1], montecarlo.grid):
         problem = rule.check(limits)
         problems.extend([problem] if problem else [])
+    if not problems:
+        problems.extend(_computable(spec, data.y, sets, gp, montecarlo, funnel, system))
     if problems:
         raise SpecError(problems)
     return Problem(
@@ -820,6 +833,52 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
         funnel=funnel,
         validation=validation,
     )
+
+
+def _computable(
+    spec: Spec,
+    y: Array,
+    sets: SetsSection,
+    gp: GPSection,
+    mc: MonteCarloSection,
+    f: FunnelSection,
+    system: SystemSection,
+) -> list[FieldProblem]:
+    """The relations of certify.spec_ranges: box widths, given lengthscales against the box
+    and its grid, enough realizations, a finite and bounded closed-loop validation."""
+    from certify.errors import CertifyError
+    from certify.funnel import synthesize
+
+    n = len(sets.state)
+    out = spec_ranges.box_problems("sets.state", sets.state, state=True)
+    out += spec_ranges.box_problems("sets.initial", sets.initial, state=False)
+    out += spec_ranges.box_problems("sets.target", sets.target, state=False)
+    if gp.hyperparameters is not None:
+        hypers = [(h.signal_std, h.lengthscales) for h in gp.hyperparameters]
+        out += spec_ranges.lengthscale_problems(hypers, sets.state, mc.grid)
+    else:
+        out += spec_ranges.fit_problems(y, sets.state)
+    grid_lower = mc.domain == "grid" and mc.stop_min_probability is None
+    out += spec_ranges.realization_problems(
+        mc.realizations, mc.confidence, n, spec.bound.probability, grid_lower
+    )
+    if out:
+        return out
+    try:  # the funnel's geometry does not depend on β; an infeasible task is the pipeline's
+        with np.errstate(all="ignore"):
+            params = synthesize(
+                sets.initial,
+                sets.target,
+                beta=np.ones(n),
+                g=system.g,
+                decay=np.asarray(f.decay),
+                rho_inf_fraction=f.rho_inf_fraction,
+                eta=None if f.eta is None else np.asarray(f.eta),
+                boundary_layer=None if f.boundary_layer is None else np.asarray(f.boundary_layer),
+            )
+    except CertifyError:
+        return out
+    return spec_ranges.horizon_problems(params, spec.validation.starts, system.g.shape[1])
 
 
 def _stop_problems(spec: Spec) -> list[FieldProblem]:
@@ -856,12 +915,14 @@ def load_spec_file(path: str | Path) -> dict[str, Any]:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise SpecError(FieldProblem("spec", f"cannot read {path.name}: {e.strerror}")) from None
-    try:
+    try:  # the one strict parser (certify.jsonio): duplicate keys, depth, size, NaN refused
         if path.suffix.lower() in (".yaml", ".yml"):
-            obj = yaml.safe_load(text)
+            obj = jsonio.loads_yaml(text)
         else:
-            obj = json.loads(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as e:
+            obj = jsonio.loads(text)
+    except DuplicateKeyError as e:
+        raise SpecError(list(e.problems)) from None
+    except JSONInputError as e:
         raise SpecError(FieldProblem("spec", f"{path.name} is not valid JSON/YAML: {e}")) from None
     if isinstance(obj, dict) and isinstance(obj.get("data"), dict) and "file" in obj["data"]:
         data = dict(obj["data"])

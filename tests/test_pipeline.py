@@ -11,7 +11,7 @@ import pytest
 import rfc8785
 
 from certify import attest, certificate, stats
-from certify.errors import InfeasibleError
+from certify.errors import InfeasibleError, SpecError
 from certify.keys import generate_private_key
 from certify.pipeline import certify
 from certify.systems import get_system
@@ -79,8 +79,11 @@ def test_probability_mode_certifies_p():
 
 
 def test_unreachable_probability_is_an_error_naming_the_field():
-    with pytest.raises(InfeasibleError, match=r"bound\.probability"):
+    """On the grid, S = 3000 cannot certify 0.9999 at any outcome: refused before any work."""
+    with pytest.raises(SpecError, match=r"bound\.probability") as e:
         certify(spec(bound={"probability": 0.9999}, montecarlo=GRID))
+    assert [p.field for p in e.value.problems] == ["montecarlo.realizations"]
+    assert "use at least 237179 realizations" in str(e.value)
 
 
 def test_box_probability_mode_certifies_p_on_the_box_with_the_smallest_beta():
@@ -115,7 +118,6 @@ def test_box_and_grid_statements_share_the_sample_and_the_upper_end():
 
 
 def test_box_domain_is_refused_beyond_three_dimensions():
-    from certify.errors import SpecError
     from certify.spec import parse_spec
 
     s = get_system("paper").spec(N=20, seed=0)

@@ -16,7 +16,7 @@ from certify import attest
 from certify.bounds import DeterministicBound, SigmaBar, deterministic_bound, sigma_bars
 from certify.certificate import build_predicate
 from certify.diagnostics import convergence_warnings, warn_all
-from certify.errors import InfeasibleError
+from certify.errors import CertifyError, InfeasibleError, ModelError, StageError
 from certify.gp import FitReport, GPModel, fit_model_with_reports
 from certify.spec import BandBound, Limits, ProbabilityBound, Problem, parse_spec
 
@@ -35,6 +35,7 @@ __all__ = [
     "RunOptions",
     "certify",
     "check_invariant_box",
+    "stage_reason",
 ]
 
 #: progress(stage, done, total): stage is one of STAGES; done/total count work in that stage.
@@ -111,6 +112,13 @@ def _fixed_beta(problem: Problem, sb: tuple[SigmaBar, ...]) -> tuple[float, ...]
     bound = problem.bound
     if isinstance(bound, BandBound):
         # The paper states the band β_i σ̄_i; β_i = band_i / σ̄_i (docs/method.md §3).
+        for i, s in enumerate(sb):
+            if not s.value > 0:
+                raise ModelError(
+                    f"bound.band[{i}]: σ̄_{i} = max_x σ_{i}(x) is 0 to float64 precision, so "
+                    f"β = band/σ̄ does not exist; the data pin output {i} down completely (raise "
+                    "noise_std to the real noise), or give bound.beta"
+                )
         return tuple(float(b / s.value) for b, s in zip(bound.band, sb, strict=True))
     if isinstance(bound, ProbabilityBound):  # spec.py refuses it with montecarlo.stop
         raise ValueError("bound.probability chooses β from the sample: no β before sampling")
@@ -224,13 +232,78 @@ def certify(
     sampling. In the box domain the Kac–Rice bound is then computed before sampling (at the β
     of the beta/band mode): its lower end decides the pass side. Even a pass it decides needs
     no sample, but the first chunk is always drawn, so the upper end exists.
+
+    Errors: the library's named errors (:class:`~certify.errors.CertifyError`) as raised;
+    anything else that fails inside a stage becomes :class:`~certify.errors.StageError` naming
+    the stage (the last one reported to ``progress``). Exceptions raised by the callbacks
+    themselves pass through unchanged.
     """
+    stage = _StageTracker(progress)
+    try:
+        return _certify(
+            spec,
+            signer=signer,
+            report=stage.report,
+            cancel=cancel,
+            options=options,
+            limits=limits,
+            truth=truth,
+            on_sequential=on_sequential,
+        )
+    except CertifyError:
+        raise
+    except Exception as exc:
+        if exc is stage.raised:
+            raise
+        raise StageError(stage.current, stage_reason(exc)) from exc
+
+
+class _StageTracker:
+    """The stage last reported, and what the caller's progress callback raised (if anything)."""
+
+    def __init__(self, progress: Progress | None) -> None:
+        self.progress, self.current = progress, STAGES[0]
+        self.raised: BaseException | None = None
+
+    def report(self, stage: str, done: int, total: int) -> None:
+        self.current = stage
+        if self.progress is not None:
+            try:
+                self.progress(stage, done, total)
+            except BaseException as exc:
+                self.raised = exc
+                raise
+
+
+def stage_reason(exc: BaseException) -> str:
+    """Why a stage failed, in words (the exception itself goes to the logs as the cause)."""
+    if isinstance(exc, MemoryError):
+        return "it ran out of memory; use fewer data points, grid points or realizations"
+    if isinstance(exc, ArithmeticError | ValueError | np.linalg.LinAlgError):
+        return (
+            f"a numerical routine failed ({str(exc)[:200] or 'no message'}): some number of the "
+            "spec is at the edge of what float64 can compute here; see 'Ranges of the numeric "
+            "fields' in README.md and rescale the spec"
+        )
+    return "an unexpected internal error; the log has the details (please report it)"
+
+
+def _certify(
+    spec: Mapping[str, Any] | Problem,
+    *,
+    signer: Any,
+    report: Progress,
+    cancel: Cancel | None,
+    options: RunOptions | None,
+    limits: Limits | None,
+    truth: Callable[[np.ndarray], np.ndarray] | None,
+    on_sequential: Callable[[SequentialState], None] | None,
+) -> CertificationResult:
     from certify import montecarlo
     from certify.funnel import Controller
     from certify.simulate import validate
 
     options = options or RunOptions()
-    report = progress or (lambda stage, done, total: None)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
 

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 from certify.daskrun import backend_for
-from certify.errors import CanceledError, ConvergenceWarning
+from certify.errors import CanceledError, ConvergenceWarning, StageError
 from service import leases
 from service.problems import problem_for
 from service.store import JobRecord, Store, StoreUnavailableError, open_store
@@ -267,6 +267,13 @@ def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
     except Exception as exc:
         if problem_for(exc).status >= 500:
             logger.exception("job failed unexpectedly", extra=log)
+        elif isinstance(exc, StageError):  # the cause's traceback, for the operator
+            cause = exc.__cause__ or exc
+            logger.warning(
+                "job failed in a stage",
+                exc_info=(type(cause), cause, cause.__traceback__),
+                extra={**log, "stage": exc.stage},
+            )
         return unsuccessful("failed", exc)
     envelope = result.envelope
     timings = dict(getattr(result, "timings", {}) or {})

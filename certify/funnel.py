@@ -122,10 +122,11 @@ def integration_steps(p: FunnelParameters) -> float:
     """Steps of the fixed-step integrator over the horizon: horizon / min(FIXED_STEP, 1/gain).
 
     An upper bound on the steps of every path of :mod:`certify.simulate` (an adaptive run
-    takes fewer, or falls back to exactly this); inf when T is not finite.
+    takes fewer, or falls back to exactly this), + 2 for the run's stop at T that splits it
+    in two rounded-up segments; inf when T is not finite.
     """
     gain = loop_gain(p.rho_inf, p.c, p.d, p.decay)
-    return horizon(p.reach_time) * max(1.0 / FIXED_STEP, gain)
+    return horizon(p.reach_time) * max(1.0 / FIXED_STEP, gain) + 2.0
 
 
 def pseudo_inverse(g: Array) -> Array:

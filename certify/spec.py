@@ -533,8 +533,10 @@ def _check_signable(obj: Mapping[str, Any]) -> None:
     try:
         canonical_json(obj)
     except UnsignableValueError as e:
+        where, _, reason = str(e).partition(": ")  # "$.bound.beta[1]: why" names the field
+        field = where.removeprefix("$").removeprefix(".") or "spec"
         raise SpecError(
-            FieldProblem("spec", f"cannot be written as canonical JSON (RFC 8785): {e}")
+            FieldProblem(field, f"cannot be written as canonical JSON (RFC 8785): {reason}")
         ) from None
 
 

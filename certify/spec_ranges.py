@@ -100,6 +100,7 @@ class NumberRange:
     zero: bool = False
 
     def contains(self, v: float) -> bool:
+        """``v`` may be any Python int (no conversion to float, which would overflow)."""
         if self.zero and v == 0:
             return True
         above = v > self.lo if self.lo_open else v >= self.lo
@@ -114,15 +115,20 @@ class NumberRange:
         return f"0 or {text}" if self.zero else text
 
     def problem(self, path: str, v: float) -> FieldProblem:
-        where = f"{v:.6g} is outside the computable range {self.interval()}"
-        return FieldProblem(path, f"{where}: {self.why}; {self.fix}")
+        shown = (
+            f"{v:.6g}"
+            if isinstance(v, float) or abs(v) < 10**15
+            else f"an integer of {len(str(abs(v)))} digits"
+        )
+        where = f"{shown} is outside the computable range {self.interval()}"
+        return FieldProblem(path, f"{where}: {self.why}; fix: {self.fix}")
 
 
 def _num(v: float) -> str:
     return "2^53 − 1" if v == SAFE_INTEGER else f"{v:g}"
 
 
-_COORD = "products of six spec numbers stay below 1e240 in float64 (module docstring)"
+_COORD = "products of six spec numbers stay below 1e240 in float64 (see certify/spec_ranges.py)"
 _SCALE = "it divides or multiplies other spec numbers; six factors stay within [1e-240, 1e240]"
 _UNITS = "rescale the units of the spec"
 _SEED = "seeds are written in the certificate's canonical JSON, exact up to 2^53 − 1"
@@ -224,9 +230,11 @@ FIT_SCALE = Relation(
 )
 REALIZATIONS = Relation(
     "montecarlo.realizations",
-    "S ≥ n, and S ≥ log(2/δ)/log 2 (δ = 1 − confidence); with bound.probability p, (δ/2)^{1/S} ≥ p",
-    "the scenario bound needs S ≥ n; below log(2/δ)/log 2 even S successes of S certify less "
-    "than 1/2 (Clopper–Pearson, k = S); below the last, p is out of reach before sampling",
+    'S ≥ n; with domain "grid" and no stop also S ≥ log(2/δ)/log 2 (δ = 1 − confidence) '
+    "and, with bound.probability p, (δ/2)^{1/S} ≥ p",
+    "the scenario bound needs S ≥ n; on the grid the lower end is Clopper–Pearson's: below "
+    "log(2/δ)/log 2 even S successes of S certify less than 1/2, below the last p is out of "
+    "reach before sampling (in the box domain the Kac–Rice bound needs no sample)",
 )
 HORIZON = Relation(
     "funnel.decay, funnel.rho_inf_fraction, validation.starts",
@@ -281,8 +289,8 @@ def _out_of_range(rng: NumberRange, path: str, node: Any, depth: int) -> Iterato
                 yield rng.problem(where, float(a[tuple(idx)]))
             return
     for where, v in _entries(node, ["[*]"] * depth, path):
-        if isinstance(v, int | float) and not isinstance(v, bool) and not rng.contains(float(v)):
-            yield rng.problem(where, float(v))
+        if isinstance(v, int | float) and not isinstance(v, bool) and not rng.contains(v):
+            yield rng.problem(where, v)
 
 
 def _contains_array(rng: NumberRange, a: Array) -> NDArray[np.bool_]:
@@ -328,7 +336,7 @@ def box_problems(name: str, box: Array, state: bool) -> list[FieldProblem]:
                 FieldProblem(
                     f"{name}[{i}]",
                     f"width {width:.3g} is below {MAGNITUDE_MIN:g}: {BOX_WIDTH.why}; "
-                    f"{_UNITS}, or widen the interval",
+                    f"fix: {_UNITS}, or widen the interval",
                 )
             )
         elif state and width < MIN_RELATIVE_WIDTH * max(abs(lo), abs(hi)):
@@ -336,8 +344,8 @@ def box_problems(name: str, box: Array, state: bool) -> list[FieldProblem]:
                 FieldProblem(
                     f"{name}[{i}]",
                     f"[{lo:.17g}, {hi:.17g}] is too narrow for its offset (width < "
-                    f"{MIN_RELATIVE_WIDTH:g} · max(|lo|, |hi|)): {STATE_RESOLUTION.why}; shift "
-                    "the origin of this state (e.g. measure it from the box's centre)",
+                    f"{MIN_RELATIVE_WIDTH:g} · max(|lo|, |hi|)): {STATE_RESOLUTION.why}; "
+                    "fix: shift the origin of this state (e.g. measure it from the box's centre)",
                 )
             )
     return out
@@ -360,7 +368,7 @@ def lengthscale_problems(
                 FieldProblem(
                     f"gp.hyperparameters[{i}].lengthscales[{j}]",
                     f"{l:.6g} is outside [{lo:.3g}, {hi:.3g}] for this box and grid (the "
-                    f"{side} bounds it): {LENGTHSCALE.why}; give a lengthscale in that range "
+                    f"{side} bounds it): {LENGTHSCALE.why}; fix: give a lengthscale in that range "
                     "(or null hyperparameters to fit them)",
                 )
             )
@@ -376,7 +384,7 @@ def fit_problems(y: Array, state: Array) -> list[FieldProblem]:
                 FieldProblem(
                     "data.y" if i == 0 else f"data.y (output {i})",
                     f"output {i} has std {sd:.3g}, outside [{FIT_STD_MIN:g}, {FIT_STD_MAX:g}]: "
-                    f"{FIT_SCALE.why}; {_UNITS}, or give gp.hyperparameters",
+                    f"{FIT_SCALE.why}; fix: {_UNITS}, or give gp.hyperparameters",
                 )
             )
     for j, w in enumerate((state[:, 1] - state[:, 0]).tolist()):
@@ -385,7 +393,7 @@ def fit_problems(y: Array, state: Array) -> list[FieldProblem]:
                 FieldProblem(
                     f"sets.state[{j}]",
                     f"width {w:.3g} is outside [{FIT_WIDTH_MIN:g}, {FIT_WIDTH_MAX:g}]: "
-                    f"{FIT_SCALE.why}; {_UNITS}, or give gp.hyperparameters",
+                    f"{FIT_SCALE.why}; fix: {_UNITS}, or give gp.hyperparameters",
                 )
             )
     return out
@@ -405,7 +413,7 @@ def realization_problems(
         return [
             FieldProblem(
                 "montecarlo.realizations",
-                f"the scenario bound over n = {n} outputs needs S ≥ n; use at least {n}",
+                f"the scenario bound over n = {n} outputs needs S ≥ n; fix: use at least {n}",
             )
         ]
     if not grid_lower:
@@ -422,7 +430,9 @@ def realization_problems(
             needed, why = p_needed, f"bound.probability {probability:g} is out of reach: {why}"
     if realizations >= needed:
         return []
-    return [FieldProblem("montecarlo.realizations", f"{why}; use at least {needed} realizations")]
+    return [
+        FieldProblem("montecarlo.realizations", f"{why}; fix: use at least {needed} realizations")
+    ]
 
 
 def horizon_problems(p: FunnelParameters, starts: int, m: int) -> list[FieldProblem]:
@@ -441,7 +451,8 @@ def horizon_problems(p: FunnelParameters, starts: int, m: int) -> list[FieldProb
                 "validation.starts",
                 f"{runs} closed-loop runs of ≈ {steps:.3g} steps would store ≈ "
                 f"{memory / 2**20:.0f} MiB of samples (limit {SIMULATION_MEMORY_BYTES >> 20} "
-                "MiB); use fewer validation.starts, or a shorter horizon (larger funnel.decay)",
+                "MiB); fix: use fewer validation.starts, or a shorter horizon (a larger "
+                "funnel.decay)",
             )
         ]
     decay_bound = float(np.max(p.decay)) >= gain - float(np.max(p.decay))
@@ -460,7 +471,7 @@ def horizon_problems(p: FunnelParameters, starts: int, m: int) -> list[FieldProb
             field,
             f"the closed-loop validation would need {steps:.3g} integration steps (reach time T "
             f"= {T:.3g} s, loop gain {gain:.3g}/s; at most {MAX_INTEGRATION_STEPS:,}): "
-            f"{HORIZON.why}; {fix}",
+            f"{HORIZON.why}; fix: {fix}",
         )
     ]
 
@@ -476,10 +487,12 @@ def horizon_steps(T: float) -> float:
 
 def markdown_table() -> str:
     """README's table of ranges and relations (``python tools/spec_ranges.py`` prints it)."""
+
+    def row(*cells: str) -> str:
+        return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
+
     rows = ["| field | range | why |", "|---|---|---|"]
-    for r in RANGES:
-        rows.append(f"| `{r.field}` | {r.interval()} | {r.why} |")
+    rows += [row(f"`{r.field}`", r.interval(), r.why) for r in RANGES]
     rows += ["", "| rule on | relation | why |", "|---|---|---|"]
-    for rel in RELATIONS:
-        rows.append(f"| `{rel.field}` | {rel.rule} | {rel.why} |")
+    rows += [row(f"`{rel.field}`", rel.rule, rel.why) for rel in RELATIONS]
     return "\n".join(rows) + "\n"

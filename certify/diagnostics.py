@@ -65,7 +65,8 @@ def convergence_warnings(
     return tuple(out)
 
 
-def warn_all(messages: Sequence[str]) -> None:
-    """Issue each message as a :class:`ConvergenceWarning` (visible to ``warnings`` filters)."""
+def warn_all(messages: Sequence[str], stacklevel: int = 3) -> None:
+    """Issue each message as a :class:`ConvergenceWarning` (visible to ``warnings`` filters);
+    ``stacklevel`` counts from the caller of this function's caller (3: its caller's caller)."""
     for message in messages:
-        warnings.warn(message, ConvergenceWarning, stacklevel=3)
+        warnings.warn(message, ConvergenceWarning, stacklevel=stacklevel)

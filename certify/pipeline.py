@@ -337,7 +337,7 @@ def _certify(
     det = deterministic_bound(model, tuple(s.value for s in sb), lipschitz)
     lap("sigma_bar")
     notes = convergence_warnings(fit, sb)
-    warn_all(notes)
+    warn_all(notes, stacklevel=4)  # the caller of certify(), above _certify
 
     mc_spec = problem.montecarlo
     if mc_spec.stop_min_probability is not None and mc_spec.domain == "box":

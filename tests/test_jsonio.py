@@ -15,7 +15,11 @@ from certify import jsonio
 from certify.errors import DuplicateKeyError, JSONDepthError, JSONSizeError, MalformedJSONError
 
 SETTINGS = settings(
-    max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
+    max_examples=150,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow],
 )
 
 scalars = st.one_of(

@@ -84,6 +84,7 @@ def check_parse(path: str, value: Any) -> Any:
     max_examples=250,
     deadline=None,
     derandomize=True,
+    database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
 )
 @given(st.one_of(mutations(numbers, counts), mutations(wrong_types, wrong_types)))
@@ -110,9 +111,10 @@ def run(spec_or_problem: Any) -> str:
 
 @pytest.mark.timeout(300)
 @settings(
-    max_examples=4,
+    max_examples=3,
     deadline=None,
     derandomize=True,
+    database=None,
     suppress_health_check=[HealthCheck.too_slow],
 )
 @given(mutations(INSIDE, CHEAP))

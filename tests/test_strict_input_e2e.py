@@ -110,6 +110,7 @@ def test_post_certify_refuses_by_field_never_500(server, body, status, slug, fie
     max_examples=40,
     deadline=None,
     derandomize=True,
+    database=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
 @given(st.one_of(mutations(numbers, counts), mutations(wrong_types, wrong_types)))

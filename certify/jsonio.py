@@ -51,32 +51,44 @@ DEFAULT_MAX_DEPTH = 64
 #: Most YAML nodes after alias expansion (a guard against "billion laughs" documents).
 DEFAULT_MAX_NODES = 2_000_000
 
-# A JSON string (RFC 8259 §7), written unrolled so long strings are matched without backtracking.
-_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
-_OPEN, _CLOSE = (ord("["), ord("{")), (ord("]"), ord("}"))
-_CHUNK = 1 << 20
+# A JSON string (RFC 8259 §7), written unrolled so long strings are matched without
+# backtracking; on UTF-8 bytes (no byte of a multi-byte character is '"' or '\\').
+_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
+_NOT_BRACKETS = bytes(c for c in range(256) if c not in b"[]{}")
+_DIGITS_TO_ZERO = bytes(0x30 if 0x30 <= c <= 0x39 else 0x20 for c in range(256))
+#: An exponent of 3+ digits: a number float64 may not hold (so is 300+ digits in a row).
+_BIG_EXPONENT = re.compile(rb"[eE]\+?0*[1-9][0-9]{2}")
+_LONG_DIGITS = b"0" * 300
 _IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 
-def nesting_depth(text: str, stop_above: int | None = None) -> int:
+def nesting_depth(text: str) -> int:
     """Deepest array/object nesting of JSON ``text`` (0 for a scalar), without parsing it.
 
     Strings are removed first (brackets inside them do not count), then the running count of
-    ``[{`` minus ``]}`` is taken in chunks; it stops early once ``stop_above`` is exceeded.
+    ``[{`` minus ``]}`` is taken over the brackets alone.
     """
-    structural = _STRING.sub("", text).encode("utf-8", "replace")
-    codes = np.frombuffer(structural, dtype=np.uint8)
-    deepest, level = 0, 0
-    for start in range(0, len(codes), _CHUNK):
-        seg = codes[start : start + _CHUNK]
-        step = (seg == _OPEN[0]).astype(np.int32) + (seg == _OPEN[1])
-        step -= (seg == _CLOSE[0]).astype(np.int32) + (seg == _CLOSE[1])
-        running = np.cumsum(step, dtype=np.int64) + level
-        if len(running):
-            deepest, level = max(deepest, int(running.max())), int(running[-1])
-        if stop_above is not None and deepest > stop_above:
-            break
-    return deepest
+    return _depth(_structure(text.encode("utf-8", "surrogatepass")))
+
+
+def _structure(raw: bytes) -> bytes:
+    """``raw`` without its strings: what is left are brackets, punctuation and numbers."""
+    return _STRING.sub(b"", raw)
+
+
+def _depth(structure: bytes) -> int:
+    brackets = np.frombuffer(structure.translate(None, _NOT_BRACKETS), dtype=np.uint8)
+    if not len(brackets):
+        return 0
+    opens = (brackets == ord("[")) | (brackets == ord("{"))
+    return max(0, int(np.cumsum(np.where(opens, 1, -1), dtype=np.int64).max()))
+
+
+def _maybe_huge(structure: bytes) -> bool:
+    """Whether some number might overflow float64 (then each float is checked when parsed)."""
+    return bool(_BIG_EXPONENT.search(structure)) or _LONG_DIGITS in structure.translate(
+        _DIGITS_TO_ZERO
+    )
 
 
 class _Duplicated(dict[str, Any]):
@@ -141,15 +153,15 @@ def _duplicate_path(obj: Any) -> str:
     return "$"  # unreachable: the hook saw a duplicate
 
 
-def _text(data: str | bytes | bytearray | memoryview, max_bytes: int | None) -> str:
-    """The text of ``data`` (UTF-8), refused when over ``max_bytes`` bytes before decoding."""
+def _text(data: str | bytes | bytearray | memoryview, max_bytes: int | None) -> tuple[str, bytes]:
+    """The text of ``data`` and its UTF-8 bytes, refused when over ``max_bytes`` bytes."""
     raw = data.encode("utf-8", "surrogatepass") if isinstance(data, str) else bytes(data)
     if max_bytes is not None and len(raw) > max_bytes:
         raise JSONSizeError(len(raw), max_bytes)
     if isinstance(data, str):
-        return data
+        return data, raw
     try:
-        return raw.decode("utf-8")
+        return raw.decode("utf-8"), raw
     except UnicodeDecodeError as e:
         raise MalformedJSONError(f"not UTF-8 text (byte {e.start})") from None
 
@@ -161,17 +173,21 @@ def loads(
     max_depth: int = DEFAULT_MAX_DEPTH,
 ) -> Any:
     """Parse JSON text strictly (see the module docstring); ``max_bytes=None``: no size limit."""
-    text = _text(data, max_bytes)
-    depth = nesting_depth(text, stop_above=max_depth)
+    text, raw = _text(data, max_bytes)
+    structure = _structure(raw)
+    depth = _depth(structure)
     if depth > max_depth:
         raise JSONDepthError(depth, max_depth)
     seen: list[bool] = []
+    # the stdlib's C float parser unless a number might overflow (a Python hook per number
+    # would make parsing a data array several times slower)
+    floats = _finite_float if _maybe_huge(structure) else None
     try:
         obj = json.loads(
             text,
             object_pairs_hook=_pairs_hook(seen),
             parse_constant=_reject_constant,
-            parse_float=_finite_float,
+            parse_float=floats,
         )
     except json.JSONDecodeError as e:
         raise MalformedJSONError(f"not JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
@@ -252,7 +268,7 @@ def loads_yaml(
     max_nodes: int = DEFAULT_MAX_NODES,
 ) -> Any:
     """Parse YAML text strictly (safe tags only; same depth, size and duplicate-key rules)."""
-    source = _text(text, max_bytes)
+    source, _ = _text(text, max_bytes)
     loader_cls = type("_BoundLoader", (_StrictLoader,), {"max_depth": max_depth})
     loader = loader_cls(source)
     try:

@@ -26,6 +26,7 @@ EXPECTED = {
     "box_cost.py": "ratio box / grid",
     "report.py": "whole page (render_report)",
     "sequential.py": "(goal <= 1.3)",
+    "strict_input.py": "ratio strict / stdlib",
 }
 
 

@@ -3,8 +3,12 @@
 ``parse_spec(obj)`` turns a JSON/YAML object into an immutable :class:`Problem` or raises
 :class:`~certify.errors.SpecError` listing every problem found, each with the dotted field and
 the fix. Nothing is computed before a spec has passed here. Structural rules (types, finite
-numbers, signs) are pydantic's; rules that relate fields (shapes, boxes inside boxes, g gᵀ
-positive definite, limits) are checked afterwards so each can name its exact field.
+numbers, signs) are pydantic's, in strict mode (no JSON type is coerced); rules that relate
+fields (shapes, boxes inside boxes, g gᵀ positive definite, limits) are checked afterwards so
+each can name its exact field. The computable range of every numeric field and the relations
+that keep a spec computable (horizon, lengthscales, realizations) are data in
+:mod:`certify.spec_ranges`, checked here too. Spec files are read by the one strict parser,
+:mod:`certify.jsonio`.
 """
 
 from __future__ import annotations

@@ -62,14 +62,16 @@ def visible_job(job: JobRecord | None, caller: Principal, job_id: str) -> JobRec
     return job
 
 
-async def json_body(request: Request) -> Any:
+async def json_body(request: Request, max_bytes: int | None = None) -> Any:
     """The body parsed by the one strict parser (:func:`certify.jsonio.loads`, as the CLI):
-    415 if declared as non-JSON; 400 if not JSON or nested too deeply; 413 over the size limit;
-    422 for a repeated key (named by its JSON path). Every route reads its body here."""
+    415 if declared as non-JSON; 400 if not JSON or nested too deeply; 413 over ``max_bytes``
+    (default ``max_body_bytes``; the body-size middleware refuses larger bodies first); 422 for
+    a repeated key (named by its JSON path). Every route reads its body here."""
     ctype = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
     if ctype != "application/json" and not ctype.endswith("+json"):
         raise UnsupportedMediaTypeError(f"send the body as application/json, not {ctype}")
     raw = await request.body()
     if not raw.strip():
         raise MalformedBodyError("the body is empty; send a JSON object")
-    return jsonio.loads(raw, max_bytes=get_state(request).settings.max_body_bytes)
+    limit = max_bytes if max_bytes is not None else get_state(request).settings.max_body_bytes
+    return jsonio.loads(raw, max_bytes=limit)

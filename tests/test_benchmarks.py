@@ -27,6 +27,7 @@ EXPECTED = {
     "report.py": "whole page (render_report)",
     "sequential.py": "(goal <= 1.3)",
     "strict_input.py": "ratio strict / stdlib",
+    "datasets.py": "by reference / inline",
 }
 
 

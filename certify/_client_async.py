@@ -32,6 +32,7 @@ from certify.sdk_core import (
     inline_data,
     job_id_from_location,
     jobs_params,
+    json_of,
     load_data,
     load_spec,
     refer_to,
@@ -92,7 +93,7 @@ class AsyncClient:
 
     async def _json(self, method: str, url: str, **kw: Any) -> Any:
         response = await self.request(method, url, **kw)
-        return response.json()
+        return json_of(response)
 
     # -- endpoints
 
@@ -110,8 +111,8 @@ class AsyncClient:
         if r.status_code == 201:
             url = r.headers.get("location", "")
             jwks = await self.keys()
-            return verified(job_id_from_location(url), url, r.json(), jwks)
-        return JobInfo.from_json(r.json())
+            return verified(job_id_from_location(url), url, json_of(r), jwks)
+        return JobInfo.from_json(json_of(r))
 
     @overload
     async def certify(

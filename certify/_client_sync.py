@@ -29,6 +29,7 @@ from certify.sdk_core import (
     inline_data,
     job_id_from_location,
     jobs_params,
+    json_of,
     load_data,
     load_spec,
     refer_to,
@@ -89,7 +90,7 @@ class Client:
 
     def _json(self, method: str, url: str, **kw: Any) -> Any:
         response = self.request(method, url, **kw)
-        return response.json()
+        return json_of(response)
 
     # -- endpoints
 
@@ -107,8 +108,8 @@ class Client:
         if r.status_code == 201:
             url = r.headers.get("location", "")
             jwks = self.keys()
-            return verified(job_id_from_location(url), url, r.json(), jwks)
-        return JobInfo.from_json(r.json())
+            return verified(job_id_from_location(url), url, json_of(r), jwks)
+        return JobInfo.from_json(json_of(r))
 
     @overload
     def certify(

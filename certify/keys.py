@@ -377,15 +377,16 @@ def jwks_to_public_keys(jwks: Mapping[str, Any]) -> tuple[PublicKey, ...]:
 def jwks_file_keys(path: str | Path) -> TrustedKeys:
     """The keys of a JWKS file (``GET /keys`` saved), a regular file of at most
     ``MAX_JWKS_BYTES``."""
-    import json
+    from certify import jsonio
+    from certify.errors import JSONInputError
 
     p = Path(path)
     raw = _read(p, "JWKS", MAX_JWKS_BYTES)
-    try:
-        doc = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError):
+    try:  # the one strict parser: a repeated key in a key file is refused, not last-wins
+        doc = jsonio.loads(raw, max_bytes=MAX_JWKS_BYTES)
+    except JSONInputError as e:
         raise KeyLoadError(
-            f"--key {p}: not a JSON JWKS file; give the document of GET /keys"
+            f"--key {p}: not a strict JSON JWKS file ({e}); give the document of GET /keys"
         ) from None
     return jwks_trusted_keys(doc)
 

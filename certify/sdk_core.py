@@ -32,7 +32,7 @@ from typing import Any, Literal
 
 import httpx
 
-from certify import __version__
+from certify import __version__, jsonio
 from certify.errors import CanceledError, CertifyError, FieldProblem, SpecError
 
 ProgressFn = Callable[[str, int, int], None]
@@ -291,6 +291,13 @@ def error_for(response: httpx.Response) -> ServiceError:
     return RequestRejectedError(message, **kw)
 
 
+def json_of(response: httpx.Response) -> Any:
+    """A response's body through the one strict parser (certify.jsonio), as the service reads
+    requests: an envelope or JWKS with a repeated key is refused, never read last-wins."""
+
+    return jsonio.loads(response.content)
+
+
 def load_spec(spec: SpecLike) -> dict[str, Any]:
     if isinstance(spec, str | Path):
         from certify.spec import load_spec_file
@@ -307,7 +314,7 @@ def load_data(data: DataLike) -> dict[str, Any]:
     text = path.read_text(encoding="utf-8")
     if path.suffix.lower() == ".csv":
         return {"csv": text}
-    obj = json.loads(text)
+    obj = jsonio.loads(text)  # the one strict parser, as the service reads it
     if not isinstance(obj, dict):
         raise SpecError(FieldProblem("data", f"{path.name} must hold a JSON object"))
     return obj

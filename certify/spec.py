@@ -3,15 +3,18 @@
 ``parse_spec(obj)`` turns a JSON/YAML object into an immutable :class:`Problem` or raises
 :class:`~certify.errors.SpecError` listing every problem found, each with the dotted field and
 the fix. Nothing is computed before a spec has passed here. Structural rules (types, finite
-numbers, signs) are pydantic's; rules that relate fields (shapes, boxes inside boxes, g gᵀ
-positive definite, limits) are checked afterwards so each can name its exact field.
+numbers, signs) are pydantic's, in strict mode (no JSON type is coerced); rules that relate
+fields (shapes, boxes inside boxes, g gᵀ positive definite, limits) are checked afterwards so
+each can name its exact field. The computable range of every numeric field and the relations
+that keep a spec computable (horizon, lengthscales, realizations) are data in
+:mod:`certify.spec_ranges`, checked here too. Spec files are read by the one strict parser,
+:mod:`certify.jsonio`.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
@@ -19,7 +22,6 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-import yaml
 from numpy.typing import NDArray
 from pydantic import (
     BaseModel,
@@ -31,9 +33,9 @@ from pydantic import (
     model_validator,
 )
 
-from certify import derivatives
+from certify import derivatives, jsonio, spec_ranges
 from certify.derivatives import DerivativeRecord, DerivativeRule, Run, RunIssue
-from certify.errors import ArgumentError, FieldProblem, SpecError
+from certify.errors import ArgumentError, DuplicateKeyError, FieldProblem, JSONInputError, SpecError
 from certify.gp import Hyperparameters
 from certify.userfiles import (
     MAX_DATA_FILE_BYTES,
@@ -154,7 +156,10 @@ Seed = Annotated[int, NoBool, Field(ge=0, le=2**53 - 1)]
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    """Strict: a JSON type is never coerced ("2000" or true is not a number, 2.0 is not an
+    integer); integers are accepted where numbers are (JSON does not tell 1 from 1.0)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 #: ``data.dataset``: the id of a dataset uploaded to the service, ``sha256:`` + the hex SHA-256
@@ -550,10 +555,13 @@ _FIXES = {
     "float_parsing": "give a number",
     "int_parsing": "give an integer",
     "int_from_float": "give an integer",
-    "int_type": "give an integer (not a string, true/false or 2.0)",
-    "float_type": "give a number (not a string or true/false)",
+    "float_type": "give a JSON number within ±1.8e308 (not a string, not true/false)",
+    "int_type": "give a JSON integer like 2000 (not a string, not true/false, not 2e3 or 2000.0)",
+    "string_type": "give a JSON string",
+    "bool_type": "give true or false",
     "list_type": "give a JSON list",
     "model_type": "give a JSON object",
+    "dict_type": "give a JSON object",
 }
 
 
@@ -879,8 +887,12 @@ def _check_signable(obj: Mapping[str, Any], field: str = "spec") -> None:
     try:
         canonical_json(obj)
     except UnsignableValueError as e:
+        where, _, reason = str(e).partition(": ")  # "$.bound.beta[1]: why" names the entry
+        sub = where.removeprefix("$").removeprefix(".")
+        if field != "spec" and sub:
+            sub = f"{field}{sub}" if sub.startswith("[") else f"{field}.{sub}"
         raise SpecError(
-            FieldProblem(field, f"cannot be written as canonical JSON (RFC 8785): {e}")
+            FieldProblem(sub or field, f"cannot be written as canonical JSON (RFC 8785): {reason}")
         ) from None
 
 
@@ -982,6 +994,9 @@ def _arrays(data: DataSpec) -> _Parsed:
         raise SpecError(FieldProblem("data.dataset", DATASET_NEEDS_SERVICE))
     table = _table(data)
     if table is not None:
+        out_of_range = spec_ranges.range_problems({"data": {"trajectories": list(table.runs)}})
+        if out_of_range:  # before any arithmetic on them, as for every other number
+            raise SpecError(out_of_range)
         runs, rule = _checked_runs(data, table)
         est = derivatives.estimate(runs, rule)
         arrays: dict[str, Any] = {"x": est.x, "y": None, "xdot": est.xdot, "u": est.u}
@@ -999,6 +1014,12 @@ def _arrays(data: DataSpec) -> _Parsed:
             )
     form: DataForm = "x_y" if arrays["y"] is not None else "x_xdot_u"
     return _Parsed(arrays, form, len(arrays["x"] or []))
+
+
+def _plain(arrays: Mapping[str, Any]) -> dict[str, Any]:
+    """The data arrays as lists (the range checks read JSON-like values; trajectories give
+    the estimated ẋ as numpy arrays)."""
+    return {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in arrays.items()}
 
 
 def data_shape(data: Any) -> DataShape:
@@ -1023,11 +1044,17 @@ def data_shape(data: Any) -> DataShape:
     encoding: DataEncoding = "csv" if spec.csv is not None else "json"
     table = _table(spec)
     if table is not None:
+        out_of_range = spec_ranges.range_problems({"data": {"trajectories": list(table.runs)}})
+        if out_of_range:
+            raise SpecError(out_of_range)
         runs, _ = _checked_runs(spec, table)
         rows = sum(len(r) for r in runs)
         n, m = runs[0].x.shape[1], runs[0].u.shape[1]
         return DataShape("trajectories", rows, n, m, encoding)
     parsed = _arrays(spec)
+    out_of_range = spec_ranges.range_problems({"data": parsed.arrays})  # as parse_spec will
+    if out_of_range:
+        raise SpecError(out_of_range)
     x = _inputs(parsed.arrays)
     N, n = x.shape
     problems: list[FieldProblem] = []
@@ -1265,6 +1292,12 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
         raise SpecError(_problems_from(e)) from None
     _check_signable(obj)
     parsed = _arrays(spec.data)
+    # every number in its computable range before any arithmetic on it (certify.spec_ranges)
+    out_of_range = spec_ranges.range_problems(
+        {**spec.model_dump(exclude={"data"}), "data": _plain(parsed.arrays)}
+    )
+    if out_of_range:
+        raise SpecError(out_of_range)
     x = _inputs(parsed.arrays)
     N, n = x.shape
     problems: list[FieldProblem] = []
@@ -1287,6 +1320,8 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
     for rule in _limit_rules(spec, n, N, system.g.shape[1], montecarlo.grid, parsed.field):
         problem = rule.check(limits)
         problems.extend([problem] if problem else [])
+    if not problems:
+        problems.extend(_computable(spec, data.y, sets, gp, montecarlo, funnel, system))
     if problems:
         raise SpecError(problems)
     return Problem(
@@ -1302,6 +1337,52 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
         funnel=funnel,
         validation=validation,
     )
+
+
+def _computable(
+    spec: Spec,
+    y: Array,
+    sets: SetsSection,
+    gp: GPSection,
+    mc: MonteCarloSection,
+    f: FunnelSection,
+    system: SystemSection,
+) -> list[FieldProblem]:
+    """The relations of certify.spec_ranges: box widths, given lengthscales against the box
+    and its grid, enough realizations, a finite and bounded closed-loop validation."""
+    from certify.errors import CertifyError
+    from certify.funnel import synthesize
+
+    n = len(sets.state)
+    out = spec_ranges.box_problems("sets.state", sets.state, state=True)
+    out += spec_ranges.box_problems("sets.initial", sets.initial, state=False)
+    out += spec_ranges.box_problems("sets.target", sets.target, state=False)
+    if gp.hyperparameters is not None:
+        hypers = [(h.signal_std, h.lengthscales) for h in gp.hyperparameters]
+        out += spec_ranges.lengthscale_problems(hypers, sets.state, mc.grid)
+    else:
+        out += spec_ranges.fit_problems(y, sets.state)
+    grid_lower = mc.domain == "grid" and mc.stop_min_probability is None
+    out += spec_ranges.realization_problems(
+        mc.realizations, mc.confidence, n, spec.bound.probability, grid_lower
+    )
+    if out:
+        return out
+    try:  # the funnel's geometry does not depend on β; an infeasible task is the pipeline's
+        with np.errstate(all="ignore"):
+            params = synthesize(
+                sets.initial,
+                sets.target,
+                beta=np.ones(n),
+                g=system.g,
+                decay=np.asarray(f.decay),
+                rho_inf_fraction=f.rho_inf_fraction,
+                eta=None if f.eta is None else np.asarray(f.eta),
+                boundary_layer=None if f.boundary_layer is None else np.asarray(f.boundary_layer),
+            )
+    except CertifyError:
+        return out
+    return spec_ranges.horizon_problems(params, spec.validation.starts, system.g.shape[1])
 
 
 def _stop_problems(spec: Spec) -> list[FieldProblem]:
@@ -1344,24 +1425,14 @@ def _decode_text(raw: bytes, field: str, name: str) -> str:
 
 
 def _parse_spec_text(text: str, yaml_form: bool, name: str) -> Any:
-    """JSON or YAML; errors give the line and column, never the text found there."""
+    """JSON or YAML by the one strict parser (certify.jsonio: duplicate keys, depth, size and
+    NaN refused); errors give the line and column, never the text found there."""
     try:
-        return yaml.safe_load(text) if yaml_form else json.loads(text)
-    except json.JSONDecodeError as e:
-        # e.msg is json's fixed wording ("Expecting ',' delimiter"), never the document
-        raise SpecError(
-            FieldProblem(
-                "spec", f"{name} is not valid JSON: {e.msg} at line {e.lineno} column {e.colno}"
-            )
-        ) from None
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1} column {mark.column + 1}" if mark is not None else ""
-        raise SpecError(
-            FieldProblem(
-                "spec", f"{name} is not valid YAML{where}; check the indentation and quoting there"
-            )
-        ) from None
+        return jsonio.loads_yaml(text) if yaml_form else jsonio.loads(text)
+    except DuplicateKeyError as e:
+        raise SpecError(list(e.problems)) from None
+    except JSONInputError as e:
+        raise SpecError(FieldProblem("spec", f"{name} is not valid JSON/YAML: {e}")) from None
 
 
 def load_spec_file(path: str | Path) -> dict[str, Any]:

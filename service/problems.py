@@ -26,13 +26,18 @@ from certify.errors import (
     BoxBoundError,
     CanceledError,
     CertifyError,
+    DuplicateKeyError,
     FieldProblem,
     InfeasibleError,
+    JSONDepthError,
+    JSONSizeError,
     KeyLoadError,
+    MalformedJSONError,
     ModelError,
     SignatureError,
     SimulationError,
     SpecError,
+    StageError,
 )
 from service.errors import (
     AuthRequiredError,
@@ -123,11 +128,17 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (BoxBoundError, 422, "box-bound-unavailable", "No box statement for this model"),
     (ModelError, 422, "model-error", "The GP cannot be built from this data"),
     (CanceledError, 409, "canceled", "The job was canceled"),
+    (StageError, 422, "stage-failed", "A certification stage failed on this spec"),
     (SimulationError, 500, "simulation-failed", "The closed-loop simulation failed"),
     (SignatureError, 422, "signature-invalid", "The certificate is not valid"),
     (MalformedBodyError, 400, "malformed-body", "The request body is not valid JSON"),
     (InvalidBodyError, 422, "request-invalid", "The request is invalid"),
     (RequestTimeoutError, 408, "request-timeout", "The request body arrived too slowly"),
+    # the strict parser (certify.jsonio) of every body: the same rules as the CLI's
+    (MalformedJSONError, 400, "malformed-body", "The request body is not valid JSON"),
+    (JSONDepthError, 400, "json-too-deep", "The request body is nested too deeply"),
+    (JSONSizeError, 413, "payload-too-large", "The request body is too large"),
+    (DuplicateKeyError, 422, "duplicate-key", "The request body repeats a key"),
     (UnsupportedMediaTypeError, 415, "unsupported-media-type", "Unsupported media type"),
     (PayloadTooLargeError, 413, "payload-too-large", "The request body is too large"),
     (HeadersTooLargeError, 431, "headers-too-large", "The request headers are too large"),
@@ -193,13 +204,15 @@ def problem_for(exc: BaseException) -> Problem:
         headers["Retry-After"] = "5"
     if isinstance(exc, RequestTimeoutError):
         headers["Connection"] = "close"
+    if isinstance(exc, StageError):
+        extra = {"stage": exc.stage}
     if isinstance(exc, DatasetTooLargeError | DatasetQuotaError):
         extra = {"limit": exc.limit, "setting": exc.setting}
     for cls, status, slug, title in _TABLE:
         if isinstance(exc, cls):
             errors: tuple[FieldProblem, ...] = ()
-            if isinstance(exc, SpecError):
-                errors = exc.problems
+            if isinstance(exc, SpecError | DuplicateKeyError):
+                errors = tuple(exc.problems)
             elif isinstance(exc, InvalidBodyError):
                 errors = tuple(FieldProblem(f, m) for f, m in exc.problems)
             detail = str(exc) or title

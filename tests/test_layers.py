@@ -20,8 +20,9 @@ ROOT = Path(__file__).resolve().parent.parent
 #: library), below the CLI.
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"errors", "arrays", "stats", "gaussian"}),
-    frozenset({"userfiles"}),
+    frozenset({"userfiles", "jsonio"}),
     frozenset({"canonical", "grid", "gp", "keys", "funnel", "systems", "confseq", "derivatives"}),
+    frozenset({"spec_ranges"}),
     frozenset({"spec", "montecarlo", "simulate", "attest", "fieldlaw"}),
     frozenset({"bounds", "config", "plots", "daskrun", "sdk_core", "kacrice", "sequential"}),
     frozenset({"boxstatement"}),

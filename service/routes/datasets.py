@@ -78,8 +78,8 @@ async def upload_dataset(request: Request, state: State, caller: Caller) -> JSON
     /datasets/{id}``; the id is ``sha256:`` + the SHA-256 of the data's canonical JSON (RFC
     8785), so the same data again answers 200 with the same dataset. Refer to it from a spec
     as ``"data": {"dataset": id}``."""
-    body = await json_body(request)
     settings = state.settings
+    body = await json_body(request, max(settings.max_body_bytes, settings.max_dataset_bytes))
     dataset, created = await run_in_threadpool(
         store_upload,
         state.store,

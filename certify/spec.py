@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -852,6 +853,39 @@ def _runs(table: _TrajectoryTable) -> tuple[list[Run], list[RunIssue]]:
     return runs, issues
 
 
+_TRAJECTORY_ENTRY = re.compile(r"data\.trajectories\[(\d+)\]\.(t|x|u)\[(\d+)\]")
+
+
+def _check_trajectory_ranges(table: _TrajectoryTable) -> None:
+    """Every logged number in its computable range (certify.spec_ranges) before any arithmetic
+    on it; NaN/inf are left to the run checks, which name them as such."""
+
+    def finite(rows: Any) -> Any:
+        try:
+            a = np.asarray(rows, dtype=float)
+        except ValueError:  # ragged rows: the run checks name them; check the entries alone
+            return [finite(r) for r in rows]
+        return np.where(np.isfinite(a), a, 0.0).tolist() if a.size else rows
+
+    runs = [{k: finite(r[k]) for k in ("t", "x", "u")} for r in table.runs]
+    found = spec_ranges.range_problems({"data": {"trajectories": runs}})
+    if not found:
+        return
+    if table.labels is None or table.lines is None:
+        raise SpecError(found)
+    out = []
+    for p in found:  # in the CSV's words: its line, the run's label, the row in the run
+        m = _TRAJECTORY_ENTRY.match(p.field)
+        if m is None:
+            out.append(FieldProblem("data.csv", p.message))
+            continue
+        run, column, row = int(m.group(1)), m.group(2), int(m.group(3))
+        line = table.lines[run][row]
+        where = f"line {line} (run {table.labels[run]!r}, row {row}, {column})"
+        out.append(FieldProblem("data.csv", f"{where}: {p.message}"))
+    raise SpecError(out)
+
+
 def _checked_runs(data: DataSpec, table: _TrajectoryTable) -> tuple[list[Run], DerivativeRule]:
     """The table's runs and the derivative rule, or a SpecError naming every run issue."""
     rule = data.derivative.rule() if data.derivative is not None else DerivativeRule()
@@ -994,9 +1028,7 @@ def _arrays(data: DataSpec) -> _Parsed:
         raise SpecError(FieldProblem("data.dataset", DATASET_NEEDS_SERVICE))
     table = _table(data)
     if table is not None:
-        out_of_range = spec_ranges.range_problems({"data": {"trajectories": list(table.runs)}})
-        if out_of_range:  # before any arithmetic on them, as for every other number
-            raise SpecError(out_of_range)
+        _check_trajectory_ranges(table)
         runs, rule = _checked_runs(data, table)
         est = derivatives.estimate(runs, rule)
         arrays: dict[str, Any] = {"x": est.x, "y": None, "xdot": est.xdot, "u": est.u}
@@ -1044,9 +1076,7 @@ def data_shape(data: Any) -> DataShape:
     encoding: DataEncoding = "csv" if spec.csv is not None else "json"
     table = _table(spec)
     if table is not None:
-        out_of_range = spec_ranges.range_problems({"data": {"trajectories": list(table.runs)}})
-        if out_of_range:
-            raise SpecError(out_of_range)
+        _check_trajectory_ranges(table)
         runs, _ = _checked_runs(spec, table)
         rows = sum(len(r) for r in runs)
         n, m = runs[0].x.shape[1], runs[0].u.shape[1]

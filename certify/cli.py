@@ -18,15 +18,19 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from certify import jsonio
 from certify.errors import (
     CanceledError,
     CertifyError,
     ConvergenceWarning,
     InfeasibleError,
+    JSONInputError,
     KeyLoadError,
+    MalformedJSONError,
     ModelError,
     SignatureError,
     SpecError,
+    StageError,
 )
 
 EXIT_OK, EXIT_BELOW, EXIT_INPUT, EXIT_SIGNATURE, EXIT_UNREACHABLE = 0, 1, 2, 3, 4
@@ -46,7 +50,15 @@ def exit_code_for(err: BaseException) -> int:
         return EXIT_BELOW
     if isinstance(err, SignatureError):
         return EXIT_SIGNATURE
-    bad_input = (SpecError, CertificateFileError, InfeasibleError, ModelError, KeyLoadError)
+    bad_input = (
+        SpecError,
+        CertificateFileError,
+        InfeasibleError,
+        ModelError,
+        KeyLoadError,
+        JSONInputError,
+        StageError,
+    )
     if isinstance(err, (*bad_input, CanceledError)):
         return EXIT_INPUT
     try:
@@ -290,22 +302,25 @@ def _gate_exit(statement: Mapping[str, Any], console: Console) -> int:
 
 
 def cmd_demo(args: argparse.Namespace, console: Console) -> int:
-    from certify.demo import run_demo
+    from certify.demo import run_demo, run_trajectory_demo
 
-    summary = run_demo(
-        Path(args.out),
-        realizations=args.realizations,
-        signer=_signer(args.key),
-        progress=console.progress,
-        info=console.info,
-        options=_run_options(args),
-    )
+    common = {
+        "realizations": args.realizations,
+        "signer": _signer(args.key),
+        "progress": console.progress,
+        "info": console.info,
+        "options": _run_options(args),
+    }
+    if args.trajectories:
+        summary = run_trajectory_demo(Path(args.out), runs=args.runs, **common)
+    else:
+        summary = run_demo(Path(args.out), **common)
     if args.report:
         from certify.attest import CERTIFICATE_FILE
         from certify.keys import load_public_key
 
         out = Path(args.out)
-        envelope = json.loads((out / CERTIFICATE_FILE).read_text(encoding="utf-8"))
+        envelope = jsonio.loads((out / CERTIFICATE_FILE).read_bytes())
         path = _report_beside(out, envelope, (load_public_key(out / "public-key.pem"),))
         summary["report"] = str(path)
         if not args.json:
@@ -319,18 +334,17 @@ def _verification_keys(key: str | None) -> Any:
     from certify.config import Settings
     from certify.keys import (
         DEV_KEY_RELPATH,
-        jwks_to_public_keys,
+        TrustedKeys,
+        jwks_file_keys,
         load_public_key,
         load_retired_keys,
+        load_revoked_keys,
     )
 
     if key:
         path = Path(key)
         if path.suffix.lower() == ".json":
-            try:
-                return jwks_to_public_keys(json.loads(path.read_text(encoding="utf-8")))
-            except (OSError, json.JSONDecodeError) as e:
-                raise KeyLoadError(f"--key {key}: not a readable JWKS file ({e})") from None
+            return jwks_file_keys(path)
         return (load_public_key(path),)
     settings = Settings()
     if settings.signing_key:
@@ -343,7 +357,10 @@ def _verification_keys(key: str | None) -> Any:
             "no verification key: pass --key PUBLIC.pem (or a JWKS .json from GET /keys), or set "
             "CERTIFY_SIGNING_KEY"
         )
-    return (load_public_key(existing[0]), *load_retired_keys(settings.data_dir))
+    return TrustedKeys(
+        (load_public_key(existing[0]), *load_retired_keys(settings.data_dir)),
+        load_revoked_keys(settings.data_dir),
+    )
 
 
 def cmd_verify(args: argparse.Namespace, console: Console) -> int:
@@ -379,16 +396,23 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
 
 
 def _read_certificate(path: str) -> bytes:
-    """The bytes of a certificate file; not a file or not JSON at all is bad input (exit 2)."""
+    """The bytes of a certificate file (a regular file of at most MAX_CERTIFICATE_BYTES); not
+    a file, too large or not strict JSON is bad input (exit 2).
+
+    The one strict parser (certify.jsonio) decides, as for ``POST /verify``: a repeated key
+    (DuplicateKeyError, naming its JSON path), too deep or too large is refused here too.
+    """
+    from certify.userfiles import MAX_CERTIFICATE_BYTES, UserFileError, read_bounded_file
+
     try:
-        raw = Path(path).read_bytes()
-    except OSError as e:
-        raise CertificateFileError(f"CERT: cannot read {path}: {e.strerror}") from None
+        raw = read_bounded_file(path, "CERT", MAX_CERTIFICATE_BYTES)
+    except UserFileError as e:
+        raise CertificateFileError(str(e)) from None
     try:
-        json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError):
+        jsonio.loads(raw)
+    except MalformedJSONError as e:
         raise CertificateFileError(
-            f"CERT: {path} is not JSON; give a certificate.dsse.json"
+            f"CERT: {path} is not JSON ({e}); give a certificate.dsse.json"
         ) from None
     return raw
 
@@ -470,7 +494,7 @@ def cmd_plot(args: argparse.Namespace, console: Console) -> int:
     from certify.demo import plot_statement
 
     raw = _read_certificate(args.cert)
-    obj = json.loads(raw)
+    obj = jsonio.loads(raw)
     if "payload" in obj:
         statement = (
             attest.verify_envelope(raw, _verification_keys(args.key)).statement
@@ -493,6 +517,8 @@ def cmd_submit(args: argparse.Namespace, console: Console) -> int:
 
     spec = with_stop(load_spec_file(args.spec), args.min_probability)
     with Client(args.server, token=args.token or os.environ.get("CERTIFY_TOKEN")) as client:
+        if not args.inline:
+            spec = _by_reference(client, spec, console)
         done = client.certify(spec, wait=True, progress=console.progress)
     from certify.attest import write_certificate_files
 
@@ -509,6 +535,22 @@ def cmd_submit(args: argparse.Namespace, console: Console) -> int:
     else:
         print("\n".join(summary_lines(done.statement, done.keyid)))
     return _gate_exit(done.statement, console)
+
+
+def _by_reference(client: Any, spec: dict[str, Any], console: Console) -> dict[str, Any]:
+    """``spec`` with its data uploaded once (POST /datasets, idempotent) and referred to by id;
+    inline as it was when the service has no datasets endpoint or this client's quota is full."""
+    from certify.client import ConflictError, NotFoundError, RequestRejectedError
+
+    try:
+        return dict(client.with_dataset(spec))
+    except (NotFoundError, RequestRejectedError) as e:
+        if e.status not in (404, 405):
+            raise
+        console.info("the service has no /datasets endpoint; sending the data inline")
+    except ConflictError as e:
+        console.warn(f"{e}; sending the data inline")
+    return spec
 
 
 def cmd_serve(args: argparse.Namespace, console: Console) -> int:
@@ -551,7 +593,16 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--debug", action="store_true", help="print the traceback of an error")
 
     s = sub.add_parser("demo", help="the paper's case study end to end")
-    s.add_argument("--out", default="demo-out")
+    s.add_argument("--out", default="demo-out", help="output folder (default: demo-out)")
+    s.add_argument(
+        "--trajectories",
+        action="store_true",
+        help="log noisy runs of the plant, write OUT/trajectories.csv and OUT/spec.json naming "
+        "it, and certify from them (xdot estimated from the log)",
+    )
+    s.add_argument(
+        "--runs", type=int, default=20, help="with --trajectories: runs logged (default 20)"
+    )
     s.add_argument("--realizations", type=int, default=100_000, help="paper: 1000000")
     s.add_argument("--key", help="signing key PEM (default: CERTIFY_SIGNING_KEY or dev key)")
     s.add_argument("--jobs", type=int, help="Monte-Carlo worker processes")
@@ -587,6 +638,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("spec")
     s.add_argument("--server", required=True)
     s.add_argument("--token", help="bearer token (default: CERTIFY_TOKEN)")
+    s.add_argument(
+        "--inline",
+        action="store_true",
+        help="send the data inside the spec (default: upload it once as a dataset, refer by id)",
+    )
     s.add_argument("--out", default="out")
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
     _gate_option(s)

@@ -8,13 +8,18 @@ from __future__ import annotations
 
 __all__ = [
     "AuthRequiredError",
+    "DatasetQuotaError",
+    "DatasetTooLargeError",
     "ForbiddenError",
+    "HeadersTooLargeError",
     "IdempotencyConflictError",
+    "InvalidBodyError",
     "JobFinishedError",
     "MalformedBodyError",
     "NotFoundError",
     "PayloadTooLargeError",
     "QueueFullError",
+    "RequestTimeoutError",
     "ServiceError",
     "StoreUnavailableError",
     "UnsupportedMediaTypeError",
@@ -30,6 +35,26 @@ class MalformedBodyError(ServiceError):
     """The request body is not JSON (or not a JSON object)."""
 
 
+class InvalidBodyError(ServiceError):
+    """The body is JSON but not of the shape the endpoint reads (e.g. an array where an object
+    is required); ``problems`` name the parts, as ``(field, message)`` pairs."""
+
+    def __init__(self, problems: list[tuple[str, str]]) -> None:
+        self.problems = tuple(problems)
+        super().__init__("; ".join(f"{f}: {m}" for f, m in self.problems))
+
+
+class RequestTimeoutError(ServiceError):
+    """The request body did not arrive in full within ``body_timeout_s`` seconds."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = seconds
+        super().__init__(
+            f"the request body did not arrive within {seconds:g} s; send it at once (or "
+            "raise CERTIFY_BODY_TIMEOUT_S)"
+        )
+
+
 class UnsupportedMediaTypeError(ServiceError):
     """The request body has a Content-Type the endpoint does not read."""
 
@@ -40,6 +65,14 @@ class PayloadTooLargeError(ServiceError):
     def __init__(self, limit: int) -> None:
         self.limit = limit
         super().__init__(f"the request body exceeds {limit} bytes; send a smaller spec")
+
+
+class HeadersTooLargeError(ServiceError):
+    """The request line and headers exceed ``max_header_bytes``."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        super().__init__(f"the request line and headers exceed {limit} bytes")
 
 
 class AuthRequiredError(ServiceError):
@@ -74,6 +107,32 @@ class JobFinishedError(ServiceError):
 
 class StoreUnavailableError(ServiceError):
     """The job store cannot be reached or written right now (a retry later may succeed)."""
+
+
+class DatasetTooLargeError(ServiceError):
+    """An uploaded dataset is larger than ``max_dataset_bytes`` (as canonical JSON)."""
+
+    setting = "CERTIFY_MAX_DATASET_BYTES"
+
+    def __init__(self, size: int, limit: int) -> None:
+        self.size, self.limit = size, limit
+        super().__init__(
+            f"the dataset is {size} bytes as canonical JSON, over the limit of {limit} bytes "
+            f"({self.setting}); send fewer rows, or ask the operator to raise the limit"
+        )
+
+
+class DatasetQuotaError(ServiceError):
+    """This client already has ``max_datasets`` datasets."""
+
+    setting = "CERTIFY_MAX_DATASETS"
+
+    def __init__(self, count: int, limit: int) -> None:
+        self.count, self.limit = count, limit
+        super().__init__(
+            f"this client has {count} datasets, the most allowed ({self.setting} = {limit}); "
+            "delete one it no longer needs (DELETE /datasets/{id}) and upload again"
+        )
 
 
 class WorkerLostError(ServiceError):

@@ -35,7 +35,7 @@ from typing import Any, Literal, Protocol, TypeVar
 
 from certify.daskrun import backend_for
 from certify.deadline import Checkpoint
-from certify.errors import CanceledError, ConvergenceWarning, TimedOutError
+from certify.errors import CanceledError, ConvergenceWarning, StageError, TimedOutError
 from service import leases
 from service.errors import WorkerLostError
 from service.problems import problem_for
@@ -293,6 +293,13 @@ def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
     except Exception as exc:
         if problem_for(exc).status >= 500:
             logger.exception("job failed unexpectedly", extra=log)
+        elif isinstance(exc, StageError):  # the cause's traceback, for the operator
+            cause = exc.__cause__ or exc
+            logger.warning(
+                "job failed in a stage",
+                exc_info=(type(cause), cause, cause.__traceback__),
+                extra={**log, "stage": exc.stage},
+            )
         return unsuccessful("failed", exc)
     envelope = result.envelope
     timings = dict(getattr(result, "timings", {}) or {})

@@ -20,7 +20,21 @@ ROOT = Path(__file__).resolve().parent.parent
 #: library), below the CLI.
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"errors", "arrays", "stats", "gaussian"}),
-    frozenset({"canonical", "deadline", "grid", "gp", "keys", "funnel", "systems", "confseq"}),
+    frozenset({"userfiles", "jsonio"}),
+    frozenset(
+        {
+            "canonical",
+            "deadline",
+            "grid",
+            "gp",
+            "keys",
+            "funnel",
+            "systems",
+            "confseq",
+            "derivatives",
+        }
+    ),
+    frozenset({"spec_ranges"}),
     frozenset({"spec", "montecarlo", "simulate", "attest", "fieldlaw"}),
     frozenset({"bounds", "config", "plots", "daskrun", "sdk_core", "kacrice", "sequential"}),
     frozenset({"boxstatement"}),

@@ -126,7 +126,7 @@ def test_the_real_pipeline_stops_on_cancel_and_at_its_time_limit(tmp_path) -> No
              {"signal_std": 25.3, "lengthscales": [1.67, 50.5]}]  # fmt: skip
     slow = paper.spec(100, gp={"hyperparameters": hyper}, montecarlo=grid,
                       funnel={"decay": [0.01, 0.01], "rho_inf_fraction": 0.5, "eta": None},
-                      validation={"starts": 200, "seed": 0})  # fmt: skip
+                      validation={"starts": 64, "seed": 0})  # fmt: skip
     env = {"CERTIFY_JOB_TIMEOUT": "8", "CERTIFY_PROGRESS_INTERVAL_S": "0.1"}
     with (
         ServiceProcess(tmp_path / "data", tokens=f"admin:{TOKEN}", env=env) as svc,

@@ -12,7 +12,7 @@ Formulas cite Rasmussen & Williams, "Gaussian Processes for Machine Learning" (R
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +28,8 @@ Array = NDArray[np.float64]
 #: Points per block when evaluating the posterior at many points: at most one
 #: (N × BLOCK) cross-kernel block exists at a time.
 BLOCK = 2048
+#: A stage's stop poll (certify.deadline.Poll): raises CanceledError or TimedOutError.
+Check = Callable[[], None]
 #: Jitter added to the diagonal, in units of the signal variance, tried in this order.
 JITTER_LADDER = (0.0, 1e-12, 1e-10, 1e-8, 1e-6)
 
@@ -70,13 +72,15 @@ def _blocks(M: int) -> Iterator[slice]:
         yield slice(start, min(start + BLOCK, M))
 
 
-def cholesky_with_jitter(K: Array, scale: float) -> tuple[Array, float]:
+def cholesky_with_jitter(K: Array, scale: float, check: Check | None = None) -> tuple[Array, float]:
     """Lower Cholesky factor of ``K + jitter I`` with the smallest jitter of the ladder that works.
 
     ``scale`` is the signal variance, the unit of the jitter. Returns (L, jitter). Raises
-    ModelError when even the largest jitter fails.
+    ModelError when even the largest jitter fails. ``check`` (a stop poll) runs before each try.
     """
     for rel in JITTER_LADDER:
+        if check is not None:
+            check()
         jitter = rel * scale
         try:
             L = scipy.linalg.cholesky(K + jitter * np.eye(len(K)), lower=True, check_finite=True)
@@ -98,7 +102,12 @@ def squared_differences(X: Array) -> Array:
 
 
 def log_marginal_likelihood(
-    theta: Array, X: Array, y: Array, noise_std: float, Dsq: Array | None = None
+    theta: Array,
+    X: Array,
+    y: Array,
+    noise_std: float,
+    Dsq: Array | None = None,
+    check: Check | None = None,
 ) -> tuple[float, Array]:
     """Log marginal likelihood and its gradient w.r.t. ``theta`` = (log s, log l).
 
@@ -108,7 +117,10 @@ def log_marginal_likelihood(
     bounds: huge s, lengthscales at both ends) the jitter ladder of
     :func:`cholesky_with_jitter` keeps the value finite, so a line search that probes there
     backs off along a real slope instead of meeting a flat wall; −inf only if that fails too.
+    ``check`` (a stop poll) is called between the O(N²) and O(N³) steps: one evaluation takes
+    seconds at N in the thousands.
     """
+    poll = check or (lambda: None)
     hyper = Hyperparameters.from_theta(theta)
     N = len(X)
 
@@ -116,25 +128,37 @@ def log_marginal_likelihood(
         return Dsq[j] if Dsq is not None else (X[:, j, None] - X[None, :, j]) ** 2
 
     l2 = np.asarray(hyper.lengthscales) ** 2
-    r2 = sum(dsq(j) / l2[j] for j in range(X.shape[1]))
+    r2: Array | int = 0
+    for j in range(X.shape[1]):  # the same sum as sum(...), with a poll per input
+        poll()
+        r2 = r2 + dsq(j) / l2[j]
+    poll()
     K = hyper.signal_std**2 * np.exp(-0.5 * r2)  # R&W eq. 5.1
+    poll()
     Ky = K + noise_std**2 * np.eye(N)
+    poll()
     try:
-        L, _ = cholesky_with_jitter(Ky, hyper.signal_std**2)
+        L, _ = cholesky_with_jitter(Ky, hyper.signal_std**2, check)
     except ModelError:
         return -np.inf, np.zeros_like(theta)
+    poll()
     alpha = scipy.linalg.cho_solve((L, True), y)  # R&W Alg. 2.1, line 3
     lml = (
         -0.5 * y @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * N * np.log(2 * np.pi)
     )  # R&W Alg. 2.1, line 7 (eq. 2.30)
+    poll()
     Kinv, info = scipy.linalg.lapack.dpotri(L, lower=1)  # (K + σ²I)⁻¹ from its factor
     if info != 0:
         return -np.inf, np.zeros_like(theta)
+    poll()
     Kinv = np.tril(Kinv) + np.tril(Kinv, -1).T
+    poll()
     WK = (np.outer(alpha, alpha) - Kinv) * K  # (ααᵀ − K⁻¹) ∘ K, R&W eq. 5.9
+    poll()
     grad = np.empty_like(theta)
     grad[0] = np.sum(WK)  # ∂K/∂log s = 2K: ½ tr(W · 2K)
     for j in range(X.shape[1]):
+        poll()
         # ∂K/∂log l_j = K ∘ D²_j / l_j²; numpy's sum, not a BLAS dot: no thread dependence
         grad[1 + j] = 0.5 * np.sum(WK * dsq(j)) / l2[j]
     return float(lml), grad
@@ -154,12 +178,19 @@ class GPPosterior:
     log_marginal_likelihood: float
 
     @classmethod
-    def condition(cls, X: Array, y: Array, hyper: Hyperparameters, noise_std: float) -> GPPosterior:
+    def condition(
+        cls,
+        X: Array,
+        y: Array,
+        hyper: Hyperparameters,
+        noise_std: float,
+        check: Check | None = None,
+    ) -> GPPosterior:
         X = np.ascontiguousarray(X, dtype=float)
         y = np.ascontiguousarray(y, dtype=float)
         N = len(X)
         Ky = se_ard(X, X, hyper) + noise_std**2 * np.eye(N)
-        L, jitter = cholesky_with_jitter(Ky, hyper.signal_std**2)
+        L, jitter = cholesky_with_jitter(Ky, hyper.signal_std**2, check)
         alpha = scipy.linalg.cho_solve((L, True), y)  # R&W Alg. 2.1, line 3
         lml = float(-0.5 * y @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * N * np.log(2 * np.pi))
         for a in (X, y, L, alpha):
@@ -288,8 +319,12 @@ def fit_hyperparameters(
     restarts: int = 0,
     seed: int = 0,
     box_width: Array | None = None,
+    check: Check | None = None,
 ) -> FitReport:
-    """Maximise the LML over θ with L-BFGS-B in log space (data-driven start + restarts)."""
+    """Maximise the LML over θ with L-BFGS-B in log space (data-driven start + restarts).
+
+    ``check`` (a stop poll) is called inside every evaluation of the objective (see
+    :func:`log_marginal_likelihood`): raising there ends the fit at once."""
     bounds = theta_bounds(X, y, box_width)
     lo, hi = np.array(bounds).T
     rng = np.random.default_rng(seed)
@@ -300,7 +335,7 @@ def fit_hyperparameters(
     Dsq = squared_differences(X) if X.shape[1] * len(X) ** 2 <= 32e6 else None
 
     def objective(theta: Array, scale: float) -> tuple[float, Array]:
-        value, grad = log_marginal_likelihood(theta, X, y, noise_std, Dsq)
+        value, grad = log_marginal_likelihood(theta, X, y, noise_std, Dsq, check)
         if not np.isfinite(value):
             return 1e300, np.zeros_like(theta)
         return -value / scale, -grad / scale
@@ -314,12 +349,12 @@ def fit_hyperparameters(
             # hundreds it jumps to a corner of the bounds and may stay in a bad local optimum
             # there. Dividing the objective by its initial gradient size makes that first step
             # at most 1 in log space; the optimum is unchanged.
-            _, g0 = log_marginal_likelihood(t0, X, y, noise_std, Dsq)
+            _, g0 = log_marginal_likelihood(t0, X, y, noise_std, Dsq, check)
             scale = max(1.0, float(np.max(np.abs(g0)))) if np.all(np.isfinite(g0)) else 1.0
             res = scipy.optimize.minimize(
                 objective, t0, args=(scale,), jac=True, method="L-BFGS-B", bounds=bounds
             )
-            value, _ = log_marginal_likelihood(res.x, X, y, noise_std, Dsq)
+            value, _ = log_marginal_likelihood(res.x, X, y, noise_std, Dsq, check)
             fun = -value if np.isfinite(value) else 1e300
             if best is None or fun < best[0]:
                 best = (fun, res.x, bool(res.success), str(res.message))
@@ -358,7 +393,11 @@ def fit_model_with_reports(
     restarts: int = 0,
     seed: int = 0,
     box_width: Array | None = None,
+    check: Check | None = None,
 ) -> tuple[GPModel, tuple[FitReport, ...]]:
+    """:func:`fit_model` with the fit reports; ``check`` (a stop poll) runs inside the fit and
+    around each posterior's factorization."""
+    poll = check or (lambda: None)
     X = np.asarray(X, dtype=float)
     Y = np.asarray(Y, dtype=float).reshape(len(X), -1)
     if hyperparameters is not None and len(hyperparameters) != Y.shape[1]:
@@ -367,11 +406,19 @@ def fit_model_with_reports(
     for i in range(Y.shape[1]):
         if hyperparameters is None:
             r = fit_hyperparameters(
-                X, Y[:, i], noise_std, restarts=restarts, seed=seed + i, box_width=box_width
+                X,
+                Y[:, i],
+                noise_std,
+                restarts=restarts,
+                seed=seed + i,
+                box_width=box_width,
+                check=check,
             )
         else:
             r = FitReport(hyperparameters[i], np.nan, 0, (False,) * (X.shape[1] + 1), False)
-        post = GPPosterior.condition(X, Y[:, i], r.hyper, noise_std)
+        poll()
+        post = GPPosterior.condition(X, Y[:, i], r.hyper, noise_std, check)
+        poll()
         # The reported LML is the one of the posterior actually used (with its jitter, if any).
         reports.append(dataclasses.replace(r, log_marginal_likelihood=post.log_marginal_likelihood))
         outputs.append(post)

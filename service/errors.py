@@ -23,6 +23,7 @@ __all__ = [
     "ServiceError",
     "StoreUnavailableError",
     "UnsupportedMediaTypeError",
+    "WorkerLostError",
 ]
 
 
@@ -132,3 +133,17 @@ class DatasetQuotaError(ServiceError):
             f"this client has {count} datasets, the most allowed ({self.setting} = {limit}); "
             "delete one it no longer needs (DELETE /datasets/{id}) and upload again"
         )
+
+
+class WorkerLostError(ServiceError):
+    """The worker process running a job ended before it answered: it crashed (``killed`` is
+    None), or the job manager killed it on purpose because the run did not stop by itself
+    (``killed`` says why: ``canceled``, ``timed out``, ``deleted``, ``superseded``,
+    ``expired``, ``shutdown``). Never answered to a client; the manager records the job."""
+
+    def __init__(self, message: str, killed: str | None = None) -> None:
+        self.killed = killed
+        super().__init__(message)
+
+    def __reduce__(self) -> tuple[type, tuple[str, str | None]]:
+        return type(self), (str(self), self.killed)

@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
+import stat
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
@@ -28,7 +31,6 @@ from service.jobs import (
     JobManager,
     JobOutcome,
     JobTask,
-    ProcessJobExecutor,
     ThreadJobExecutor,
 )
 from service.metrics import ServiceMetrics
@@ -43,7 +45,8 @@ from service.routes import certificates, datasets, docs, jobs, meta, reports, ve
 from service.routes import certify as certify_routes
 from service.schemas import EnvelopePublic
 from service.settings import InsecureSettingsError, ServiceSettings
-from service.store import JobRecord, open_store
+from service.store import JobRecord, open_service_store
+from service.workers import ProcessJobExecutor
 
 logger = logging.getLogger("service")
 
@@ -101,6 +104,19 @@ def _openapi(app: FastAPI) -> Any:
     return build
 
 
+def private_dir(path: Path) -> None:
+    """The data directory: created 0700 (it holds every tenant's jobs and the keys); an
+    existing one that others may read is left as it is, with a warning."""
+    if not path.exists():
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(path, 0o700)
+    elif stat.S_IMODE(path.stat().st_mode) & 0o077:
+        logger.warning(
+            "the data directory is readable by other users; chmod 700 it",
+            extra={"data_dir": str(path)},
+        )
+
+
 def create_app(
     settings: ServiceSettings | None = None,
     *,
@@ -116,9 +132,11 @@ def create_app(
     )
     from certify.keys import load_keyring
 
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    private_dir(settings.data_dir)
     keyring = load_keyring(settings.signing_key, settings.data_dir)
-    store = open_store(settings.store_url(), pool_size=settings.database_pool_size)
+    store = open_service_store(
+        settings.store_url(), settings.data_dir, pool_size=settings.database_pool_size
+    )
     limits = settings.limits()
     metrics = ServiceMetrics(store.counts)
 
@@ -135,6 +153,7 @@ def create_app(
             certify_fn=certify_fn,
             dask_scheduler=settings.dask_scheduler,
             lease_s=settings.lease_s,
+            job_timeout_s=settings.job_timeout,
         )
 
     def on_finished(outcome: JobOutcome) -> None:
@@ -151,6 +170,8 @@ def create_app(
         on_finished,
         lease_s=settings.lease_s,
         max_attempts=settings.max_attempts,
+        job_timeout_s=settings.job_timeout,
+        stop_grace_s=settings.stop_grace_s,
     )
 
     @asynccontextmanager

@@ -38,6 +38,7 @@ from certify.errors import (
     SimulationError,
     SpecError,
     StageError,
+    TimedOutError,
 )
 from service.errors import (
     AuthRequiredError,
@@ -57,6 +58,7 @@ from service.errors import (
     StoreUnavailableError,
     UnsupportedMediaTypeError,
 )
+from service.health import UnhealthyError
 
 __all__ = [
     "PROBLEM_JSON",
@@ -129,6 +131,7 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (ModelError, 422, "model-error", "The GP cannot be built from this data"),
     (CanceledError, 409, "canceled", "The job was canceled"),
     (StageError, 422, "stage-failed", "A certification stage failed on this spec"),
+    (TimedOutError, 422, "timed-out", "The job ran past its time limit"),
     (SimulationError, 500, "simulation-failed", "The closed-loop simulation failed"),
     (SignatureError, 422, "signature-invalid", "The certificate is not valid"),
     (MalformedBodyError, 400, "malformed-body", "The request body is not valid JSON"),
@@ -151,6 +154,7 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (IdempotencyConflictError, 422, "idempotency-conflict", "Idempotency-Key reused"),
     (JobFinishedError, 409, "job-finished", "The job has already finished"),
     (StoreUnavailableError, 503, "store-unavailable", "The job store is unavailable"),
+    (UnhealthyError, 503, "unhealthy", "The service cannot work right now"),
 )
 
 # Messages of these may carry server paths or internals: the body gets a fixed text instead.
@@ -200,7 +204,7 @@ def problem_for(exc: BaseException) -> Problem:
     if isinstance(exc, QueueFullError):
         headers["Retry-After"] = str(exc.retry_after)
         extra = {"retry_after": exc.retry_after, "pending": exc.pending, "limit": exc.limit}
-    if isinstance(exc, StoreUnavailableError):
+    if isinstance(exc, StoreUnavailableError | UnhealthyError):
         headers["Retry-After"] = "5"
     if isinstance(exc, RequestTimeoutError):
         headers["Connection"] = "close"
@@ -208,6 +212,10 @@ def problem_for(exc: BaseException) -> Problem:
         extra = {"stage": exc.stage}
     if isinstance(exc, DatasetTooLargeError | DatasetQuotaError):
         extra = {"limit": exc.limit, "setting": exc.setting}
+    if isinstance(exc, UnhealthyError):
+        extra = {"checks": dict(exc.report.failures)}
+    if isinstance(exc, (TimedOutError, CanceledError)) and exc.stage is not None:
+        extra = {"stage": exc.stage}
     for cls, status, slug, title in _TABLE:
         if isinstance(exc, cls):
             errors: tuple[FieldProblem, ...] = ()

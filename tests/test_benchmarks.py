@@ -29,6 +29,7 @@ EXPECTED = {
     "strict_input.py": "ratio strict / stdlib",
     "datasets.py": "by reference / inline",
     "derivatives.py": "relative RMS error of the estimated xdot",
+    "cancel_latency.py": "worst case per stage (goal <= 2 s)",
 }
 
 

@@ -21,7 +21,19 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"errors", "arrays", "stats", "gaussian"}),
     frozenset({"userfiles", "jsonio"}),
-    frozenset({"canonical", "grid", "gp", "keys", "funnel", "systems", "confseq", "derivatives"}),
+    frozenset(
+        {
+            "canonical",
+            "deadline",
+            "grid",
+            "gp",
+            "keys",
+            "funnel",
+            "systems",
+            "confseq",
+            "derivatives",
+        }
+    ),
     frozenset({"spec_ranges"}),
     frozenset({"spec", "montecarlo", "simulate", "attest", "fieldlaw"}),
     frozenset({"bounds", "config", "plots", "daskrun", "sdk_core", "kacrice", "sequential"}),

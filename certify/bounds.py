@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,11 +99,14 @@ def beta_tilde_radicand(B: float, post: GPPosterior) -> float:
     return B**2 - post.quad_y() + len(post.y)
 
 
-def estimate_lipschitz(X: Array, Y: Array, noise_std: float, block: int = 256) -> Array:
+def estimate_lipschitz(
+    X: Array, Y: Array, noise_std: float | Sequence[float], block: int = 256
+) -> Array:
     """Estimate L_i with |f_i(x) − f_i(x')| ≤ L_i sqrt(‖x − x'‖_∞) from data pairs.
 
     L̂_i = max over pairs of (|y_i − y_i'| − 4σ_f)₊ / sqrt(‖x − x'‖_∞): each difference is
-    reduced by a 2σ_f noise allowance per point. This is an empirical estimate (a sup over the
+    reduced by a 2σ_f noise allowance per point (``noise_std``: one σ_f, or one per output
+    when it was learned per output). This is an empirical estimate (a sup over the
     sample, not over X), so the resulting β̃ is a heuristic, marked ``estimated`` in the
     certificate. ``Y`` is (N,) or (N, k); the pair distances are computed once for all
     outputs, ``block`` rows at a time (memory O(block · N · n), not O(N²)).
@@ -111,13 +115,14 @@ def estimate_lipschitz(X: Array, Y: Array, noise_std: float, block: int = 256) -
     Y = np.asarray(Y, float)
     Y2 = Y[:, None] if Y.ndim == 1 else Y
     best = np.zeros(Y2.shape[1])
+    noise = np.broadcast_to(np.asarray(noise_std, dtype=float), (Y2.shape[1],))
     for a in range(0, len(X), block):
         rows = slice(a, min(a + block, len(X)))
         d = np.max(np.abs(X[rows, None, :] - X[None, :, :]), axis=2)  # (b, N) ‖x − x'‖_∞
         ok = d > 0
         root = np.sqrt(np.where(ok, d, 1.0))
         for i in range(Y2.shape[1]):
-            dy = np.maximum(np.abs(Y2[rows, i, None] - Y2[None, :, i]) - 4.0 * noise_std, 0.0)
+            dy = np.maximum(np.abs(Y2[rows, i, None] - Y2[None, :, i]) - 4.0 * noise[i], 0.0)
             best[i] = max(best[i], float(np.max(np.where(ok, dy / root, 0.0))))
     return best[0] if Y.ndim == 1 else best
 
@@ -149,7 +154,8 @@ def deterministic_bound(
     if lipschitz is None:
         first = model.outputs[0]
         Y = np.stack([o.y for o in model.outputs], axis=1)
-        L = tuple(float(v) for v in estimate_lipschitz(first.X, Y, first.noise_std))
+        noise = [o.noise_std for o in model.outputs]  # per output (learned noise may differ)
+        L = tuple(float(v) for v in estimate_lipschitz(first.X, Y, noise))
         source, method = "estimated", ESTIMATE_METHOD
     else:
         L, source, method = tuple(lipschitz), "given", None

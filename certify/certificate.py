@@ -40,6 +40,7 @@ if TYPE_CHECKING:  # the builder reads these results; the schema itself needs no
         DimensionBound,
         ProbabilisticBound,
     )
+    from certify.subsets import ModelBuild, RowChoice
 
 __all__ = [
     "PREDICATE_TYPE",
@@ -48,6 +49,7 @@ __all__ = [
     "Predicate",
     "Statement",
     "build_predicate",
+    "check_model_rows",
     "controller_from_predicate",
     "funnel_parameters",
     "gp_model",
@@ -93,12 +95,55 @@ class GPDimension(Section):
 
     signal_std: float
     lengthscales: Vector
-    noise_std: float
-    log_marginal_likelihood: float
+    noise_std: float = Field(description="σ_f used by this output (given, or learned)")
+    noise_source: Literal["given", "fitted"]
+    log_marginal_likelihood: float = Field(
+        description="of the posterior used (on the rows of `model`), at these hyperparameters"
+    )
     sigma_bar: float
     sigma_bar_argmax: Vector
     sigma_bar_method: str
-    at_bound: list[bool] = Field(description="per log-parameter: the fit ended at its bound")
+    at_bound: list[bool] = Field(
+        description="per log-parameter (log s, log l_j, and log(noise_std / s) when learned): "
+        "the fit ended at its bound"
+    )
+    noise_std_interval: Interval | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="learned noise: approximate 95 % interval exp(log σ_f ± 1.96 sd), sd from "
+        "the Laplace approximation (inverse negative LML Hessian over the free log-parameters)",
+    )
+    fit_log_marginal_likelihood: float | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="with a fit subset: the LML the optimiser reached on the fit subset",
+    )
+
+
+class RowChoiceSection(Section):
+    """Which rows of the data (as given) a stage used, and how they were chosen."""
+
+    rule: Literal["maximin", "greedy_posterior_variance"]
+    description: str
+    points: int
+    rows_in: int
+    seed: int
+    indices: list[int] = Field(description="sorted row indices into the data as given")
+    indices_sha256: str = Field(description="SHA-256 of the canonical JSON of `indices`")
+    rows_sha256: str | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description='reduction: SHA-256 of the canonical JSON {"x": rows, "y": rows} of the '
+        "rows the posterior is conditioned on (`model.x` and the outputs' y as columns)",
+    )
+    max_residual_variance: float | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="reduction: the largest posterior variance left at an unchosen row, in "
+        "units of the selection kernel's unit signal variance",
+    )
+    lengthscales: Vector | None = OMIT_IF_NONE
+    noise_ratio: float | None = OMIT_IF_NONE
 
 
 class GPSection(Section):
@@ -106,7 +151,23 @@ class GPSection(Section):
     hyperparameters_source: Literal["given", "fitted"]
     restarts: int
     dimensions: list[GPDimension]
-    data_points: int
+    data_points: int = Field(description="rows of the data as given")
+    model_points: int | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="rows the posterior is conditioned on (fewer than data_points after a "
+        "reduction, see `reduction`)",
+    )
+    fit_subset: RowChoiceSection | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="gp.fit_points: the rows the hyperparameters were fitted on",
+    )
+    reduction: RowChoiceSection | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="data.max_points: the rows the posterior is conditioned on",
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -301,6 +362,11 @@ class ModelOutput(Section):
     signal_std: float
     lengthscales: Vector
     jitter: float
+    noise_std: float | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="this output's σ_f when learned (else the section's noise_std)",
+    )
 
 
 class ModelSection(Section):
@@ -309,7 +375,10 @@ class ModelSection(Section):
     kernel: Literal["squared_exponential_ard"]
     prior_mean: Literal["zero"]
     formula: str
-    noise_std: float
+    noise_std: float = Field(
+        description="σ_f of every output; where outputs[i].noise_std is present (learned "
+        "noise) that one is output i's, and this is output 0's"
+    )
     x: Matrix
     outputs: list[ModelOutput]
 
@@ -418,29 +487,67 @@ def _floats(a: Any) -> Any:
     return np.asarray(a, dtype=float).tolist()
 
 
-def _gp(problem: Problem, fit: Sequence[FitReport], sb: Sequence[SigmaBar]) -> GPSection:
+def _gp(
+    problem: Problem,
+    fit: Sequence[FitReport],
+    sb: Sequence[SigmaBar],
+    build: ModelBuild | None = None,
+) -> GPSection:
     given = problem.gp.hyperparameters is not None
+    subset = None if build is None else build.fit_subset
+    reduction = None if build is None else build.reduction
+    model_points = None if build is None else len(build.model.outputs[0].X)
     return GPSection(
         kernel="squared_exponential_ard",
         hyperparameters_source="given" if given else "fitted",
         restarts=0 if given else problem.gp.restarts,
-        dimensions=[
-            GPDimension(
-                signal_std=r.hyper.signal_std,
-                lengthscales=list(r.hyper.lengthscales),
-                noise_std=problem.noise_std,
-                log_marginal_likelihood=r.log_marginal_likelihood,
-                sigma_bar=s.value,
-                sigma_bar_argmax=list(s.argmax),
-                sigma_bar_method=(
-                    f"grid scan {'x'.join(map(str, s.scan_grid))} over X, then bounded "
-                    "L-BFGS-B polishing of the best candidates"
-                ),
-                at_bound=list(r.at_bound),
-            )
-            for r, s in zip(fit, sb, strict=True)
-        ],
+        dimensions=[_gp_dimension(r, s, subset is not None) for r, s in zip(fit, sb, strict=True)],
         data_points=problem.N,
+        model_points=model_points,
+        fit_subset=None if subset is None else _row_choice(subset),
+        reduction=None if reduction is None or build is None else _row_choice(reduction, build),
+    )
+
+
+def _gp_dimension(r: FitReport, s: SigmaBar, subset: bool) -> GPDimension:
+    interval = r.noise_interval
+    return GPDimension(
+        signal_std=r.hyper.signal_std,
+        lengthscales=list(r.hyper.lengthscales),
+        noise_std=r.noise_std,
+        noise_source="fitted" if r.noise_fitted else "given",
+        log_marginal_likelihood=r.log_marginal_likelihood,
+        sigma_bar=s.value,
+        sigma_bar_argmax=list(s.argmax),
+        sigma_bar_method=(
+            f"grid scan {'x'.join(map(str, s.scan_grid))} over X, then bounded "
+            "L-BFGS-B polishing of the best candidates"
+        ),
+        at_bound=list(r.at_bound),
+        noise_std_interval=None if interval is None else list(interval),
+        fit_log_marginal_likelihood=r.fit_log_marginal_likelihood if subset else None,
+    )
+
+
+def _row_choice(c: RowChoice, build: ModelBuild | None = None) -> RowChoiceSection:
+    from certify.subsets import rows_digest
+
+    rows = None
+    if build is not None:
+        first = build.model.outputs[0]
+        rows = rows_digest(first.X, np.stack([o.y for o in build.model.outputs], axis=1))
+    return RowChoiceSection(
+        rule=c.rule,  # type: ignore[arg-type]  # checked by pydantic
+        description=c.description,
+        points=c.points,
+        rows_in=c.rows_in,
+        seed=c.seed,
+        indices=list(c.indices),
+        indices_sha256=c.indices_sha256,
+        rows_sha256=rows,
+        max_residual_variance=c.max_residual_variance,
+        lengthscales=None if c.lengthscales is None else list(c.lengthscales),
+        noise_ratio=c.noise_ratio,
     )
 
 
@@ -666,11 +773,16 @@ def controller_section(p: FunnelParameters) -> ControllerSection:
     )
 
 
-def model_section(model: GPModel) -> ModelSection:
-    """Everything needed to evaluate μ and σ exactly anywhere (the certificate's `model`)."""
+def model_section(model: GPModel, learned_noise: bool | None = None) -> ModelSection:
+    """Everything needed to evaluate μ and σ exactly anywhere (the certificate's `model`).
+
+    ``learned_noise``: write each output's σ_f (default: when the outputs' σ_f differ)."""
     from certify.gp import MODEL_FORMULA
 
     first = model.outputs[0]
+    learned = (
+        len({o.noise_std for o in model.outputs}) > 1 if learned_noise is None else learned_noise
+    )
     return ModelSection(
         kernel="squared_exponential_ard",
         prior_mean="zero",
@@ -683,6 +795,7 @@ def model_section(model: GPModel) -> ModelSection:
                 signal_std=o.hyper.signal_std,
                 lengthscales=list(o.hyper.lengthscales),
                 jitter=o.jitter,
+                noise_std=o.noise_std if learned else None,
             )
             for o in model.outputs
         ],
@@ -819,14 +932,17 @@ def build_predicate(
     validation: ValidationResult,
     box: BoxStatement | None = None,
     sequential: SequentialBound | None = None,
+    build: ModelBuild | None = None,
 ) -> Predicate:
     """The certificate's predicate from the pipeline's results: the one place it is written.
 
     ``sequential`` (montecarlo.stop): the stopped run; ``probabilistic`` is then its grid
-    statement (:meth:`certify.sequential.SequentialBound.grid_bound`)."""
+    statement (:meth:`certify.sequential.SequentialBound.grid_bound`). ``build``: how the
+    model's rows were chosen (fit subset, reduction; certify.subsets)."""
     params = controller.params
+    learned = any(r.noise_fitted for r in fit)
     return Predicate(
-        gp=_gp(problem, fit, sigma_bar),
+        gp=_gp(problem, fit, sigma_bar, build),
         probabilistic_bound=_probabilistic(
             problem,
             probabilistic,
@@ -838,7 +954,7 @@ def build_predicate(
         ),
         deterministic_bound=deterministic_section(deterministic),
         controller=controller_section(params),
-        model=model_section(controller.model),  # type: ignore[arg-type]  # a GPModel here
+        model=model_section(controller.model, learned),  # type: ignore[arg-type]  # a GPModel
         validation=validation_section(validation),
         sets=SetsSection(
             state=problem.sets.state.tolist(),
@@ -867,11 +983,43 @@ def gp_model(section: Mapping[str, Any]) -> GPModel:
             X,
             np.asarray(o.y, float),
             Hyperparameters(o.signal_std, tuple(o.lengthscales)),
-            m.noise_std,
+            m.noise_std if o.noise_std is None else o.noise_std,
         )
         for o in m.outputs
     )
     return GPModel(outs)
+
+
+def check_model_rows(predicate: Mapping[str, Any]) -> None:
+    """A reduced dataset (``gp.reduction``): the rows of ``model`` are the ones recorded.
+
+    Recomputes ``rows_sha256`` from ``model.x`` and the outputs' y and compares it, and checks
+    that ``model`` has ``points`` rows and ``indices`` has as many sorted, distinct entries
+    below ``rows_in``. A verifier holding the data can further check
+    ``x[indices] == model.x``. Raises InvalidStatementError on a mismatch."""
+    from certify.subsets import indices_digest, rows_digest
+
+    red = (predicate.get("gp") or {}).get("reduction")
+    if red is None:
+        return
+    model = predicate.get("model") or {}
+    try:
+        x = np.asarray(model["x"], dtype=float)
+        y = np.stack([np.asarray(o["y"], dtype=float) for o in model["outputs"]], axis=1)
+        idx = [int(i) for i in red["indices"]]
+    except (KeyError, TypeError, ValueError) as e:
+        raise InvalidStatementError(f"gp.reduction / model: malformed: {e}") from None
+    if len(x) != red.get("points") or len(idx) != len(x):
+        raise InvalidStatementError("gp.reduction: points does not match the rows of model.x")
+    if idx != sorted(set(idx)) or (idx and not 0 <= idx[0] <= idx[-1] < red.get("rows_in", 0)):
+        raise InvalidStatementError("gp.reduction.indices: must be sorted, distinct rows")
+    if indices_digest(idx) != red.get("indices_sha256"):
+        raise InvalidStatementError("gp.reduction.indices_sha256 does not match its indices")
+    if rows_digest(x, y) != red.get("rows_sha256"):
+        raise InvalidStatementError(
+            "gp.reduction.rows_sha256 does not match the rows of model: the model is not "
+            "conditioned on the recorded rows"
+        )
 
 
 def _vector(d: Mapping[str, Any], key: str, n: int | None) -> np.ndarray:
@@ -961,6 +1109,7 @@ def controller_from_predicate(predicate: Mapping[str, Any]) -> Controller:
     for key in ("model", "controller"):
         if key not in predicate:
             raise InvalidStatementError(f"{key}: the predicate has no `{key}` section")
+    check_model_rows(predicate)
     model = gp_model(predicate["model"])
     params = funnel_parameters(predicate["controller"])
     if model.n != params.n:

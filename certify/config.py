@@ -23,7 +23,13 @@ class Settings(BaseSettings):
     workers: int = Field(1, ge=1, description="concurrent certification jobs")
     n_jobs: int | None = Field(None, description="Monte-Carlo worker processes per job")
     # Size limits of one certification; the library gets them as a plain Limits value.
-    max_points: int = Field(Limits.max_points, gt=0, description="largest number N of data points")
+    max_points: int = Field(Limits.max_points, gt=0, description="largest number N of data rows")
+    max_model_points: int = Field(
+        Limits.max_model_points,
+        gt=0,
+        description="most rows a GP is fitted on (gp.fit_points) or conditioned on "
+        "(data.max_points)",
+    )
     max_dimension: int = Field(Limits.max_dimension, gt=0, description="largest state dimension n")
     max_inputs: int = Field(Limits.max_inputs, gt=0, description="largest input dimension m")
     max_realizations: int = Field(Limits.max_realizations, gt=0, description="most draws")
@@ -37,6 +43,7 @@ class Settings(BaseSettings):
         """The size limits as the plain value :func:`certify.spec.parse_spec` takes."""
         return Limits(
             max_points=self.max_points,
+            max_model_points=self.max_model_points,
             max_dimension=self.max_dimension,
             max_inputs=self.max_inputs,
             max_realizations=self.max_realizations,

@@ -18,13 +18,15 @@ from certify.gp import FitReport
 __all__ = ["convergence_warnings", "warn_all"]
 
 
-def _parameter(j: int) -> str:
-    return "signal_std" if j == 0 else f"lengthscales[{j - 1}]"
+def _parameter(j: int, n: int) -> str:
+    if j == 0:
+        return "signal_std"
+    return f"lengthscales[{j - 1}]" if j <= n else "noise_std (learned, ratio to signal_std)"
 
 
 def fit_warnings(i: int, r: FitReport) -> list[str]:
     """Warnings for output i's fit: L-BFGS-B did not converge; parameters at their bounds."""
-    if not r.fitted:
+    if not (r.fitted or r.noise_fitted):
         return []
     out = []
     if not r.converged:
@@ -33,7 +35,8 @@ def fit_warnings(i: int, r: FitReport) -> list[str]:
             "hyperparameters may not maximise the likelihood: raise gp.restarts or give "
             "gp.hyperparameters"
         )
-    at = [_parameter(j) for j, flag in enumerate(r.at_bound) if flag]
+    n = len(r.hyper.lengthscales)
+    at = [_parameter(j, n) for j, flag in enumerate(r.at_bound) if flag]
     if at:
         out.append(
             f"gp output {i}: {', '.join(at)} ended close to the bound of its search range; "

@@ -17,8 +17,9 @@ from certify.bounds import DeterministicBound, SigmaBar, deterministic_bound, si
 from certify.certificate import build_predicate
 from certify.diagnostics import convergence_warnings, warn_all
 from certify.errors import InfeasibleError
-from certify.gp import FitReport, GPModel, fit_model_with_reports
+from certify.gp import FitReport, GPModel
 from certify.spec import BandBound, Limits, ProbabilityBound, Problem, parse_spec
+from certify.subsets import ModelBuild, build_model
 
 if TYPE_CHECKING:
     from certify.boxstatement import BoxStatement
@@ -84,6 +85,8 @@ class CertificationResult:
     box: BoxBound | None = None
     #: With montecarlo.stop: the stopped run and its decision (None for a fixed-size run).
     sequential: SequentialBound | None = None
+    #: How the model's rows were chosen (fit subset, reduction: certify.subsets).
+    build: ModelBuild | None = None
 
     @property
     def predicate(self) -> dict[str, Any]:
@@ -248,15 +251,19 @@ def certify(
     lap("validate")
 
     report("fit", 0, problem.n)
-    model, fit = fit_model_with_reports(
+    built = build_model(
         problem.data.x,
         problem.data.y,
-        problem.noise_std,
+        None if problem.noise_std == "fit" else problem.noise_std,
         problem.gp.hyperparameters,
         restarts=problem.gp.restarts,
         seed=problem.gp.seed,
         box_width=sets.state[:, 1] - sets.state[:, 0],
+        fit_points=problem.gp.fit_points,
+        max_points=problem.data.max_points,
+        cancel=cancel,
     )
+    model, fit = built.model, built.reports
     lap("fit")
     report("sigma_bar", 0, problem.n)
     sb = sigma_bars(model, sets.state)
@@ -327,6 +334,7 @@ def certify(
         controller=controller,
         validation=validation,
         sequential=seq,
+        build=built,
     )
     statement = attest.build_statement(
         data=problem.data.source, spec=problem.spec, predicate=predicate.to_json()
@@ -349,6 +357,7 @@ def certify(
         warnings=notes,
         box=kr,
         sequential=seq,
+        build=built,
     )
 
 

@@ -14,7 +14,7 @@ import io
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
@@ -26,6 +26,7 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
+    Strict,
     ValidationError,
     field_validator,
     model_validator,
@@ -80,6 +81,10 @@ DEFAULT_RESTARTS = 5
 DEFAULT_DECAY = 0.5
 DEFAULT_RHO_INF_FRACTION = 0.5
 DEFAULT_VALIDATION_STARTS = 16
+#: ``gp.fit_points``: the hyperparameters are fitted on at most this many rows (certify.subsets).
+DEFAULT_FIT_POINTS = 1000
+#: ``data.max_points``: the posterior is conditioned on at most this many rows (certify.subsets).
+DEFAULT_MAX_POINTS = 5000
 
 
 @dataclass(frozen=True)
@@ -90,7 +95,9 @@ class Limits:
     etc.); each field's setting is ``CERTIFY_`` + its upper-cased name.
     """
 
-    max_points: int = 5000  # largest number N of data points
+    max_points: int = 20_000  # largest number N of data rows accepted
+    #: most rows a GP is fitted on (gp.fit_points) or conditioned on (data.max_points)
+    max_model_points: int = 5000
     max_dimension: int = 6  # largest state dimension n
     max_inputs: int = 12  # largest input dimension m
     max_realizations: int = 10_000_000  # most Monte-Carlo draws
@@ -133,6 +140,27 @@ Finite = Annotated[float, NoBool, Field(allow_inf_nan=False)]
 Positive = Annotated[float, NoBool, Field(gt=0, allow_inf_nan=False)]
 #: Seeds must survive canonical JSON (RFC 8785: integers up to 2⁵³ − 1) in the certificate.
 Seed = Annotated[int, NoBool, Field(ge=0, le=2**53 - 1)]
+#: A count that is an integer in the JSON itself: no "2000", no 2000.0, no true.
+Count = Annotated[int, Strict(), Field(ge=1)]
+
+
+def _noise_std(v: Any) -> Any:
+    """``noise_std``: a positive finite number, or exactly the string "fit"; nothing coerced."""
+    if isinstance(v, str):
+        if v == "fit":
+            return v
+        raise ValueError('give a positive number, or the string "fit" to learn it per output')
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError('give a positive number, or the string "fit" to learn it per output')
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError('must be a positive finite number (or "fit" to learn it per output)')
+    return float(v)
+
+
+NoiseStd = Annotated[
+    Annotated[float, Field(gt=0, allow_inf_nan=False)] | Literal["fit"],
+    BeforeValidator(_noise_std),
+]
 
 
 class _Model(BaseModel):
@@ -147,6 +175,11 @@ class DataSpec(_Model):
     csv: str | None = Field(
         None,
         description="CSV text with a header: x1..xn then y1..yn, or xdot1..xdotn and u1..um",
+    )
+    max_points: Count = Field(
+        DEFAULT_MAX_POINTS,
+        description="the posterior is conditioned on at most this many rows: more are reduced "
+        "by greedy maximum posterior variance (seeded by gp.seed)",
     )
 
     @model_validator(mode="after")
@@ -184,7 +217,16 @@ class HyperSpec(_Model):
 class GPSpec(_Model):
     hyperparameters: list[HyperSpec] | None = None
     restarts: int = Field(DEFAULT_RESTARTS, ge=0)
-    seed: Seed = Field(0, description="seed of the random restarts (independent of montecarlo)")
+    seed: Seed = Field(
+        0,
+        description="seed of the random restarts, the fit subset and the data reduction "
+        "(independent of montecarlo)",
+    )
+    fit_points: Count = Field(
+        DEFAULT_FIT_POINTS,
+        description="the hyperparameters are fitted on at most this many rows (a seeded "
+        "maximin subset); the posterior uses every row",
+    )
 
 
 class BoundSpec(_Model):
@@ -244,7 +286,9 @@ class Spec(_Model):
     version: Literal[1]
     data: DataSpec
     system: SystemSpec = SystemSpec()
-    noise_std: Positive
+    noise_std: NoiseStd = Field(
+        description='measurement noise std of y, or "fit" to learn it per output'
+    )
     sets: SetsSpec
     gp: GPSpec = GPSpec()
     bound: BoundSpec
@@ -273,6 +317,8 @@ class DataSection:
     x: Array
     y: Array
     source: Mapping[str, Any]
+    #: ``data.max_points``: the posterior is conditioned on at most this many rows
+    max_points: int = DEFAULT_MAX_POINTS
 
 
 @dataclass(frozen=True, eq=False)
@@ -293,11 +339,13 @@ class SetsSection:
 
 @dataclass(frozen=True)
 class GPSection:
-    """``gp``: given hyperparameters (None = fit), restarts of the fit and their seed."""
+    """``gp``: given hyperparameters (None = fit), restarts of the fit and their seed, and the
+    most rows the fit uses."""
 
     hyperparameters: tuple[Hyperparameters, ...] | None
     restarts: int
     seed: int
+    fit_points: int = DEFAULT_FIT_POINTS
 
 
 @dataclass(frozen=True)
@@ -372,7 +420,8 @@ class Problem:
     spec: Mapping[str, Any]
     data: DataSection
     system: SystemSection
-    noise_std: float
+    #: the given σ_f, or "fit": learned per output
+    noise_std: float | Literal["fit"]
     sets: SetsSection
     gp: GPSection
     bound: Bound
@@ -563,7 +612,21 @@ def _limit_rules(spec: Spec, n: int, N: int, m: int, grid: tuple[int, ...]) -> l
     """Every size limit of a spec, as data: (field, size, limit, fix)."""
     return [
         LimitRule("data.x", "dimension n", n, "max_dimension", "reduce the state dimension"),
-        LimitRule("data.x", "N (data points)", N, "max_points", "subsample the data"),
+        LimitRule("data.x", "N (data rows)", N, "max_points", "subsample the data"),
+        LimitRule(
+            "data.max_points",
+            "rows the posterior is conditioned on, min(N, data.max_points)",
+            min(N, spec.data.max_points),
+            "max_model_points",
+            "set a smaller data.max_points",
+        ),
+        LimitRule(
+            "gp.fit_points",
+            "rows the fit uses, min(N, gp.fit_points)",
+            min(N, spec.gp.fit_points),
+            "max_model_points",
+            "set a smaller gp.fit_points",
+        ),
         LimitRule("system.g", "m (inputs)", m, "max_inputs", "use fewer inputs"),
         LimitRule("gp.restarts", "restarts", spec.gp.restarts, "max_restarts", "use fewer"),
         LimitRule(
@@ -691,7 +754,7 @@ def _sets(sets: SetsSpec, x: Array, problems: list[FieldProblem]) -> SetsSection
 def _gp(gp: GPSpec, n: int, problems: list[FieldProblem]) -> GPSection:
     """Given hyperparameters: one entry per output, each with n lengthscales."""
     if gp.hyperparameters is None:
-        return GPSection(None, gp.restarts, gp.seed)
+        return GPSection(None, gp.restarts, gp.seed, gp.fit_points)
     found = [_length("gp.hyperparameters", len(gp.hyperparameters), n, "entries (one per output)")]
     if found[0] is None:
         found = [
@@ -705,7 +768,7 @@ def _gp(gp: GPSpec, n: int, problems: list[FieldProblem]) -> GPSection:
         hypers = tuple(
             Hyperparameters(h.signal_std, tuple(h.lengthscales)) for h in gp.hyperparameters
         )
-    return GPSection(hypers, gp.restarts, gp.seed)
+    return GPSection(hypers, gp.restarts, gp.seed, gp.fit_points)
 
 
 def _bound(bound: BoundSpec, n: int, problems: list[FieldProblem]) -> Bound:
@@ -793,7 +856,9 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
     N, n = x.shape
     problems: list[FieldProblem] = []
     system = _system(spec.system, n, problems)
-    data = _data(arrays, x, system.g, obj["data"], problems)
+    data = replace(
+        _data(arrays, x, system.g, obj["data"], problems), max_points=spec.data.max_points
+    )
     sets = _sets(spec.sets, x, problems)
     gp = _gp(spec.gp, n, problems)
     bound = _bound(spec.bound, n, problems)

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"errors", "arrays", "stats", "gaussian"}),
     frozenset({"canonical", "grid", "gp", "keys", "funnel", "systems", "confseq"}),
-    frozenset({"spec", "montecarlo", "simulate", "attest", "fieldlaw"}),
+    frozenset({"spec", "montecarlo", "simulate", "attest", "fieldlaw", "subsets"}),
     frozenset({"bounds", "config", "plots", "daskrun", "sdk_core", "kacrice", "sequential"}),
     frozenset({"boxstatement"}),
     frozenset({"certificate", "diagnostics", "_client_async", "_client_sync"}),

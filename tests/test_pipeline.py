@@ -157,7 +157,7 @@ def test_infeasible_funnel_is_refused_before_any_work(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("fitted before the funnel was checked")
 
-    monkeypatch.setattr("certify.pipeline.fit_model_with_reports", boom)
+    monkeypatch.setattr("certify.pipeline.build_model", boom)
     s = spec(bound={"beta": [3.0, 3.0]})
     s["sets"]["state"] = [[-3.0, 3.0], [-3.0, 3.0]]
     s["data"]["x"] = [[min(max(v, -3.0), 3.0) for v in row] for row in s["data"]["x"]]

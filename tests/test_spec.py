@@ -178,7 +178,7 @@ def test_limits_are_settings(monkeypatch):
     assert "montecarlo.grid" in fields_of(base(), Limits(max_grid_points=10_000))
     assert "data.x" in fields_of(base(), Limits(max_dimension=1))
     monkeypatch.setenv("CERTIFY_MAX_POINTS", "2")
-    assert Limits().max_points == 5000  # the library reads no environment
+    assert Limits().max_points == 20_000  # the library reads no environment
     parse_spec(base())
     assert Settings().limits() == Limits(max_points=2)
     assert "data.x" in fields_of(base(), Settings().limits())

@@ -225,6 +225,17 @@ class FactorSection(Section):
     sigma_rel_diff_vs_model: float
     dtype: str
     seconds: float
+    prior_rank: int | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="precision extended_low_rank: rank of the long-double factor of the prior "
+        "kernel on data and grid",
+    )
+    prior_residual: float | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="precision extended_low_rank: its largest residual variance / s^2",
+    )
 
 
 class SamplerSection(Section):
@@ -571,6 +582,8 @@ def _factor(f: FactorInfo) -> FactorSection:
         sigma_rel_diff_vs_model=f.sigma_rel_diff_vs_model,
         dtype=f.dtype,
         seconds=f.seconds,
+        prior_rank=f.prior_rank,
+        prior_residual=f.prior_residual,
     )
 
 

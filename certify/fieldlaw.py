@@ -41,8 +41,11 @@ from certify.gp import GPPosterior
 Array = NDArray[np.float64]
 LD = np.longdouble
 HAS_EXTENDED = bool(np.finfo(LD).eps < np.finfo(np.float64).eps)
-#: Points per block (at most BLOCK·m·N long doubles live at once).
+#: Points per block (at most BLOCK·m·N long doubles live at once) ...
 BLOCK = 1024
+#: ... and at most this many long doubles per (block, m, N) array, so memory stays bounded at
+#: large N (2²² values = 64 MiB; the blocks only change scheduling, never a value).
+BLOCK_VALUES = 2**22
 #: Extended precision while P·m·N² (long-double multiply-adds) stays below this.
 EXTENDED_WORK_LIMIT = 4e10
 
@@ -154,8 +157,9 @@ def posterior_covariance(
     solver = _Solver(post, extended)
     prior = prior_covariance(post.hyper.signal_std, post.hyper.lengthscales)
     out = np.empty((len(points), m, m), dtype=LD)
-    for a in range(0, len(points), BLOCK):
-        P = np.asarray(points[a : a + BLOCK], dtype=LD)
+    block = max(1, min(BLOCK, BLOCK_VALUES // (m * N)))
+    for a in range(0, len(points), block):
+        P = np.asarray(points[a : a + block], dtype=LD)
         D = kernel_derivatives(P, solver.X, post)  # (b, m, N)
         b = len(P)
         V = solver.solve(D.reshape(b * m, N).T).T.reshape(b, m, N)  # K_y⁻¹ D_b

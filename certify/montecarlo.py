@@ -14,7 +14,19 @@ from the posterior covariance ``k(x, x') − k̄ᵀ (K + σ_f² I)⁻¹ k̄'`` e
 precision (the subtraction cancels s² against a posterior variance up to 10¹⁰ times smaller:
 in float64 the correlation is only good to ~10⁻⁵ for the paper's hyperparameters), or in
 float64 from the model's Cholesky factor when that is unavailable or too costly; the
-precision used is recorded.
+precision used is recorded (``FactorInfo.precision``, the certificate's sampler factors).
+
+Large N. The direct extended path costs M·N² long-double operations (the refinement residual
+of ``K_y⁻¹ k(X, P)``); beyond ``EXTENDED_WORK_LIMIT`` the ``extended_low_rank`` path is used:
+the prior kernel on data ∪ grid is numerically low-rank for the SE kernel, so a long-double
+pivoted Cholesky ``k ≈ Φ Φᵀ`` (rank r, every residual variance ≤ ``PRIOR_TOLERANCE``·s²)
+gives, by the weight-space form of the same posterior (R&W eq. 2.11 with Woodbury),
+``C = σ² W Wᵀ`` with ``W = Φ_P L_A⁻ᵀ``, ``L_A L_Aᵀ = σ² I_r + Φ_Xᵀ Φ_X`` (σ² = σ_f² + jitter):
+sums of squares, no cancellation, in (N + M)·r² long-double operations. The prior factor's
+residual variance at each grid point is added to that point's variance. Where r would exceed
+``PRIOR_MAX_RANK`` (very short lengthscales) the float64 path is used. The error of each path
+against a 128-bit ball-arithmetic (python-flint) and a refined long-double reference is
+printed by ``benchmarks/large_data.py``.
 
 Residual. Each realization is ``g = F z + sqrt(d) ∘ e`` with z, e standard normal: the residual
 field (covariance ``E = R − F Fᵀ``) is replaced by an independent per-point term of the same
@@ -78,6 +90,10 @@ TAIL_CUT = 6.0
 REFINEMENT_STEPS = 1
 #: Extended precision is used while M·N² (long-double multiply-adds) stays below this.
 EXTENDED_WORK_LIMIT = 2e9
+#: Residual variance (relative to s²) of the long-double prior factor of the low-rank path.
+PRIOR_TOLERANCE = 1e-18
+#: Largest rank of that prior factor (beyond it: the float64 path).
+PRIOR_MAX_RANK = 1500
 #: Points per (interleaved) tile whose maxima locate the candidates of the residual step.
 TILE = 16
 #: Below this many flops in the products, n_jobs=None runs in-process (starting workers would
@@ -171,8 +187,11 @@ class _Float64Covariance:
 
     def __init__(self, post: GPPosterior, points: Array):
         self.post, self.P = post, np.asarray(points, dtype=float)
-        Ks = se_ard(post.X, self.P, post.hyper)
-        self.V = scipy.linalg.solve_triangular(post.L, Ks, lower=True)  # R&W Alg. 2.1, line 5
+        self.V = np.empty((len(post.X), len(self.P)))
+        for a in range(0, len(self.P), 2048):  # one (N × 2048) kernel block at a time
+            Ks = se_ard(post.X, self.P[a : a + 2048], post.hyper)
+            # R&W Alg. 2.1, line 5
+            self.V[:, a : a + 2048] = scipy.linalg.solve_triangular(post.L, Ks, lower=True)
         self.s2 = post.hyper.signal_std**2
         self.var = self.s2 - np.sum(self.V * self.V, axis=0)
 
@@ -181,15 +200,122 @@ class _Float64Covariance:
         return se_ard(self.P, self.P[p : p + 1], self.post.hyper)[:, 0] - self.V.T @ self.V[:, p]
 
 
+def _cholesky_ld(A: NDArray[np.longdouble]) -> NDArray[np.longdouble]:
+    """Lower Cholesky factor of a positive definite matrix, in long double (column by column)."""
+    r = len(A)
+    L = np.zeros_like(A)
+    for j in range(r):
+        d = A[j, j] - np.dot(L[j, :j], L[j, :j])
+        if not d > 0:
+            raise ModelError("the low-rank posterior system is not positive definite")
+        L[j, j] = np.sqrt(d)
+        L[j + 1 :, j] = (A[j + 1 :, j] - np.dot(L[j + 1 :, :j], L[j, :j])) / L[j, j]
+    return L
+
+
+def _solve_lower_transposed(H: NDArray[np.longdouble], L: NDArray[np.longdouble]):
+    """W with W Lᵀ = H (forward substitution over the columns), in long double."""
+    W = np.empty_like(H)
+    for j in range(L.shape[0]):
+        W[:, j] = (H[:, j] - np.dot(W[:, :j], L[j, :j])) / L[j, j]
+    return W
+
+
+def prior_factor_ld(
+    Ul: NDArray[np.longdouble], s2: np.longdouble, tolerance: float, max_rank: int
+) -> tuple[NDArray[np.longdouble], NDArray[np.longdouble]] | None:
+    """Pivoted Cholesky ``k(U, U) ≈ Φ Φᵀ`` of the SE kernel on points ``Ul`` (already divided by
+    the lengthscales) in long double, until every residual variance is ≤ tolerance·s².
+
+    Returns (Φ, residual variances), or None when that needs more than ``max_rank`` columns.
+    """
+    T = len(Ul)
+    d = np.full(T, s2, dtype=LD)
+    F = np.empty((T, min(max_rank, 128)), dtype=LD)
+    k, stop = 0, LD(tolerance) * s2
+    while True:
+        p = int(np.argmax(d))
+        if d[p] <= stop:
+            return F[:, :k], np.maximum(d, LD(0))
+        if k == max_rank:
+            return None
+        if k == F.shape[1]:
+            F = np.concatenate([F, np.empty((T, min(max_rank, 2 * k) - k), dtype=LD)], axis=1)
+        D = Ul - Ul[p]
+        col = s2 * np.exp(-0.5 * np.einsum("ij,ij->i", D, D))
+        f = (col - np.dot(F[:, :k], F[p, :k])) / np.sqrt(d[p])
+        F[:, k] = f
+        d -= f * f
+        d[p] = 0
+        k += 1
+
+
+class _LowRankExtendedCovariance:
+    """Posterior variance and covariance columns from a long-double low-rank prior factor.
+
+    ``C = σ² W Wᵀ + diag(e_P)``, ``W = Φ_P L_A⁻ᵀ``, ``L_A L_Aᵀ = σ² I + Φ_Xᵀ Φ_X``; e_P the
+    prior factor's residual variances at the points (module docstring, "Large N")."""
+
+    precision = "extended_low_rank"
+
+    def __init__(self, post: GPPosterior, points: Array, Phi, residual):
+        N = len(post.X)
+        self.s2 = LD(post.hyper.signal_std) ** 2
+        self.rank = Phi.shape[1]
+        sig2 = LD(post.noise_std**2 + post.jitter)
+        G, H = Phi[:N], Phi[N:]
+        A = sig2 * np.eye(self.rank, dtype=LD) + np.dot(G.T, G)
+        self.W = _solve_lower_transposed(H, _cholesky_ld(A))  # (M, r)
+        self.sig2 = sig2
+        self.e = residual[N:]
+        self.max_prior_residual = float(residual.max(initial=LD(0)) / self.s2)
+        self.var = sig2 * np.einsum("mr,mr->m", self.W, self.W) + self.e
+
+    @classmethod
+    def build(cls, post: GPPosterior, points: Array) -> _LowRankExtendedCovariance | None:
+        l = np.asarray(post.hyper.lengthscales, dtype=LD)
+        U = np.concatenate([np.asarray(post.X, dtype=LD), np.asarray(points, dtype=LD)]) / l
+        s2 = LD(post.hyper.signal_std) ** 2
+        factor = prior_factor_ld(U, s2, PRIOR_TOLERANCE, PRIOR_MAX_RANK)
+        return None if factor is None else cls(post, points, *factor)
+
+    def column(self, p: int) -> NDArray[np.longdouble]:
+        c = self.sig2 * np.dot(self.W, self.W[p])
+        c[p] += self.e[p]
+        return c
+
+
+PRECISIONS = ("auto", "extended", "extended_low_rank", "float64")
+
+
 def _covariance(post: GPPosterior, points: Array, precision: str):
-    if precision not in ("auto", "extended", "float64"):
-        raise ValueError("precision must be 'auto', 'extended' or 'float64'")
+    """The covariance source: ``extended`` while M·N² ≤ EXTENDED_WORK_LIMIT, then
+    ``extended_low_rank`` while its prior factor's rank ≤ PRIOR_MAX_RANK, then float64."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}")
     work = len(points) * len(post.X) ** 2
     if precision == "extended" or (
         precision == "auto" and HAS_EXTENDED and work <= EXTENDED_WORK_LIMIT
     ):
         return _ExtendedCovariance(post, points)
+    if precision == "extended_low_rank" or (precision == "auto" and HAS_EXTENDED):
+        low = _LowRankExtendedCovariance.build(post, points)
+        if low is not None:
+            return low
+        if precision == "extended_low_rank":
+            raise ModelError(
+                f"the prior kernel needs more than {PRIOR_MAX_RANK} long-double factor columns"
+            )
     return _Float64Covariance(post, points)
+
+
+def _rounding(cov: Any) -> float:
+    """Relative rounding level of the covariance entries of a source (units of s²)."""
+    if cov.precision == "extended":
+        return float(np.finfo(LD).eps)
+    if cov.precision == "extended_low_rank":
+        return float(np.finfo(LD).eps) + PRIOR_TOLERANCE
+    return float(np.finfo(float).eps)
 
 
 # --------------------------------------------------------------------------------------------
@@ -244,6 +370,10 @@ class FactorInfo:
     sigma_rel_diff_vs_model: float
     dtype: str
     seconds: float
+    #: ``extended_low_rank``: rank of the long-double prior factor and its largest residual
+    #: variance relative to s² (None for the other precisions).
+    prior_rank: int | None = None
+    prior_residual: float | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -299,7 +429,7 @@ def factor_correlation(
         )
     sigma_ld = np.sqrt(var)
     sigma = sigma_ld.astype(float)
-    eps = float(np.finfo(LD).eps) if cov.precision == "extended" else float(np.finfo(float).eps)
+    eps = _rounding(cov)
     # rounding level of a correlation entry: eps·s² over the smallest posterior variance
     floor = 8.0 * eps * float(cov.s2) / float(var.min())
     tol = max(float(tolerance), floor)
@@ -322,7 +452,14 @@ def factor_correlation(
         output=output,
         method=(
             "pivoted Cholesky of the posterior correlation R = D^-1/2 C D^-1/2 on the grid, "
-            f"columns from the posterior covariance in {cov.precision} precision, stopped when "
+            f"columns from the posterior covariance in {cov.precision} precision"
+            + (
+                " (C = sigma^2 W W^T from a long-double low-rank factor of the prior kernel on "
+                "data and grid, see prior_rank)"
+                if cov.precision == "extended_low_rank"
+                else ""
+            )
+            + ", stopped when "
             "every residual variance is <= tolerance; the residual variances are carried as "
             "independent N(0, d_j) terms so every marginal is exactly N(0, 1)"
         ),
@@ -338,6 +475,8 @@ def factor_correlation(
         sigma_rel_diff_vs_model=rel,
         dtype="float64",
         seconds=time.perf_counter() - t0,
+        prior_rank=getattr(cov, "rank", None),
+        prior_residual=getattr(cov, "max_prior_residual", None),
     )
     return CorrelationFactor(F, residual, sigma, info)
 

@@ -16,7 +16,10 @@ Two rules, both seeded and deterministic (same rows, same seed → same choice):
   t rows). ``K_sel`` is one kernel for all outputs: unit signal, per axis the smallest fitted
   lengthscale over the outputs, and ρ the smallest fitted noise-to-signal ratio σ_f / s over
   the outputs (the output that needs the data most decides). Ties are broken by a seeded
-  random permutation of the rows. Cost O(N k²) time, O(N k) memory.
+  random permutation of the rows. Because K_sel is numerically low-rank for the SE kernel,
+  the greedy runs on its pivoted Cholesky G Gᵀ (residual ≤ max(10⁻³ ρ², 10⁻¹²), so the
+  variances it compares are exact to that) in O(N k r) time and O(N r) memory when the rank
+  r ≤ k / 4, else on the columns of K_sel + ρ² I in O(N k²) time and O(N k) memory.
 
 The certificate records each rule, the rows chosen (sorted indices into the data as given)
 and digests: ``indices_sha256`` of the canonical JSON of the sorted index list and, for the
@@ -136,27 +139,9 @@ def selection_kernel(reports: Sequence[FitReport]) -> tuple[tuple[float, ...], f
     return tuple(float(v) for v in ls), float(rho)
 
 
-def greedy_variance_order(
-    X: Array,
-    k: int,
-    lengthscales: Sequence[float],
-    noise_ratio: float,
-    seed: int,
-    *,
-    cancel: Cancel | None = None,
-) -> tuple[list[int], float]:
-    """Pivot order (rows of X, in the order chosen) of the pivoted Cholesky of K_sel + ρ² I,
-    and the largest posterior variance left at an unchosen row (0 if every row is chosen).
-
-    Works on the rows in the seeded permutation order, so ``argmax`` (first maximum) breaks
-    ties by that permutation.
-    """
-    X = np.asarray(X, dtype=float)
-    N = len(X)
-    k = min(int(k), N)
-    perm = np.random.default_rng(seed).permutation(N)
-    Z = X[perm] / np.asarray(lengthscales, dtype=float)
-    rho2 = float(noise_ratio) ** 2
+def _order_exact(Z: Array, k: int, rho2: float, cancel: Cancel | None) -> tuple[list[int], float]:
+    """Pivoted Cholesky of K_sel + ρ² I (columns on demand): O(N k²) time, O(N k) memory."""
+    N = len(Z)
     d = np.full(N, 1.0 + rho2)  # residual diagonal of K_sel + ρ² I
     F = np.empty((k, N))
     chosen: list[int] = []
@@ -171,7 +156,101 @@ def greedy_variance_order(
         d[p] = -np.inf
         chosen.append(p)
     left = d[np.isfinite(d)]
-    worst = float(max(left.max() - rho2, 0.0)) if left.size else 0.0
+    return chosen, float(max(left.max() - rho2, 0.0)) if left.size else 0.0
+
+
+def prior_factor(
+    Z: Array, tolerance: float, max_rank: int, cancel: Cancel | None = None
+) -> tuple[Array, Array] | None:
+    """Pivoted Cholesky ``K_sel ≈ G Gᵀ`` (unit-signal SE kernel on the scaled rows ``Z``) until
+    every residual variance is ≤ ``tolerance``: (G (N, r), residuals), or None past max_rank."""
+    N = len(Z)
+    d = np.ones(N)
+    G = np.empty((N, min(max_rank, 64)))
+    k = 0
+    while True:
+        _poll(cancel, k, "the data reduction")
+        p = int(np.argmax(d))
+        if d[p] <= tolerance:
+            return G[:, :k], np.maximum(d, 0.0)
+        if k == max_rank:
+            return None
+        if k == G.shape[1]:
+            G = np.concatenate([G, np.empty((N, min(max_rank, 2 * k) - k))], axis=1)
+        col = np.exp(-0.5 * np.sum((Z - Z[p]) ** 2, axis=1))
+        f = (col - G[:, :k] @ G[p, :k]) / math.sqrt(d[p])
+        G[:, k] = f
+        d -= f * f
+        d[p] = 0.0
+        k += 1
+
+
+def _order_low_rank(
+    G: Array, k: int, rho2: float, cancel: Cancel | None
+) -> tuple[list[int], float]:
+    """The same greedy for the kernel G Gᵀ (+ the residuals e, never reduced), in weight space:
+    v_j = ρ² g_jᵀ B g_j + e_j, B = (ρ² I + Σ_chosen g gᵀ)⁻¹ updated by Sherman–Morrison, so
+    v_j ← v_j − ρ² (g_jᵀ u)² / (1 + g_pᵀ u), u = B g_p. O(N r) per step."""
+    r = G.shape[1]
+    B = np.eye(r) / rho2
+    # the prior variance ‖g_j‖² + e_j is 1 (unit signal): exactly 1, so ties stay ties
+    v = np.ones(len(G))
+    chosen: list[int] = []
+    for t in range(k):
+        _poll(cancel, t, "the data reduction")
+        p = int(np.argmax(v))
+        u = B @ G[p]
+        c = 1.0 + G[p] @ u
+        w = G @ u
+        v -= rho2 * w * w / c  # chosen rows stay −inf
+        B -= np.outer(u, u) / c
+        v[p] = -np.inf
+        chosen.append(p)
+    left = v[np.isfinite(v)]
+    return chosen, float(max(left.max(), 0.0)) if left.size else 0.0
+
+
+#: Residual variance of the selection kernel's low-rank factor, relative to ρ² (floored at
+#: SELECT_TOLERANCE_FLOOR, float64's reach): the greedy's variances are exact to that.
+SELECT_TOLERANCE = 1e-3
+SELECT_TOLERANCE_FLOOR = 1e-12
+
+
+def greedy_variance_order(
+    X: Array,
+    k: int,
+    lengthscales: Sequence[float],
+    noise_ratio: float,
+    seed: int,
+    *,
+    cancel: Cancel | None = None,
+    method: str = "auto",
+) -> tuple[list[int], float]:
+    """Pivot order (rows of X, in the order chosen) of the pivoted Cholesky of K_sel + ρ² I,
+    and the largest posterior variance left at an unchosen row (0 if every row is chosen).
+
+    Works on the rows in the seeded permutation order, so ``argmax`` (first maximum) breaks
+    ties by that permutation. ``method``: "exact" (columns of K_sel on demand, O(N k²)), or
+    "low_rank": K_sel is numerically low-rank for the SE kernel, so with its pivoted Cholesky
+    G Gᵀ (residual ≤ max(10⁻³ ρ², 10⁻¹²)) the same greedy runs in O(N k r); "auto" takes
+    low_rank when r ≤ k / 4 and exact otherwise.
+    """
+    X = np.asarray(X, dtype=float)
+    N = len(X)
+    k = min(int(k), N)
+    if method not in ("auto", "exact", "low_rank"):
+        raise ValueError("method must be 'auto', 'exact' or 'low_rank'")
+    perm = np.random.default_rng(seed).permutation(N)
+    Z = X[perm] / np.asarray(lengthscales, dtype=float)
+    rho2 = float(noise_ratio) ** 2
+    factor = None
+    if method != "exact":
+        tol = max(SELECT_TOLERANCE * rho2, SELECT_TOLERANCE_FLOOR)
+        factor = prior_factor(Z, tol, N if method == "low_rank" else k // 4, cancel)
+    if factor is None:
+        chosen, worst = _order_exact(Z, k, rho2, cancel)
+    else:
+        chosen, worst = _order_low_rank(factor[0], k, rho2, cancel)
     return [int(perm[p]) for p in chosen], worst
 
 

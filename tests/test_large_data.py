@@ -19,6 +19,7 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
 from certify import attest, certificate, gp, subsets
+from certify import montecarlo as mc
 from certify.errors import CanceledError, InvalidStatementError, SpecError
 from certify.gp import Hyperparameters
 from certify.keys import generate_private_key
@@ -192,10 +193,12 @@ def dense_greedy(X, k, ls, rho, seed):
 
 def test_pivoted_cholesky_selection_equals_dense_greedy():
     X = np.random.default_rng(4).uniform(-3, 3, (150, 2))
-    for ls, rho in (((1.0, 2.0), 0.05), ((0.5, 0.5), 1e-3)):
-        order, worst = subsets.greedy_variance_order(X, 40, ls, rho, seed=1)
-        assert order == dense_greedy(X, 40, ls, rho, seed=1)
-        assert 0 < worst < 1
+    for ls, rho in (((1.0, 2.0), 0.05), ((0.5, 0.5), 1e-3), ((2.0, 3.0), 1e-4)):
+        want = dense_greedy(X, 40, ls, rho, seed=1)
+        for method in ("exact", "low_rank"):
+            order, worst = subsets.greedy_variance_order(X, 40, ls, rho, seed=1, method=method)
+            assert order == want, (ls, rho, method)
+            assert 0 < worst < 1
     with pytest.raises(CanceledError):
         subsets.greedy_variance_order(X, 100, (1.0, 1.0), 0.1, 0, cancel=lambda: True)
 
@@ -221,6 +224,56 @@ def test_posterior_on_all_rows_after_a_subset_fit_equals_dense_numpy():
         got_mu, got_sd = post.mean_std(Xs)
         np.testing.assert_allclose(got_mu, mu, rtol=1e-7, atol=1e-9 * np.abs(mu).max())
         np.testing.assert_allclose(got_sd**2, var, rtol=1e-5, atol=1e-12 * s**2)
+
+
+# ------------------------------------------------------------------------------ Monte-Carlo factor
+
+
+def long_double_cov(post, P):
+    """Dense reference in long double: K_y, its Cholesky by plain loops, C = k_PP − VᵀV."""
+    LD = np.longdouble
+    l = np.asarray(post.hyper.lengthscales, LD)
+    s2 = LD(post.hyper.signal_std) ** 2
+
+    def k(A, B):
+        D = (np.asarray(A, LD)[:, None, :] - np.asarray(B, LD)[None, :, :]) / l
+        return s2 * np.exp(-np.sum(D * D, axis=-1) / 2)
+
+    N = len(post.X)
+    Ky = k(post.X, post.X) + LD(post.noise_std**2 + post.jitter) * np.eye(N, dtype=LD)
+    L = np.zeros_like(Ky)
+    for j in range(N):
+        L[j, j] = np.sqrt(Ky[j, j] - L[j, :j] @ L[j, :j])
+        L[j + 1 :, j] = (Ky[j + 1 :, j] - L[j + 1 :, :j] @ L[j, :j]) / L[j, j]
+    B = k(post.X, P)
+    V = np.zeros_like(B)
+    for i in range(N):
+        V[i] = (B[i] - L[i, :i] @ V[:i]) / L[i, i]
+    return k(P, P) - V.T @ V
+
+
+def test_low_rank_extended_covariance_is_as_accurate_as_long_double():
+    """The large-N path (long-double low-rank prior factor) against a dense long-double
+    reference, where float64 loses five digits (paper hyperparameters, σ_f = 0.01). The
+    reference's own rounding is eps_LD·cond(K_y) ≈ 3·10⁻⁸ here; benchmarks/large_data.py
+    compares against 128-bit ball arithmetic."""
+    X, Y = noisy(300, 0.01, 8)
+    model = gp.fit_model(X, Y, 0.01, [Hyperparameters(316.0, (2.9, 177.0))] * 2)
+    post = model.outputs[0]
+    P = mc.grid_points(np.array([[-5.0, 5.0], [-5.0, 5.0]]), [9, 9])
+    C = long_double_cov(post, P)
+    var = np.diag(C)
+    low = mc._covariance(post, P, "extended_low_rank")
+    assert low.precision == "extended_low_rank" and 0 < low.rank < 300
+    f64 = mc._Float64Covariance(post, P)
+    err_low = float(np.max(np.abs(low.var - var) / var))
+    err_f64 = float(np.max(np.abs(f64.var - var.astype(float)) / var))
+    assert err_low < 5e-8 and err_f64 > 100 * err_low
+    scale = np.sqrt(np.outer(var, var))
+    for p in (0, 40, 77):
+        assert np.max(np.abs(low.column(p) - C[:, p]) / scale[:, p]) < 5e-8
+    f = mc.factor_correlation(post, P, 1e-8, precision="extended_low_rank")
+    assert f.info.prior_rank == low.rank and f.info.tolerance_reached
 
 
 # ------------------------------------------------------------------------------ certificates

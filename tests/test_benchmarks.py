@@ -26,6 +26,7 @@ EXPECTED = {
     "box_cost.py": "ratio box / grid",
     "report.py": "whole page (render_report)",
     "sequential.py": "(goal <= 1.3)",
+    "large_data.py": "verifies from the certificate alone True",
 }
 
 

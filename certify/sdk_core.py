@@ -32,11 +32,13 @@ from typing import Any, Literal
 
 import httpx
 
-from certify import __version__
+from certify import __version__, jsonio
 from certify.errors import CanceledError, CertifyError, FieldProblem, SpecError
 
 ProgressFn = Callable[[str, int, int], None]
 SpecLike = Mapping[str, Any] | str | Path
+#: A spec's ``data`` object, or a file holding one: ``.csv`` (sent as ``{"csv": text}``) or JSON.
+DataLike = Mapping[str, Any] | str | Path
 
 RETRY_STATUSES = frozenset({429, 500, 502, 503, 504})
 UNAVAILABLE_STATUSES = frozenset({502, 503, 504})
@@ -175,6 +177,37 @@ class Certified:
 
 
 @dataclass(frozen=True)
+class DatasetInfo:
+    """A dataset as ``GET /datasets/{id}`` describes it (``data`` with ``include_data``)."""
+
+    id: str
+    rows: int
+    n: int
+    m: int
+    form: str
+    encoding: str
+    bytes: int
+    created: str
+    data: dict[str, Any] | None = None
+    raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def from_json(cls, body: Mapping[str, Any]) -> DatasetInfo:
+        return cls(
+            id=str(body["id"]),
+            rows=int(body["rows"]),
+            n=int(body["n"]),
+            m=int(body["m"]),
+            form=str(body["form"]),
+            encoding=str(body["encoding"]),
+            bytes=int(body["bytes"]),
+            created=str(body["created"]),
+            data=body.get("data"),
+            raw=dict(body),
+        )
+
+
+@dataclass(frozen=True)
 class VerifyResult:
     valid: bool
     keyid: str | None
@@ -258,12 +291,51 @@ def error_for(response: httpx.Response) -> ServiceError:
     return RequestRejectedError(message, **kw)
 
 
+def json_of(response: httpx.Response) -> Any:
+    """A response's body through the one strict parser (certify.jsonio), as the service reads
+    requests: an envelope or JWKS with a repeated key is refused, never read last-wins."""
+
+    return jsonio.loads(response.content)
+
+
 def load_spec(spec: SpecLike) -> dict[str, Any]:
     if isinstance(spec, str | Path):
         from certify.spec import load_spec_file
 
         return load_spec_file(spec)
     return dict(spec)
+
+
+def load_data(data: DataLike) -> dict[str, Any]:
+    """A data object: a mapping as is; a ``.csv`` file as ``{"csv": text}``; a JSON file's."""
+    if not isinstance(data, str | Path):
+        return dict(data)
+    path = Path(data)
+    text = path.read_text(encoding="utf-8")
+    if path.suffix.lower() == ".csv":
+        return {"csv": text}
+    obj = jsonio.loads(text)  # the one strict parser, as the service reads it
+    if not isinstance(obj, dict):
+        raise SpecError(FieldProblem("data", f"{path.name} must hold a JSON object"))
+    return obj
+
+
+def inline_data(spec: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The spec's data object if it is given inline (None: it refers to a dataset, or the
+    spec has no data object for the service to judge)."""
+    data = spec.get("data")
+    if not isinstance(data, Mapping) or "dataset" in data:
+        return None
+    return dict(data)
+
+
+def refer_to(spec: Mapping[str, Any], dataset_id: str) -> dict[str, Any]:
+    """``spec`` with its data replaced by a reference to the uploaded dataset ``dataset_id``."""
+    return {**spec, "data": {"dataset": dataset_id}}
+
+
+def datasets_params(limit: int, offset: int) -> dict[str, Any]:
+    return {"limit": limit, "offset": offset}
 
 
 def job_id_from_location(location: str) -> str:

@@ -26,6 +26,9 @@ EXPECTED = {
     "box_cost.py": "ratio box / grid",
     "report.py": "whole page (render_report)",
     "sequential.py": "(goal <= 1.3)",
+    "strict_input.py": "ratio strict / stdlib",
+    "datasets.py": "by reference / inline",
+    "derivatives.py": "relative RMS error of the estimated xdot",
     "large_data.py": "verifies from the certificate alone True",
 }
 

@@ -182,6 +182,7 @@ RANGES: tuple[NumberRange, ...] = (
         "give 0 (interpolation) or a penalty in the units of the data",
         zero=True,
     ),
+    _count("data.max_points", 1, "max_model_points", "the posterior costs O(max_points³)"),
     NumberRange(
         "data.derivative.stride",
         1,
@@ -197,6 +198,7 @@ RANGES: tuple[NumberRange, ...] = (
     _scale("gp.hyperparameters[*].signal_std"),
     _scale("gp.hyperparameters[*].lengthscales[*]"),
     _count("gp.restarts", 0, "max_restarts", "each restart is one more L-BFGS-B fit"),
+    _count("gp.fit_points", 1, "max_model_points", "the fit costs O(fit_points³) per step"),
     NumberRange("gp.seed", 0, SAFE_INTEGER, _SEED, "use a smaller seed"),
     _scale("bound.beta[*]"),
     _scale("bound.band[*]", "give the band in the units of the data (> 0)"),

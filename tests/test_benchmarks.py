@@ -30,6 +30,7 @@ EXPECTED = {
     "datasets.py": "by reference / inline",
     "derivatives.py": "relative RMS error of the estimated xdot",
     "cancel_latency.py": "worst case per stage (goal <= 2 s)",
+    "large_data.py": "verifies from the certificate alone True",
 }
 
 

@@ -35,7 +35,7 @@ LAYERS: tuple[frozenset[str], ...] = (
         }
     ),
     frozenset({"spec_ranges"}),
-    frozenset({"spec", "montecarlo", "simulate", "attest", "fieldlaw"}),
+    frozenset({"spec", "montecarlo", "simulate", "attest", "fieldlaw", "subsets"}),
     frozenset({"bounds", "config", "plots", "daskrun", "sdk_core", "kacrice", "sequential"}),
     frozenset({"boxstatement"}),
     frozenset({"certificate", "diagnostics", "_client_async", "_client_sync"}),

@@ -207,7 +207,7 @@ def test_an_unexpected_exception_in_a_stage_is_a_stage_error(monkeypatch) -> Non
     def broken(*args: Any, **kw: Any) -> Any:
         return 1.0 / 0.0
 
-    monkeypatch.setattr(pipeline, "fit_model_with_reports", broken)
+    monkeypatch.setattr(pipeline, "build_model", broken)
     seen: list[str] = []
     with pytest.raises(StageError) as e:
         certify(base(), progress=lambda stage, done, total: seen.append(stage))

@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import multiprocessing
 import os
+import socket
 import tempfile
 import threading
 import time
@@ -93,30 +95,85 @@ def poll_every(poll: Poll | None, every: int) -> Poll | None:
     return throttled
 
 
-#: Per process: whether this process was seen as a child of the given origin pid.
-_CHILD_OF: dict[int, bool] = {}
+@functools.cache
+def _machine() -> str:
+    """This machine and boot: a pid means the same process only where this matches."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id", encoding="ascii") as f:
+            boot = f.read().strip()
+    except OSError:
+        boot = ""
+    return f"{socket.gethostname()} {boot}"
+
+
+def _start_time(pid: int) -> str:
+    """The start time of ``pid`` in clock ticks since boot (/proc, Linux); "" if unknown."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as f:
+            fields = f.read().rpartition(")")[2].split()
+    except OSError:
+        return ""
+    return fields[19] if len(fields) > 19 else ""
+
+
+def _alive(pid: int, start: str) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, owned by someone else
+        pass
+    return not start or _start_time(pid) in ("", start)
+
+
+#: How often an orphan watch looks at the parent's pid.
+ORPHAN_POLL_S = 0.25
+_WATCHED: set[int] = set()
 
 
 @dataclass(frozen=True)
 class RemoteStop:
     """The poll of a task in another process: raises CanceledError once ``flag`` exists.
 
-    ``origin`` is the pid of the process that made it. A task running in a child of that
-    process (a loky worker) that finds itself orphaned — the origin died, e.g. a service worker
-    killed on purpose or with its server — exits at once instead of computing for nobody."""
+    ``origin`` (pid, start time, machine) names the process that made it. A task that finds
+    the origin gone — a service worker killed on purpose or with its server — stops instead of
+    computing for nobody: a loky worker exits at once (also when its origin died while it was
+    still starting up), anything else raises CanceledError. In a direct child of the origin
+    the first poll also starts a thread that ends the process once it is orphaned, even while
+    it waits idle for tasks. A pid on another machine is never judged.
+    """
 
     flag: str
     stage: str
     origin: int = 0
+    origin_start: str = ""
+    machine: str = ""
 
     def __call__(self) -> None:
         if os.path.exists(self.flag):
             raise CanceledError(f"stopped in stage {self.stage} by the calling process", self.stage)
-        if self.origin and self.origin != os.getpid():
-            parent = os.getppid()
-            was_child = _CHILD_OF.setdefault(self.origin, parent == self.origin)
-            if was_child and parent != self.origin:
+        if not self.origin or self.origin == os.getpid() or self.machine != _machine():
+            return
+        if os.getppid() == self.origin:
+            if self.origin not in _WATCHED:
+                _WATCHED.add(self.origin)
+                _exit_with_parent(self.origin)
+            return
+        if not _alive(self.origin, self.origin_start):
+            if multiprocessing.current_process().name.startswith("LokyProcess"):
                 os._exit(1)
+            raise CanceledError(f"stopped in stage {self.stage}: its caller is gone", self.stage)
+
+
+def _exit_with_parent(parent: int) -> None:
+    """A daemon thread that ends this process once ``parent`` is no longer its parent."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(ORPHAN_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="certify-orphan-watch", daemon=True).start()
 
 
 @contextlib.contextmanager
@@ -149,7 +206,8 @@ def relay(poll: Poll | None, stage: str, interval_s: float = 0.05) -> Iterator[P
     watcher = threading.Thread(target=watch, name=f"certify-relay-{stage}", daemon=True)
     watcher.start()
     try:
-        yield RemoteStop(flag, stage, os.getpid())
+        me = os.getpid()
+        yield RemoteStop(flag, stage, me, _start_time(me), _machine())
     except CanceledError:
         done.set()
         watcher.join()

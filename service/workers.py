@@ -9,12 +9,13 @@ outcome, and notices a process that died. Compared with a ``ProcessPoolExecutor`
   :class:`~service.errors.WorkerLostError` naming the reason, and the slot gets a fresh
   process. The other slots go on. The job manager uses this for runs that were told to stop
   (cancel, time limit, lost lease) and did not stop by themselves (see ``service.jobs``).
-- **Workers die with the server.** A worker asks the kernel for SIGKILL when its parent dies
+- **Workers die with the server.** A worker asks the kernel for a signal when its parent dies
   (Linux ``prctl(PR_SET_PDEATHSIG)``; the kernel ties it to the *thread* that started the
   process, which is why the supervisor thread, alive until :meth:`shutdown`, starts them all),
   and a thread of its own checks the parent's pid every half second (other systems, and a
-  second line of defence): once orphaned, it kills its process group. Loky workers poll their
-  parent the same way in every stop poll (``certify.deadline.RemoteStop``).
+  second line of defence): once orphaned, it SIGKILLs its process group — itself and its loky
+  workers, even those still starting up. Loky workers also watch their parent from their first
+  stop poll (``certify.deadline.RemoteStop``).
 - A worker that died by itself (out of memory, a crash) fails its run with a WorkerLostError
   without ``killed``; the slot is restarted, with a back-off if processes keep dying at start.
 """
@@ -54,14 +55,20 @@ MAX_RESTART_DELAY_S = 30.0
 
 
 def die_with_parent(parent: int) -> None:
-    """Make this process exit when ``parent`` is gone: the kernel's parent-death signal
-    (Linux) and a thread that polls ``os.getppid()`` (everywhere). Call it first thing."""
+    """Make this process, and every process of its group, exit when ``parent`` is gone: the
+    kernel's parent-death signal (Linux) and a thread that polls ``os.getppid()``
+    (everywhere). Call it first thing, after making the process a group leader.
+
+    The death signal is SIGUSR1, not SIGKILL: its handler kills the whole group — the loky
+    workers too, which may still be starting up and not yet polling anything — where SIGKILL
+    would end this process alone and leave them computing."""
     if sys.platform.startswith("linux"):
+        signal.signal(signal.SIGUSR1, lambda signum, frame: _end_group())
         with contextlib.suppress(OSError, AttributeError):
             libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+            libc.prctl(PR_SET_PDEATHSIG, signal.SIGUSR1, 0, 0, 0)
     if os.getppid() != parent:  # the parent died before the signal was asked for
-        os._exit(1)
+        _end_group()
     thread = threading.Thread(target=_watch_parent, args=(parent,), name="certify-orphan")
     thread.daemon = True
     thread.start()
@@ -71,10 +78,15 @@ def _watch_parent(parent: int) -> None:
     while True:
         time.sleep(PARENT_POLL_S)
         if os.getppid() != parent:
-            if os.getpgrp() == os.getpid():  # our own group: this process and its loky workers
-                with contextlib.suppress(OSError):
-                    os.killpg(os.getpgrp(), signal.SIGKILL)
-            os._exit(1)
+            _end_group()
+
+
+def _end_group() -> None:
+    """SIGKILL this process's group if it leads one (itself and its loky workers), then exit."""
+    if os.getpgrp() == os.getpid():
+        with contextlib.suppress(OSError):
+            os.killpg(os.getpgrp(), signal.SIGKILL)
+    os._exit(1)
 
 
 def _worker_main(

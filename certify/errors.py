@@ -91,6 +91,12 @@ class BoxBoundError(ModelError):
     degenerate gradient on a face of X); ``montecarlo.domain = "grid"`` still works."""
 
 
+class BoxBoundUnresolvedError(BoxBoundError):
+    """The box lower end would need a finer x-quadrature (or more precision) than the limits
+    allow: the message names the narrowest feature, where it is, and the fixes. Refused rather
+    than signed from a rule that cannot see it (docs/box_bound.md §5)."""
+
+
 class StageError(CertifyError, RuntimeError):
     """A stage of :func:`certify.pipeline.certify` failed on a spec that passed validation.
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
@@ -145,13 +146,53 @@ class _Solver:
         return x
 
 
-def posterior_covariance(
+def _unit_roundoff_gamma(m: int) -> float:
+    """γ_m = m u / (1 − m u) for float64 (Higham, Accuracy and Stability, §3.1)."""
+    u = float(np.finfo(np.float64).eps) / 2
+    return m * u / (1 - m * u)
+
+
+def float64_variance_rounding(
+    post: GPPosterior, k: NDArray[np.longdouble], v: NDArray[np.longdouble]
+) -> Array:
+    """First-order bound of |σ̂² − σ²| for σ̂² = s² − kᵀv̂, v̂ = K_y⁻¹k by the float64 Cholesky
+    factor, at each column of ``k`` (N, P) with its solve ``v`` (N, P).
+
+    The factor and the two triangular solves give (K_y + ΔK) v̂ = k with
+    |ΔK| ≤ γ_{3N+1} |L||Lᵀ| (Higham Thm 10.4), so kᵀv̂ − kᵀv = −vᵀ ΔK v̂ and
+    |kᵀ(v̂ − v)| ≤ γ_{3N+1} ‖ |Lᵀ| |v̂| ‖² (to first order); the dot product adds
+    γ_N |k|ᵀ|v̂| (Higham eq. 3.5) and the subtraction u s².
+    """
+    N = len(post.X)
+    kf, vf = np.asarray(k, dtype=np.float64), np.asarray(v, dtype=np.float64)
+    LtV = np.abs(post.L).T @ np.abs(vf)  # (N, P)
+    s2 = float(post.hyper.signal_std) ** 2
+    return (
+        _unit_roundoff_gamma(3 * N + 1) * np.sum(LtV * LtV, axis=0)
+        + _unit_roundoff_gamma(N) * np.sum(np.abs(kf) * np.abs(vf), axis=0)
+        + float(np.finfo(np.float64).eps) / 2 * s2
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class PointLaw:
+    """Cov(J(x)) at every point (P, m, m), the precision used, and for float64 the first-order
+    bound of the rounding error of σ² relative to σ² (0 where extended precision was used:
+    there the solve is refined in long double)."""
+
+    SJ: NDArray[np.longdouble]
+    precision: str
+    rounding: Array
+
+
+def posterior_law(
     post: GPPosterior,
     points: Array,
     precision: str = "auto",
     check: Callable[[], None] | None = None,
-) -> tuple[NDArray[np.longdouble], str]:
-    """Cov(J(x)) at every point, (P, m, m), and the precision used ('extended'|'float64').
+) -> PointLaw:
+    """Cov(J(x)) at every point with its precision (``auto``: extended while the block's
+    P·m·N² stays within EXTENDED_WORK_LIMIT, else float64 with its rounding bound).
     ``check`` (a stop poll) runs inside the long-double products."""
     points = np.atleast_2d(np.asarray(points, dtype=float))
     n = points.shape[1]
@@ -165,6 +206,7 @@ def posterior_covariance(
     solver = _Solver(post, extended)
     prior = prior_covariance(post.hyper.signal_std, post.hyper.lengthscales)
     out = np.empty((len(points), m, m), dtype=LD)
+    rounding = np.zeros(len(points))
     block = max(1, min(BLOCK, BLOCK_VALUES // (m * N)))
     for a in range(0, len(points), block):
         P = np.asarray(points[a : a + block], dtype=LD)
@@ -172,7 +214,21 @@ def posterior_covariance(
         b = len(P)
         V = solver.solve(D.reshape(b * m, N).T, check).T.reshape(b, m, N)  # K_y⁻¹ D_b
         out[a : a + b] = prior[None] - np.einsum("bin,bjn->bij", D, V)
-    return out, "extended" if extended else "float64"
+        if not extended:
+            var = np.maximum(np.asarray(out[a : a + b, 0, 0], dtype=np.float64), 1e-300)
+            rounding[a : a + b] = float64_variance_rounding(post, D[:, 0, :].T, V[:, 0, :].T) / var
+    return PointLaw(out, "extended" if extended else "float64", rounding)
+
+
+def posterior_covariance(
+    post: GPPosterior,
+    points: Array,
+    precision: str = "auto",
+    check: Callable[[], None] | None = None,
+) -> tuple[NDArray[np.longdouble], str]:
+    """Cov(J(x)) at every point, (P, m, m), and the precision used ('extended'|'float64')."""
+    law = posterior_law(post, points, precision, check)
+    return law.SJ, law.precision
 
 
 def normalization(SJ: NDArray[np.longdouble], n: int) -> NDArray[np.longdouble]:
@@ -198,6 +254,31 @@ def normalization(SJ: NDArray[np.longdouble], n: int) -> NDArray[np.longdouble]:
     return A
 
 
+@dataclass(frozen=True, eq=False)
+class NormalizedLaw:
+    """Cov(G(x)) at every point (P, m, m) in float64, with the precision of Cov(J) and its
+    rounding bound (:class:`PointLaw`)."""
+
+    SG: Array
+    precision: str
+    rounding: Array
+
+
+def normalized_law(
+    post: GPPosterior,
+    points: Array,
+    precision: str = "auto",
+    check: Callable[[], None] | None = None,
+) -> NormalizedLaw:
+    """Cov(G(x)) = A Cov(J) Aᵀ at every point (module docstring), with its precision."""
+    points = np.atleast_2d(np.asarray(points, dtype=float))
+    law = posterior_law(post, points, precision, check)
+    A = normalization(law.SJ, points.shape[1])
+    SG = np.einsum("pik,pkl,pjl->pij", A, law.SJ, A)
+    SG = 0.5 * (SG + np.swapaxes(SG, 1, 2))
+    return NormalizedLaw(np.asarray(SG, dtype=np.float64), law.precision, law.rounding)
+
+
 def normalized_covariance(
     post: GPPosterior,
     points: Array,
@@ -205,9 +286,5 @@ def normalized_covariance(
     check: Callable[[], None] | None = None,
 ) -> tuple[Array, str]:
     """Cov(G(x)) = A Cov(J) Aᵀ at every point, (P, m, m) in float64, and the precision used."""
-    points = np.atleast_2d(np.asarray(points, dtype=float))
-    SJ, used = posterior_covariance(post, points, precision, check)
-    A = normalization(SJ, points.shape[1])
-    SG = np.einsum("pik,pkl,pjl->pij", A, SJ, A)
-    SG = 0.5 * (SG + np.swapaxes(SG, 1, 2))
-    return np.asarray(SG, dtype=np.float64), used
+    law = normalized_law(post, points, precision, check)
+    return law.SG, law.precision

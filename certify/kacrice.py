@@ -20,14 +20,23 @@ Numerics, each only ever raising B (docs/box_bound.md §5):
   non-decreasing non-negative functions of t), so on every interval of the t-grid it lies
   below its chord; ∫ φ·chord is exact. Beyond the grid, h(t) ≤ ∏_j (t λ_j + c_k s_j)
   (Hölder and Minkowski) and ∫_T^∞ t^m φ(t) dt is exact.
-- x-integral: composite Gauss–Legendre on cells; the same rule on cells twice as large is
-  computed too and |fine − coarse| is added at every t-node (an a-posteriori estimate).
-- closed forms (``certify.gaussian``) at every node; three-variable strata (n = 3) condition
-  on one variable with Gauss–Legendre.
+- x-integral (``certify.xrule``): Gauss–Legendre on cells of a mesh that starts uniform, is
+  graded around every data point down to the width of its σ-dip, and is refined where a
+  cell's rule and the rule on its children disagree most; the value is the children's rule
+  and Σ_cells |children − cell| is added at every t-node (an a-posteriori estimate, named so
+  in ``rigour``). A mesh over the limits is refused (BoxBoundUnresolvedError), never coarsened.
+- closed forms (``certify.gaussian``) at every node; conditional variances are floored only
+  for the (·)^- variables, where raising a variance raises the bound; a degenerate indicator
+  is dropped (1{Y ≥ 0} ≤ 1). Three-variable strata (n = 3) condition on one variable with
+  Gauss–Legendre (an estimate, named so in ``rigour``).
+- precision: each node's posterior law is formed in long double, or in float64 with a
+  first-order bound of σ²'s rounding error; a node whose bound exceeds FLOAT64_ROUNDING_MAX is
+  recomputed in long double, or the bound is refused.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
@@ -40,9 +49,10 @@ from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_limits
 
 from certify import gaussian as gs
+from certify import xrule
 from certify.deadline import Poll, relay
-from certify.errors import ArgumentError, BoxBoundError
-from certify.fieldlaw import hessian_index, normalized_covariance
+from certify.errors import ArgumentError, BoxBoundError, BoxBoundUnresolvedError
+from certify.fieldlaw import HAS_EXTENDED, NormalizedLaw, hessian_index, normalized_law
 from certify.gp import GPModel, GPPosterior
 
 Array = NDArray[np.float64]
@@ -64,8 +74,23 @@ INNER_NODES = 24
 INNER_ALLOWANCE = 1e-4
 #: Nodes per block (memory: NODE_BLOCK × len(t) × INNER_NODES values for n = 3).
 NODE_BLOCK = 1024
-#: Relative floor of conditional variances (raising a variance only raises E[X^-]).
+#: Relative floor of the conditional variances of the (·)^- variables (raising one only raises
+#: the bound, docs/box_bound.md §4); an indicator variable below it is dropped instead.
 VAR_FLOOR = 1e-12
+#: Integrand evaluations per output (all faces, every refinement) before the bound is refused.
+MAX_NODES = 1_500_000
+#: A posteriori refinement: at most this many rounds, until the allowance is at most
+#: ADAPT_TOL of the value (both weighted by the t-integral from the grid's start).
+ADAPT_ROUNDS = 6
+ADAPT_TOL = 0.01
+#: Refused when the allowance is still above this fraction of the value (the rule does not
+#: resolve the integrand, so its own error estimate cannot be trusted).
+UNRESOLVED_FRACTION = 0.25
+#: Largest first-order rounding bound of σ² (relative) accepted from a float64 node; above it
+#: the node is recomputed in long double (or the bound refused where there is none).
+FLOAT64_ROUNDING_MAX = 1e-7
+#: Long-double work (nodes · m · N²) allowed for such recomputations.
+EXTENDED_RESCUE_LIMIT = 2e11
 #: c_k = E[|Z|^k]^{1/k} for the tail bound of a stratum of dimension k.
 C_K = {0: 1.0, 1: math.sqrt(2.0 / math.pi), 2: 1.0, 3: (2.0 * math.sqrt(2.0 / math.pi)) ** (1 / 3)}
 
@@ -149,6 +174,7 @@ class StratumLaw:
     lam: Array  # (P, k)
     cov: Array  # (P, k + |O|, k + |O|)
     k: int
+    drop: NDArray[np.bool_]  # (P, |O|): a degenerate indicator, bounded by 1 (dropped)
 
 
 def stratum_law(SG: Array, stratum: Stratum, n: int) -> StratumLaw:
@@ -193,8 +219,25 @@ def stratum_law(SG: Array, stratum: Stratum, n: int) -> StratumLaw:
     cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     d = np.arange(cov.shape[1])
     scale = np.maximum(np.abs(Sww[:, d, d]), 1e-300)
-    cov[:, d, d] = np.maximum(cov[:, d, d], VAR_FLOOR * scale)
-    return StratumLaw(density=density, lam=lam, cov=cov, k=k)
+    # (·)^- variables: floored (a mean-preserving spread of a convex factor, §4); indicators:
+    # never floored (that moves P(Y ≥ 0) either way), a degenerate one is dropped instead
+    neg = d[:k]
+    cov[:, neg, neg] = np.maximum(cov[:, neg, neg], VAR_FLOOR * scale[:, neg])
+    drop = cov[:, d[k:], d[k:]] <= VAR_FLOOR * scale[:, k:]
+    return StratumLaw(density=density, lam=lam, cov=cov, k=k, drop=drop)
+
+
+def _without(law: StratumLaw, rows: NDArray[np.bool_], keep: list[int]) -> StratumLaw:
+    """The law at the nodes ``rows`` with only the variables ``keep`` (first k always kept)."""
+    cov = law.cov[rows][:, keep][:, :, keep]
+    n_ind = len(keep) - law.k
+    return StratumLaw(
+        density=law.density[rows],
+        lam=law.lam[rows],
+        cov=cov,
+        k=law.k,
+        drop=np.zeros((int(np.sum(rows)), n_ind), dtype=bool),
+    )
 
 
 def _corr(c: Array, i: int, j: int) -> Array:
@@ -211,7 +254,20 @@ def _pair(m: Array, c: Array, i: int, j: int, kind_j: str) -> Array:
 
 
 def h_values(law: StratumLaw, t: Array, inner_nodes: int = INNER_NODES) -> Array:
-    """h_{F,x}(t) at every node and t (P, T): E[∏ (∂_jj g)^- ∏ 1{side ∂_o g ≥ 0} | g=t, ∇_F g=0]."""
+    """h_{F,x}(t) at every node and t (P, T): E[∏ (∂_jj g)^- ∏ 1{side ∂_o g ≥ 0} | g=t, ∇_F g=0];
+    at a node with a degenerate indicator, the bound without it (1{·} ≤ 1)."""
+    if law.drop.size and np.any(law.drop):
+        out = np.empty((law.cov.shape[0], len(t)))
+        patterns = np.unique(law.drop, axis=0)
+        for pat in patterns:
+            rows = np.all(law.drop == pat[None], axis=1)
+            keep = list(range(law.k)) + [law.k + i for i, dr in enumerate(pat) if not dr]
+            out[rows] = _h_values(_without(law, rows, keep), t, inner_nodes)
+        return out
+    return _h_values(law, t, inner_nodes)
+
+
+def _h_values(law: StratumLaw, t: Array, inner_nodes: int) -> Array:
     P, d = law.cov.shape[0], law.cov.shape[1]
     k = law.k
     T = len(t)
@@ -259,10 +315,21 @@ def _three(mean: Array, cov: Array, k: int, nodes: int) -> Array:
     c_c[..., 0, 0] = (cov[..., 0, 0] - c13 * c13 / c33)[..., None]
     c_c[..., 1, 1] = (cov[..., 1, 1] - c23 * c23 / c33)[..., None]
     c_c[..., 0, 1] = c_c[..., 1, 0] = (cov[..., 0, 1] - c13 * c23 / c33)[..., None]
-    for i in (0, 1):
-        c_c[..., i, i] = np.maximum(c_c[..., i, i], VAR_FLOOR * cov[..., i, i][..., None])
     kind = "neg" if k >= 2 else "pos"
-    inner = _pair(m_c, c_c, 0, 1, kind)
+    c_c[..., 0, 0] = np.maximum(c_c[..., 0, 0], VAR_FLOOR * cov[..., 0, 0][..., None])
+    if kind == "neg":
+        c_c[..., 1, 1] = np.maximum(c_c[..., 1, 1], VAR_FLOOR * cov[..., 1, 1][..., None])
+        inner = _pair(m_c, c_c, 0, 1, kind)
+    else:  # variable 1 is an indicator: dropped (≤ 1) where it is degenerate, never floored
+        flat = c_c[..., 1, 1] <= VAR_FLOOR * cov[..., 1, 1][..., None]
+        c_safe = c_c.copy()
+        c_safe[..., 1, 1] = np.where(flat, 1.0, c_c[..., 1, 1])
+        c_safe[..., 0, 1] = c_safe[..., 1, 0] = np.where(flat, 0.0, c_c[..., 0, 1])
+        inner = np.where(
+            flat,
+            gs.neg_part_mean(m_c[..., 0], np.sqrt(c_c[..., 0, 0])),
+            _pair(m_c, c_safe, 0, 1, kind),
+        )
     return (1.0 + INNER_ALLOWANCE) * np.sum(weight * inner, axis=-1)
 
 
@@ -311,6 +378,40 @@ def chord_integral(t: Array, h: Array, u: float, tail: Array) -> float:
 # one output
 
 
+@dataclass(frozen=True)
+class FaceRule:
+    """How the x-integral over one open face was computed (``certify.xrule``)."""
+
+    kind: str  # interior, face, edge, corner
+    cells: int  # leaf cells (each carries its rule and its children's)
+    nodes: int  # integrand evaluations, children and leaves
+    smallest_half: float  # the smallest half-width of a leaf, along any axis
+    anchors: int  # data points whose σ-dip graded the mesh
+    rounds: int  # a-posteriori refinement rounds
+    precision: dict[str, int]  # evaluations per precision of the posterior law
+    max_float64_rounding: float  # largest first-order rounding bound of σ² (relative) kept
+
+
+#: What each part of the box lower end is (the certificate's ``lower_bound.rigour``):
+#: "bound" = proved to go the right way (docs/box_bound.md), "estimate" = an a-posteriori
+#: error estimate, shown conservative by benchmarks/box_reference.py.
+RIGOUR_PARTS = {
+    "kac_rice_inequality": "bound",
+    "t_integral": "bound",
+    "closed_forms": "bound",
+    "x_integral": "estimate",
+}
+
+
+def rigour(n: int) -> dict[str, str]:
+    """The parts of the box lower end for dimension n, each 'bound' or 'estimate'."""
+    out = dict(RIGOUR_PARTS)
+    if n == 3:
+        out["inner_quadrature"] = "estimate"
+    out["overall"] = "estimate" if "estimate" in out.values() else "bound"
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class ExceedanceBound:
     """B(u) ≥ P(sup_X g > u) for one output, from values of Σ_F ∫ p h on a t-grid."""
@@ -318,7 +419,7 @@ class ExceedanceBound:
     output: int
     t: Array  # t-grid
     h: Array  # Σ over strata of the fine spatial rule, at the t-grid
-    allowance: Array  # Σ over strata of |fine − coarse|, at the t-grid
+    allowance: Array  # Σ over strata and cells of |fine − coarse|, at the t-grid
     tail: Array  # polynomial bound of the integrand beyond t[-1]
     by_stratum: tuple[tuple[str, Array], ...]  # (kind, fine values at the t-grid)
     nodes: int
@@ -326,6 +427,9 @@ class ExceedanceBound:
     nodes_per_cell: int
     precision: str
     seconds: float
+    faces: tuple[FaceRule, ...] = ()
+    narrowest_width: float = math.inf  # the narrowest σ-dip width w_pj of a data point
+    rigour: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def exceedance(self, u: float) -> float:
         """Upper bound of E[# local maxima of g above u on the strata] ≥ P(sup_X g > u)."""
@@ -339,12 +443,26 @@ class ExceedanceBound:
         """Upper bound of P(sup_X |g| > u): 2 B(u) by symmetry, capped at 1."""
         return min(1.0, 2.0 * self.exceedance(u))
 
+    def precision_nodes(self) -> dict[str, int]:
+        """Integrand evaluations per precision over all faces."""
+        out: dict[str, int] = {}
+        for f in self.faces:
+            for k, v in f.precision.items():
+                out[k] = out.get(k, 0) + v
+        return out
+
     def summary(self, u: float) -> ExceedanceSummary:
         """What the certificate records of this bound at level u."""
         kinds: dict[str, float] = {}
         zero_tail = np.zeros(1)  # the tail is counted in the total only
         for kind, h in self.by_stratum:
             kinds[kind] = kinds.get(kind, 0.0) + chord_integral(self.t, h, float(u), zero_tail)
+        mesh: dict[str, dict[str, float]] = {}
+        for f in self.faces:
+            m = mesh.setdefault(f.kind, {"cells": 0, "nodes": 0, "smallest_half": math.inf})
+            m["cells"] += f.cells
+            m["nodes"] += f.nodes
+            m["smallest_half"] = min(m["smallest_half"], f.smallest_half)
         return ExceedanceSummary(
             output=self.output,
             beta=float(u),
@@ -357,6 +475,15 @@ class ExceedanceBound:
             nodes_per_cell=self.nodes_per_cell,
             t_grid=(float(self.t[0]), float(self.t[-1]), len(self.t)),
             precision=self.precision,
+            precision_nodes=self.precision_nodes(),
+            max_float64_rounding=max((f.max_float64_rounding for f in self.faces), default=0.0),
+            mesh={
+                k: {a: (v if math.isfinite(v) else 0.0) for a, v in m.items()}
+                for k, m in mesh.items()
+            },
+            anchors=max((f.anchors for f in self.faces), default=0),
+            narrowest_width=self.narrowest_width if math.isfinite(self.narrowest_width) else None,
+            rigour=dict(self.rigour),
         )
 
 
@@ -375,6 +502,12 @@ class ExceedanceSummary:
     nodes_per_cell: int
     t_grid: tuple[float, float, int]  # first node, last node, number of nodes
     precision: str
+    precision_nodes: dict[str, int] = dataclasses.field(default_factory=dict)
+    max_float64_rounding: float = 0.0
+    mesh: dict[str, dict[str, float]] = dataclasses.field(default_factory=dict)
+    anchors: int = 0
+    narrowest_width: float | None = None
+    rigour: dict[str, str] = dataclasses.field(default_factory=dict)
 
 
 def t_grid(t_min: float) -> Array:
@@ -384,6 +517,204 @@ def t_grid(t_min: float) -> Array:
     near = lo + T_STEP * np.arange(round(3.0 / T_STEP) + 1)
     far = near[-1] + 2.5 * T_STEP * np.arange(1, round((T_SPAN - 3.0) / (2.5 * T_STEP)) + 1)
     return np.concatenate([near, far])
+
+
+def chord_weights(t: Array, u: float) -> Array:
+    """ω with ω·h = the chord integral of h from u (no tail): a t-integral of a cell's values."""
+    zero = np.zeros(1)
+    return np.array([chord_integral(t, e, u, zero) for e in np.eye(len(t))])
+
+
+# --------------------------------------------------------------------------------------------
+# the x-integral of one face
+
+
+def anchors_near(
+    post: GPPosterior, box: Array, reach: Array, precision: str, check: Poll | None
+) -> xrule.Anchors:
+    """The data points within ``reach`` (per axis) of the box, with their σ-dip widths
+    w_pj = 1/sd(∂_j g(x_p)) from the normalized law at x_p (certify.xrule)."""
+    X = np.asarray(post.X, dtype=float)
+    n = box.shape[0]
+    out = np.maximum(box[:, 0] - X, 0.0) + np.maximum(X - box[:, 1], 0.0)  # (N, n)
+    near = X[np.all(out <= reach[None], axis=1)]
+    if len(near) == 0:
+        return xrule.Anchors(np.zeros((0, n)), np.zeros((0, n)))
+    law = _law(post, near, precision, check)
+    lam = np.einsum("pjj->pj", law.SG[:, 1 : 1 + n, 1 : 1 + n])
+    return xrule.Anchors(near, 1.0 / np.sqrt(np.maximum(lam, 1e-300)))
+
+
+def _law(post: GPPosterior, x: Array, precision: str, check: Poll | None) -> NormalizedLaw:
+    """The normalized law at x; float64 nodes whose rounding bound exceeds
+    FLOAT64_ROUNDING_MAX are recomputed in long double (or refused without one)."""
+    law = normalized_law(post, x, precision, check)
+    bad = law.rounding > FLOAT64_ROUNDING_MAX
+    if law.precision != "float64" or not np.any(bad):
+        return law
+    N = len(post.X)
+    m = law.SG.shape[1]
+    work = float(np.sum(bad)) * m * N * N
+    if not HAS_EXTENDED or precision == "float64" or work > EXTENDED_RESCUE_LIMIT:
+        i = int(np.argmax(law.rounding))
+        where = ", ".join(f"{v:.6g}" for v in x[i])
+        raise BoxBoundUnresolvedError(
+            f"the posterior law at ({where}) is too ill-conditioned for float64 (first-order "
+            f"rounding bound of σ² = {law.rounding[i]:.2g} of σ²) and long double is "
+            + ("not available here" if not HAS_EXTENDED else f"too costly ({work:.2g} products)")
+            + ". Fixes: montecarlo.domain = 'grid', a larger noise_std if the real noise is "
+            "larger, or fewer data points (data.max_points)."
+        )
+    ext = normalized_law(post, x[bad], "extended", check)
+    SG = law.SG.copy()
+    SG[bad] = ext.SG
+    rounding = np.where(bad, 0.0, law.rounding)
+    return NormalizedLaw(SG, "mixed", rounding)
+
+
+@dataclass(frozen=True, eq=False)
+class _Evaluated:
+    """Per-cell values of one rule: the integrand's t-values and tail coefficients."""
+
+    values: Array  # (C, T)
+    tail: Array  # (C, k + 1)
+    precision: dict[str, int]
+    rounding: float
+
+
+def _evaluate(
+    post: GPPosterior,
+    box: Array,
+    st: Stratum,
+    cells: xrule.Cells,
+    q: int,
+    t: Array,
+    precision: str,
+    check: Poll | None,
+) -> _Evaluated:
+    """Σ over each cell's Gauss–Legendre nodes of w · p_{∇_F g}(0) · h(t), and of the tail."""
+    n, k = len(box), st.dimension
+    x, w = xrule.nodes(cells, box, st.free, st.fixed, q)
+    per = len(x) // max(len(cells), 1)
+    values = np.zeros((len(cells), len(t)))
+    tail = np.zeros((len(cells), k + 1))
+    counts: dict[str, int] = {}
+    worst = 0.0
+    step = max(1, NODE_BLOCK // per)
+    for a in range(0, len(cells), step):
+        if check is not None:
+            check()
+        sl = slice(a * per, (a + step) * per)
+        law = _law(post, x[sl], precision, check)
+        used = "extended" if law.precision == "mixed" else law.precision
+        counts[used] = counts.get(used, 0) + len(x[sl])
+        if law.precision == "mixed":
+            counts["float64"] = counts.get("float64", 0) + int(np.sum(law.rounding > 0))
+            counts["extended"] -= int(np.sum(law.rounding > 0))
+        worst = max(worst, float(np.max(law.rounding, initial=0.0)))
+        sl_law = stratum_law(law.SG, st, n)
+        wp = w[sl] * sl_law.density
+        b = len(wp) // per
+        values[a : a + b] = (wp[:, None] * h_values(sl_law, t)).reshape(b, per, -1).sum(1)
+        tail[a : a + b] = (wp[:, None] * tail_polynomial(sl_law)).reshape(b, per, -1).sum(1)
+    return _Evaluated(values, tail, counts, worst)
+
+
+def _merge(a: dict[str, int], b: dict[str, int]) -> dict[str, int]:
+    return {k: a.get(k, 0) + b.get(k, 0) for k in set(a) | set(b)}
+
+
+@dataclass(frozen=True, eq=False)
+class _FaceIntegral:
+    value: Array  # (T,) children's rule summed over leaves
+    allowance: Array  # (T,) Σ_leaves |children − leaf|
+    tail: Array  # (k + 1,)
+    rule: FaceRule
+
+
+def face_integral(
+    post: GPPosterior,
+    box: Array,
+    st: Stratum,
+    per_axis: int,
+    q: int,
+    t: Array,
+    anchors: xrule.Anchors,
+    omega: Array,
+    *,
+    budget: int,
+    precision: str = "auto",
+    check: Poll | None = None,
+) -> _FaceIntegral:
+    """∫_F p_{∇_F g}(0) h(t) dx at the t-grid, with its allowance (docs/box_bound.md §5).
+
+    Leaves: the uniform mesh with ``per_axis // 2`` cells per axis, graded around the
+    anchors; each leaf gets its rule (coarse) and the rule on its 2^k children (fine). The
+    value is the fine sum, the allowance Σ_leaves |fine − coarse| (no cancellation between
+    cells). While the allowance exceeds ADAPT_TOL of the value (weights ``omega``), the leaves
+    with the largest share are replaced by their children (whose fine rule is then computed).
+    """
+    k = st.dimension
+    if k == 0:
+        ev = _evaluate(post, box, st, xrule.uniform(box, (), 1), q, t, precision, check)
+        rule = FaceRule(st.describe(), 1, 1, math.inf, 0, 0, ev.precision, ev.rounding)
+        return _FaceIntegral(ev.values[0], np.zeros(len(t)), ev.tail[0], rule)
+    per_cell = q**k * (1 + 2**k)
+    base = xrule.uniform(box, st.free, max(1, per_axis // 2))
+    leaves = xrule.graded(base, box, st.free, st.fixed, anchors, max_cells=budget // per_cell)
+    coarse = _evaluate(post, box, st, leaves, q, t, precision, check)
+    kids = _evaluate(post, box, st, xrule.children(leaves), q, t, precision, check)
+    counts, worst = _merge(coarse.precision, kids.precision), max(coarse.rounding, kids.rounding)
+    used = len(leaves) * per_cell
+    c_val, k_val = coarse.values, kids.values.reshape(len(leaves), 2**k, -1)
+    k_tail = kids.tail.reshape(len(leaves), 2**k, -1)
+    rounds = 0
+    while rounds < ADAPT_ROUNDS:
+        err = np.abs(k_val.sum(1) - c_val) @ omega  # (C,)
+        total = float(k_val.sum(axis=(0, 1)) @ omega)
+        if err.sum() <= ADAPT_TOL * total:
+            break
+        order = np.argsort(-err)
+        take = order[: int(np.searchsorted(np.cumsum(err[order]), 0.5 * err.sum())) + 1]
+        if used + len(take) * 2**k * q**k * 2**k > budget:
+            break
+        mask = np.zeros(len(leaves), dtype=bool)
+        mask[take] = True
+        new_leaves = xrule.children(xrule.Cells(leaves.center[mask], leaves.half[mask]))
+        new_kids = _evaluate(post, box, st, xrule.children(new_leaves), q, t, precision, check)
+        counts, worst = _merge(counts, new_kids.precision), max(worst, new_kids.rounding)
+        used += len(new_leaves) * 2**k * q**k
+        keep = ~mask
+        leaves = xrule.Cells(
+            np.concatenate([leaves.center[keep], new_leaves.center]),
+            np.concatenate([leaves.half[keep], new_leaves.half]),
+        )
+        c_val = np.concatenate([c_val[keep], k_val[mask].reshape(-1, len(t))])
+        k_val = np.concatenate([k_val[keep], new_kids.values.reshape(len(new_leaves), 2**k, -1)])
+        k_tail = np.concatenate([k_tail[keep], new_kids.tail.reshape(len(new_leaves), 2**k, -1)])
+        rounds += 1
+    fine = k_val.sum(axis=(0, 1))
+    allowance = np.abs(k_val.sum(1) - c_val).sum(0)
+    total, err_total = float(fine @ omega), float(allowance @ omega)
+    if err_total > UNRESOLVED_FRACTION * total and err_total > 1e-9:
+        raise BoxBoundUnresolvedError(
+            f"the x-quadrature of the box lower end does not resolve the integrand on a "
+            f"{st.describe()} of X: after {rounds} refinement rounds and {used} evaluations its "
+            f"error estimate is {err_total:.2g} against a value of {total:.2g}. Fixes: "
+            "montecarlo.domain = 'grid', a larger noise_std if the real noise is larger, or "
+            "fewer data points near the box (data.max_points)."
+        )
+    rule = FaceRule(
+        st.describe(),
+        len(leaves),
+        used,
+        xrule.smallest_half(leaves),
+        len(anchors.x),
+        rounds,
+        counts,
+        worst,
+    )
+    return _FaceIntegral(fine, allowance, k_tail.sum(axis=(0, 1)), rule)
 
 
 def exceedance_bound(
@@ -398,6 +729,7 @@ def exceedance_bound(
     check: Poll | None = None,
 ) -> ExceedanceBound:
     """B(u) for u ≥ t_min (and a valid, coarser bound below) for one output on the box.
+    ``cells`` sets the uniform part of the mesh (fine cells per axis, by face dimension).
     ``check`` (a stop poll) runs before every block of ``NODE_BLOCK`` nodes."""
     t0 = time.perf_counter()
     box = np.asarray(box, dtype=float)
@@ -407,41 +739,39 @@ def exceedance_bound(
     cells = {**CELLS[n], **(cells or {})}
     q = NODES_PER_CELL[n] if nodes_per_cell is None else int(nodes_per_cell)
     t = t_grid(t_min)
+    omega = chord_weights(t, float(t[0]))
+    # a data point farther than this (per axis) cannot ask for a split of a base cell
+    base_half = np.array(
+        [0.5 * (box[j, 1] - box[j, 0]) / max(1, min(cells.values()) // 2) for j in range(n)]
+    )
+    anchors = anchors_near(post, box, base_half / xrule.KAPPA, precision, check)
     total = np.zeros(len(t))
     allowance = np.zeros(len(t))
     tail = np.zeros(MAX_DIMENSION + 1)
     by: list[tuple[str, Array]] = []
-    nodes = 0
-    used = "extended"
+    faces: list[FaceRule] = []
+    budget = MAX_NODES
     for st in strata(n):
-        k = st.dimension
-        fine: Array | None = None
-        coarse_val: Array | None = None
-        for level, c in (("fine", cells.get(k, 1)), ("coarse", max(1, cells.get(k, 1) // 2))):
-            if k == 0 and level == "coarse":
-                break
-            x, w = face_rule(box, st, c, q)
-            val = np.zeros(len(t))
-            for a in range(0, len(x), NODE_BLOCK):
-                if check is not None:
-                    check()
-                SG, used = normalized_covariance(post, x[a : a + NODE_BLOCK], precision, check)
-                law = stratum_law(SG, st, n)
-                wp = w[a : a + NODE_BLOCK] * law.density
-                val += wp @ h_values(law, t)
-                if level == "fine":
-                    poly = wp @ tail_polynomial(law)
-                    tail[: len(poly)] += poly
-            if level == "fine":
-                fine = val
-                nodes += len(x)
-            else:
-                coarse_val = val
-        assert fine is not None
-        total += fine
-        if coarse_val is not None:
-            allowance += np.abs(fine - coarse_val)
-        by.append((st.describe(), fine))
+        fi = face_integral(
+            post,
+            box,
+            st,
+            cells.get(st.dimension, 1),
+            q,
+            t,
+            anchors,
+            omega,
+            budget=budget,
+            precision=precision,
+            check=check,
+        )
+        budget -= fi.rule.nodes
+        total += fi.value
+        allowance += fi.allowance
+        tail[: len(fi.tail)] += fi.tail
+        by.append((st.describe(), fi.value))
+        faces.append(fi.rule)
+    kinds = {k for f in faces for k in f.precision}
     return ExceedanceBound(
         output=output,
         t=t,
@@ -449,11 +779,14 @@ def exceedance_bound(
         allowance=allowance,
         tail=tail,
         by_stratum=tuple(by),
-        nodes=nodes,
+        nodes=sum(f.nodes for f in faces),
         cells={k: cells[k] for k in range(1, n + 1)},
         nodes_per_cell=q,
-        precision=used,
+        precision="mixed" if len(kinds) > 1 else (kinds.pop() if kinds else "extended"),
         seconds=time.perf_counter() - t0,
+        faces=tuple(faces),
+        narrowest_width=float(np.min(anchors.width)) if len(anchors.x) else math.inf,
+        rigour=rigour(n),
     )
 
 

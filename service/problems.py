@@ -24,6 +24,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from certify.errors import (
     ArgumentError,
     BoxBoundError,
+    BoxBoundUnresolvedError,
     CanceledError,
     CertifyError,
     DuplicateKeyError,
@@ -127,6 +128,7 @@ class Problem:
 _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (SpecError, 422, "spec-invalid", "The spec is invalid"),
     (InfeasibleError, 422, "infeasible", "No funnel controller exists for this task"),
+    (BoxBoundUnresolvedError, 422, "box-bound-unresolved", "The box lower end is unresolved"),
     (BoxBoundError, 422, "box-bound-unavailable", "No box statement for this model"),
     (ModelError, 422, "model-error", "The GP cannot be built from this data"),
     (CanceledError, 409, "canceled", "The job was canceled"),

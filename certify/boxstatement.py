@@ -26,8 +26,10 @@ LOWER_METHOD = (
     "F above β_i with outward derivatives ≥ 0 (Hadamard's inequality in the eigenbasis of "
     "Cov(∇_F g_i)); lower end = Π_i max(0, 1 − 2 B_i(β_i)). Deterministic given the model: it "
     "uses none of the confidence budget. The t-integral is bounded above exactly (chords of a "
-    "convex integrand, polynomial tail), the x-integral by composite Gauss–Legendre plus the "
-    "difference to the rule on cells twice as large (quadrature_allowance). Proof: "
+    "convex integrand, polynomial tail); the x-integral is Gauss–Legendre on a mesh graded "
+    "around every data point down to the width of its σ-dip (kac_rice[i].mesh) and refined "
+    "where a cell's rule and its children's disagree, plus Σ over cells of that disagreement "
+    "(quadrature_allowance): an a-posteriori estimate, named in rigour. Proof: "
     "docs/box_bound.md."
 )
 

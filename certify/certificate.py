@@ -249,7 +249,38 @@ class KacRiceSection(Section):
     cells_per_axis: dict[str, int]
     nodes_per_cell: int
     t_grid: dict[str, float]
-    precision: str
+    precision: str = Field(
+        description="precision of the posterior law: extended, float64 or mixed (see "
+        "precision_nodes)"
+    )
+    precision_nodes: dict[str, int] | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="integrand evaluations per precision of the posterior law (extended: long "
+        "double with a refined solve; float64: first-order rounding bound of σ² within "
+        "max_float64_rounding)",
+    )
+    max_float64_rounding: float | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="largest first-order rounding bound of σ² (relative) at a float64 node",
+    )
+    mesh: dict[str, dict[str, float]] | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="per kind of face: leaf cells, integrand evaluations and the smallest cell "
+        "half-width of the x-quadrature (graded around the data points' σ-dips)",
+    )
+    anchors: int | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="data points in or near X whose σ-dip graded the mesh",
+    )
+    narrowest_width: float | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="the narrowest σ-dip width 1/sd(∂_j g(x_p)) over those data points",
+    )
 
 
 class BoxLowerBoundSection(Section):
@@ -260,6 +291,13 @@ class BoxLowerBoundSection(Section):
     candidates: dict[str, float]
     lowered_to_grid_upper_end: bool
     kac_rice: list[KacRiceSection]
+    rigour: dict[str, str] | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="each part of the lower end: 'bound' (proved to go the right way, "
+        "docs/box_bound.md) or 'estimate' (an a-posteriori error estimate, shown conservative "
+        "by benchmarks/box_reference.py); 'overall' is 'estimate' if any part is",
+    )
 
 
 class FactorSection(Section):
@@ -756,6 +794,11 @@ def _kac_rice(k: ExceedanceSummary) -> KacRiceSection:
         nodes_per_cell=k.nodes_per_cell,
         t_grid={"from": first, "to": last, "nodes": nodes},
         precision=k.precision,
+        precision_nodes=dict(k.precision_nodes) or None,
+        max_float64_rounding=k.max_float64_rounding,
+        mesh={kind: dict(v) for kind, v in k.mesh.items()} or None,
+        anchors=k.anchors,
+        narrowest_width=k.narrowest_width,
     )
 
 
@@ -793,6 +836,7 @@ def _probabilistic(
             candidates=dict(box.lower_candidates),
             lowered_to_grid_upper_end=box.clamped,
             kac_rice=[_kac_rice(k) for k in box.kac_rice],
+            rigour=dict(box.kac_rice[0].rigour) if box.kac_rice else None,
         )
     return ProbabilisticBoundSection(
         beta=list(prob.beta),

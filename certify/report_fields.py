@@ -167,6 +167,8 @@ class KacRiceOutput:
     expected_maxima: float
     quadrature_allowance: float
     sup_abs_exceedance: float
+    precision: str = "—"
+    smallest_cell: float | None = None
 
 
 @dataclass(frozen=True)
@@ -183,6 +185,7 @@ class BoxReading:
     candidates: dict[str, float]
     lowered_to_grid_upper_end: bool
     kac_rice: tuple[KacRiceOutput, ...]
+    rigour: dict[str, str] | None = None
 
     @property
     def discretization_allowance(self) -> float:
@@ -219,8 +222,15 @@ def box_reading(pred: Mapping[str, Any]) -> BoxReading | None:
                 expected_maxima=number_at(pred, f"{at}.expected_maxima_above_beta"),
                 quadrature_allowance=number_at(pred, f"{at}.quadrature_allowance"),
                 sup_abs_exceedance=number_at(pred, f"{at}.sup_abs_exceedance_bound"),
+                precision=_precision_text(rows[i]),
+                smallest_cell=_smallest_cell(rows[i]),
             )
         )
+    rigour = lb.get("rigour")
+    if rigour is not None and not (
+        isinstance(rigour, Mapping) and all(isinstance(v, str) for v in rigour.values())
+    ):
+        raise ReportError(f"predicate.{where}.rigour: expected an object of texts")
     return BoxReading(
         interval=certified_interval(pred),
         grid_interval=_interval_at(pred, "probabilistic_bound.grid_interval"),
@@ -228,7 +238,33 @@ def box_reading(pred: Mapping[str, Any]) -> BoxReading | None:
         candidates={str(k): float(v) for k, v in candidates.items()},
         lowered_to_grid_upper_end=lb.get("lowered_to_grid_upper_end") is True,
         kac_rice=tuple(kr),
+        rigour=None if rigour is None else {str(k): str(v) for k, v in rigour.items()},
     )
+
+
+def _precision_text(row: Any) -> str:
+    """'extended', 'float64' or e.g. 'mixed (extended 900, float64 100)' from a kac_rice row."""
+    if not isinstance(row, Mapping):
+        return "—"
+    p = row.get("precision")
+    nodes = row.get("precision_nodes")
+    text = p if isinstance(p, str) else "—"
+    if isinstance(nodes, Mapping) and len(nodes) > 1:
+        text += " (" + ", ".join(f"{k} {v}" for k, v in sorted(nodes.items())) + ")"
+    return text
+
+
+def _smallest_cell(row: Any) -> float | None:
+    """The smallest cell half-width of the x-quadrature over the faces of a kac_rice row."""
+    mesh = row.get("mesh") if isinstance(row, Mapping) else None
+    if not isinstance(mesh, Mapping):
+        return None
+    sizes = [
+        float(v["smallest_half"])
+        for v in mesh.values()
+        if isinstance(v, Mapping) and is_number(v.get("smallest_half")) and v["smallest_half"] > 0
+    ]
+    return min(sizes) if sizes else None
 
 
 def confidence_of(pred: Mapping[str, Any]) -> float:

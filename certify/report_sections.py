@@ -468,9 +468,16 @@ def box_bound_part(pred: Mapping[str, Any], box: BoxReading) -> Markup:
             bound_text(k.expected_maxima, "up"),
             bound_text(k.quadrature_allowance, "up"),
             bound_text(k.sup_abs_exceedance, "up"),
+            k.precision,
+            "—" if k.smallest_cell is None else f"{k.smallest_cell:.3g}",
         )
         for k in box.kac_rice
     ]
+    rigour = (
+        "not recorded (a certificate from before the rigour field)"
+        if box.rigour is None
+        else ", ".join(f"{part}: {v}" for part, v in box.rigour.items())
+    )
     candidates = ", ".join(
         f"{name} {probability_down(v)}" for name, v in sorted(box.candidates.items())
     )
@@ -508,13 +515,15 @@ def box_bound_part(pred: Mapping[str, Any], box: BoxReading) -> Markup:
             tag("sub", "i"),
             "). B",
             tag("sub", "i"),
-            " includes the quadrature allowance, the difference between the spatial rule and "
-            "the same rule on cells twice as large (the one step that is an estimate, not a "
-            "proof: docs/box_bound.md §5).",
+            " includes the quadrature allowance: the x-integral is Gauss–Legendre on a mesh "
+            "graded around every data point down to the width of its σ-dip, and the allowance "
+            "is the sum over cells of the difference between a cell's rule and its children's "
+            "(an a-posteriori estimate, not a proof: docs/box_bound.md §5; see rigour).",
         ),
         _facts(
             [
                 ("lower end won by", code(box.winner)),
+                ("rigour", rigour),
                 ("candidates", candidates),
                 ("certified interval", interval_text(box.interval)),
                 ("grid-only interval", interval_text(box.grid_interval)),
@@ -532,6 +541,8 @@ def box_bound_part(pred: Mapping[str, Any], box: BoxReading) -> Markup:
                 "Bᵢ(βᵢ), maxima above βᵢ",
                 "of which quadrature allowance",
                 "P(supₓ |gᵢ| > βᵢ) ≤",
+                "precision",
+                "smallest cell half-width",
             ],
             rows,
             caption="Kac–Rice per output (upper bounds, rounded up)",

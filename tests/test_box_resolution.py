@@ -208,3 +208,36 @@ def test_a_mesh_over_the_node_limit_is_refused(monkeypatch) -> None:
     monkeypatch.setattr(kacrice, "MAX_NODES", 20_000)
     with pytest.raises(BoxBoundUnresolvedError, match="peak of width"):
         kacrice.exceedance_bound(post, np.array([[0.0, 10.0], [0.0, 10.0]]), 3.0)
+
+
+def test_certify_refuses_an_unresolvable_box_bound_with_its_problem(monkeypatch) -> None:
+    """End to end: a spec whose σ-dips need more cells than the limit is refused with
+    box-bound-unresolved (422 problem+json, CLI exit 2), never signed from a coarser rule."""
+    import joblib
+
+    from certify.cli import EXIT_INPUT, exit_code_for
+    from certify.pipeline import certify
+    from certify.systems import get_system
+    from service.problems import problem_for
+
+    spec = get_system("paper").spec(
+        N=30,
+        seed=3,
+        noise_std=1e-6,
+        gp={
+            "hyperparameters": [
+                {"signal_std": 316.0, "lengthscales": [2.9, 177.0]},
+                {"signal_std": 25.3, "lengthscales": [1.67, 50.5]},
+            ]
+        },
+        montecarlo={"realizations": 2000, "grid": [21, 21], "seed": 2, "domain": "box"},
+        bound={"beta": [4.0, 4.0]},
+        validation={"starts": 1},
+    )
+    monkeypatch.setattr(kacrice, "MAX_NODES", 30_000)
+    with joblib.parallel_config(backend="threading"), pytest.raises(BoxBoundUnresolvedError) as e:
+        certify(spec)
+    assert "peak of width" in str(e.value) and "montecarlo.domain" in str(e.value)
+    body = problem_for(e.value).to_dict("/certify")
+    assert body["status"] == 422 and body["type"].endswith("/box-bound-unresolved")
+    assert exit_code_for(e.value) == EXIT_INPUT

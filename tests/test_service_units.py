@@ -9,6 +9,7 @@ import pytest
 from certify.errors import (
     ArgumentError,
     BoxBoundError,
+    BoxBoundUnresolvedError,
     CanceledError,
     FieldProblem,
     InfeasibleError,
@@ -151,6 +152,7 @@ def test_authenticator_roles_and_rejections() -> None:
         (InfeasibleError("no funnel"), 422, "infeasible"),
         (ModelError("singular"), 422, "model-error"),
         (BoxBoundError("degenerate gradient"), 422, "box-bound-unavailable"),
+        (BoxBoundUnresolvedError("peak of width 1e-9"), 422, "box-bound-unresolved"),
         (CanceledError("stop"), 409, "canceled"),
         (SignatureMismatchError("bad"), 422, "signature-invalid"),
         (QueueFullError(3, 3, 9), 429, "queue-full"),

@@ -32,6 +32,7 @@ from cryptography.hazmat.primitives.asymmetric.utils import decode_dss_signature
 
 from certify import jsonio
 from certify import keys as _keys
+from certify import stack as _stack
 from certify.canonical import canonical_json
 from certify.errors import (
     InvalidStatementError,
@@ -110,12 +111,15 @@ def build_statement(
     spec: Mapping[str, Any],
     predicate: Mapping[str, Any],
     created: datetime | None = None,
+    stack: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The in-toto Statement v1 certifying `predicate` for the dataset `data` of `spec`.
 
-    The predicate gets `spec_digest`, `software: {name, version}` and `created` (RFC 3339 UTC,
-    default now) added to the given sections. The result is plain JSON (a fresh copy, as it will
-    read back after signing and verifying).
+    The predicate gets `spec_digest`, `software: {name, version, <numerical stack>}` and
+    `created` (RFC 3339 UTC, default now) added to the given sections. The stack
+    (:func:`certify.stack.collect`: Python, numpy, scipy, BLAS with kernel and threads, CPU,
+    lock digest) is this process's unless ``stack`` gives its JSON. The result is plain JSON
+    (a fresh copy, as it will read back after signing and verifying).
     """
     clash = [k for k in RESERVED_PREDICATE_FIELDS if k in predicate]
     if clash:
@@ -123,7 +127,11 @@ def build_statement(
     full = {
         **predicate,
         "spec_digest": spec_digest(spec),
-        "software": {"name": SOFTWARE_NAME, "version": software_version()},
+        "software": {
+            "name": SOFTWARE_NAME,
+            "version": software_version(),
+            **(_stack.collect().to_json() if stack is None else dict(stack)),
+        },
         "created": rfc3339_utc(created if created is not None else datetime.now(UTC)),
     }
     statement = {

@@ -473,9 +473,58 @@ class SetsSection(Section):
     target: Matrix
 
 
+class BlasLibrarySection(Section):
+    """One BLAS/LAPACK or OpenMP library loaded when the statement was made (threadpoolctl)."""
+
+    user_api: str = Field(description="'blas' or 'openmp'")
+    internal_api: str = Field(description="e.g. openblas, mkl, blis, flexiblas, openmp")
+    version: str | None
+    kernel: str | None = Field(
+        description="the kernel in use (OpenBLAS/BLIS `architecture`, e.g. SkylakeX, Haswell; "
+        "OPENBLAS_CORETYPE overrides it); null where the library does not say"
+    )
+    threading_layer: str | None
+    num_threads: int
+    prefix: str
+    filename: str = Field(description="the shared object's file name (numpy's and scipy's)")
+
+
 class Software(Section):
+    """What computed the certificate: the package, and (since issue 20) the numerical stack
+    below it (certify.stack). The stack's fields are absent from older certificates."""
+
     name: str
     version: str
+    python: str | None = OMIT_IF_NONE
+    implementation: str | None = OMIT_IF_NONE
+    numpy: str | None = OMIT_IF_NONE
+    scipy: str | None = OMIT_IF_NONE
+    blas: list[BlasLibrarySection] | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="the BLAS/LAPACK (and OpenMP) libraries loaded, with version and kernel",
+    )
+    threads: dict[str, int] | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="threads per user API (blas, openmp) when the statement was made, and "
+        "`cpus`; the fit, σ̄ polish, Monte-Carlo and simulation pin BLAS to 1 thread",
+    )
+    environment: dict[str, str] | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="thread and kernel environment variables that were set "
+        "(OPENBLAS_NUM_THREADS, OMP_NUM_THREADS, OPENBLAS_CORETYPE, ...)",
+    )
+    cpu: str | None = OMIT_IF_NONE
+    machine: str | None = OMIT_IF_NONE
+    platform: str | None = OMIT_IF_NONE
+    lock: str | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        pattern="^(sha256:[0-9a-f]{64}|unlocked)$",
+        description="sha256 of the requirements.lock the install came from, or 'unlocked'",
+    )
 
 
 class Predicate(Section):

@@ -9,10 +9,12 @@ import hashlib
 import importlib.metadata
 import json
 import math
+import platform
 from datetime import UTC, datetime, timedelta, timezone
 from types import MappingProxyType
 from typing import Any
 
+import numpy as np
 import pytest
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
@@ -138,10 +140,12 @@ def test_build_statement_shape(statement: dict[str, Any]) -> None:
     ]
     pred = statement["predicate"]
     assert pred["spec_digest"] == attest.spec_digest(SPEC)
-    assert pred["software"] == {
-        "name": "funnel-certify",
-        "version": importlib.metadata.version("funnel-certify"),
-    }
+    software = pred["software"]
+    assert software["name"] == "funnel-certify"
+    assert software["version"] == importlib.metadata.version("funnel-certify")
+    # the numerical stack (issue 20): certify.stack.collect() of this process
+    assert software["numpy"] == np.__version__ and software["python"] == platform.python_version()
+    assert software["lock"] == "unlocked" or software["lock"].startswith("sha256:")
     assert pred["created"] == "2026-12-13T15:20:00Z"
     for section in PREDICATE:
         assert pred[section] == PREDICATE[section]

@@ -1,7 +1,8 @@
 """``certify``: the command-line shell over :mod:`certify.pipeline` (see README.md, CLI).
 
 Data goes to stdout (``--json`` for machine output), messages to stderr. Exit codes: 0 ok,
-1 below the requested probability, 2 bad input, 3 bad signature, 4 service unreachable.
+1 below the requested probability (or, for ``replay``, a number out of tolerance), 2 bad
+input (a spec that is not the certificate's too), 3 bad signature, 4 service unreachable.
 Library errors are mapped to exit codes in :func:`exit_code_for` and nowhere else.
 """
 
@@ -40,13 +41,18 @@ class BelowThresholdError(CertifyError):
     """The certified lower bound is below ``--min-probability``."""
 
 
+class NotReproducedError(CertifyError):
+    """``certify replay``: a recomputed number is outside its tolerance (exit 1, the family of
+    "the certificate does not meet the check")."""
+
+
 class CertificateFileError(CertifyError, ValueError):
     """The CERT argument is not a readable JSON file (bad input, exit 2; not a spec error)."""
 
 
 def exit_code_for(err: BaseException) -> int:
     """The one mapping from library errors to exit codes."""
-    if isinstance(err, BelowThresholdError):
+    if isinstance(err, BelowThresholdError | NotReproducedError):
         return EXIT_BELOW
     if isinstance(err, SignatureError):
         return EXIT_SIGNATURE
@@ -395,6 +401,99 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
     return code
 
 
+def replay_lines(doc: Mapping[str, Any]) -> list[str]:
+    """``certify replay``'s text: the verdict, both stacks, then a table of what differed."""
+    from certify.stack import summary
+
+    stacks = doc["stacks"]
+    moved = ", ".join(doc["stack_differences"]) or "none"
+    lines = [
+        f"replay      {'REPRODUCED' if doc['reproduced'] else 'NOT REPRODUCED'}: "
+        f"{doc['compared']} numbers compared, {doc['differed']} differ, {doc['failed']} out of "
+        f"tolerance ({doc['skipped']} timings and texts not compared)",
+        f"original    {summary(stacks['original'])}",
+        f"replay      {summary(stacks['replay'])}",
+        f"stack       {'same' if doc['same_stack'] else 'different'} (fields that differ: {moved})",
+        f"montecarlo  {doc['montecarlo_rule']}",
+        "tolerances  "
+        + ", ".join(f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}" for k, v in
+                    doc["tolerances"].items()),
+    ]  # fmt: skip
+    rows = doc["rows"]
+    if not rows:
+        return [*lines, "", "every number is identical"]
+
+    def num(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.10g}"
+        return "—" if v is None else str(v)[:24]
+
+    table = [("quantity", "rule", "original", "replayed", "rel diff", "tolerance", "")]
+    table += [
+        (
+            r["path"],
+            r["rule"],
+            num(r["original"]),
+            num(r["replayed"]),
+            "—" if r["rel_diff"] is None else f"{r['rel_diff']:.2e}",
+            "—" if r["tolerance"] is None else f"{r['tolerance']:.0e}",
+            "ok" if r["ok"] else "OUT",
+        )
+        for r in rows
+    ]
+    widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
+    lines.append("")
+    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip()
+              for row in table]  # fmt: skip
+    return lines
+
+
+def _spec_for_replay(cert: str, spec: str | None) -> dict[str, Any]:
+    """``--spec``, else ``spec.json`` beside the certificate (as ``demo --trajectories``
+    writes it)."""
+    from certify.spec import load_spec_file
+
+    if spec is None:
+        beside = Path(cert).parent / "spec.json"
+        if not beside.is_file():
+            raise CertificateFileError(
+                f"replay needs the certificate's spec: give --spec SPEC (no {beside})"
+            )
+        spec = str(beside)
+    return load_spec_file(spec)
+
+
+def cmd_replay(args: argparse.Namespace, console: Console) -> int:
+    from certify.config import Settings
+    from certify.deadline import Checkpoint
+    from certify.replay import replay
+
+    raw = _read_certificate(args.cert)
+    spec = _spec_for_replay(args.cert, args.spec)
+    keys = _verification_keys(args.key)
+    console.info("recomputing the certificate from its spec ...")
+    result = replay(
+        raw,
+        spec,
+        keys,
+        options=_run_options(args),
+        limits=Settings().limits(),
+        checkpoint=Checkpoint.within(args.timeout),
+    )
+    doc = result.to_json(all_rows=args.all)
+    code = EXIT_OK
+    if not result.reproduced:
+        worst = ", ".join(c.path for c in result.failures[:5])
+        message = f"not reproduced: {len(result.failures)} number(s) out of tolerance ({worst})"
+        console.error(message)
+        code = exit_code_for(NotReproducedError(message))
+    if args.json:
+        print(_dump({**doc, "exit_code": code}))
+    else:
+        print("\n".join(replay_lines(doc)))
+    return code
+
+
 def _read_certificate(path: str) -> bytes:
     """The bytes of a certificate file (a regular file of at most MAX_CERTIFICATE_BYTES); not
     a file, too large or not strict JSON is bad input (exit 2).
@@ -633,6 +732,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--min-probability", type=float, dest="min_probability")
     common(s)
     s.set_defaults(func=cmd_verify)
+
+    s = sub.add_parser(
+        "replay", help="recompute a certificate from its spec and compare every number"
+    )
+    s.add_argument("cert")
+    s.add_argument("--spec", help="the certificate's spec (default: spec.json beside CERT)")
+    s.add_argument("--key", help="public key PEM or JWKS .json (default: configured key)")
+    s.add_argument("--jobs", type=int, help="Monte-Carlo worker processes")
+    s.add_argument(
+        "--all", action="store_true", help="list every number, not only those that differ"
+    )
+    s.add_argument(
+        "--timeout",
+        type=_seconds,
+        metavar="SECONDS",
+        help="stop with an error (exit 2) when the recomputation takes longer",
+    )
+    common(s)
+    s.set_defaults(func=cmd_replay)
 
     s = sub.add_parser("submit", help="certify through the service")
     s.add_argument("spec")

@@ -34,6 +34,7 @@ __all__ = [
     "SignatureMismatchError",
     "SimulationError",
     "SpecError",
+    "SpecMismatchError",
     "StageError",
     "TimedOutError",
     "UnsignableValueError",
@@ -66,6 +67,11 @@ class SpecError(CertifyError, ValueError):
             problems = [problems]
         self.problems: tuple[FieldProblem, ...] = tuple(problems)
         super().__init__("; ".join(str(p) for p in self.problems))
+
+
+class SpecMismatchError(SpecError):
+    """A spec given to replay a certificate is not the one it was computed from: its digest
+    (SHA-256 of its RFC 8785 JSON) differs from the certificate's ``spec_digest``."""
 
 
 class ArgumentError(CertifyError, ValueError):

@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
 #: library), below the CLI.
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"errors", "arrays", "stats", "gaussian"}),
-    frozenset({"userfiles", "jsonio"}),
+    frozenset({"userfiles", "jsonio", "stack"}),
     frozenset(
         {
             "canonical",
@@ -40,7 +40,7 @@ LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"boxstatement"}),
     frozenset({"certificate", "diagnostics", "_client_async", "_client_sync"}),
     frozenset({"pipeline", "client"}),
-    frozenset({"demo"}),
+    frozenset({"demo", "replay"}),
     frozenset({"html", "report_figures"}),
     frozenset({"report_fields"}),
     frozenset({"report_sections"}),

@@ -371,6 +371,7 @@ def _verification_keys(key: str | None) -> Any:
 
 def cmd_verify(args: argparse.Namespace, console: Console) -> int:
     from certify import attest
+    from certify.stack import summary
 
     raw = _read_certificate(args.cert)
     verified = attest.verify_envelope(raw, _verification_keys(args.key))
@@ -391,6 +392,9 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
             "min_probability": args.min_probability,
             "lower_bound": lo,
             "exit_code": code,
+            # the numerical stack that computed it (issue 20; absent from older certificates)
+            "software": statement["predicate"].get("software"),
+            "stack": summary(statement["predicate"].get("software") or {}),
             "statement": statement,
         }
         if message:
@@ -398,6 +402,7 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
         print(_dump(doc))
     else:
         print("\n".join(summary_lines(statement, verified.keyid)))
+        print(f"stack       {summary(statement['predicate'].get('software') or {})}")
     return code
 
 

@@ -947,6 +947,34 @@ def data_section(statement: Mapping[str, Any], pred: Mapping[str, Any]) -> Marku
     )
 
 
+def _stack_facts(sw: Mapping[str, Any]) -> list[tuple[str, Any]]:
+    """The numerical stack of ``software`` (issue 20): one fact per layer, or that the
+    certificate names none (older certificates)."""
+    if "numpy" not in sw:
+        return [("numerical stack", "not recorded (a certificate older than these fields)")]
+    blas = [
+        " ".join(
+            g6(b.get(k)) for k in ("internal_api", "version", "kernel") if b.get(k) is not None
+        )
+        + f", {g6(b.get('num_threads'))} thread(s), {g6(b.get('filename') or b.get('prefix'))}"
+        for b in sw.get("blas") or []
+        if isinstance(b, Mapping)
+    ]
+    threads = sw.get("threads") or {}
+    env = sw.get("environment") or {}
+    facts: list[tuple[str, Any]] = [
+        ("python", f"{g6(sw.get('python'))} ({g6(sw.get('implementation'))})"),
+        ("numpy, scipy", f"{g6(sw.get('numpy'))}, {g6(sw.get('scipy'))}"),
+        ("BLAS / LAPACK", "; ".join(blas) or "none found"),
+        ("threads", ", ".join(f"{g6(k)} {g6(v)}" for k, v in threads.items()) or "—"),
+        ("CPU", f"{g6(sw.get('cpu'))} ({g6(sw.get('machine'))})"),
+        ("lock", code(g6(sw.get("lock")))),
+    ]
+    if env:
+        facts.append(("environment", ", ".join(f"{g6(k)}={g6(v)}" for k, v in env.items())))
+    return facts
+
+
 def provenance_section(
     statement: Mapping[str, Any],
     pred: Mapping[str, Any],
@@ -962,6 +990,7 @@ def provenance_section(
         _facts(
             [
                 ("software", f"{g6(sw.get('name'))} {g6(sw.get('version'))}"),
+                *_stack_facts(sw),
                 ("created", g6(pred.get("created"))),
                 ("spec digest", code(g6(pred.get("spec_digest")))),
                 ("predicate type", code(g6(statement.get("predicateType")))),

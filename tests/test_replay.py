@@ -1,0 +1,306 @@
+"""Issue 20: the certificate names its numerical stack, and ``certify replay`` recomputes it.
+
+Everything here is real: the pipeline, signatures, the ``certify`` executable in a subprocess
+(under another BLAS kernel or thread count), and a ``certify serve`` on 127.0.0.1 for
+``POST /certificates/{id}/replay``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pytest
+
+from certify import attest, stack
+from certify.certificate import SCHEMA_PATH
+from certify.errors import InvalidStatementError, SpecMismatchError
+from certify.keys import generate_private_key, write_keypair
+from certify.pipeline import certify
+from certify.replay import FLOAT64_RTOL, compare_predicates, float32_rtol, replay
+from certify.systems import get_system
+
+EXE = shutil.which("certify", path=str(Path(sys.executable).parent)) or "certify"
+X86 = platform.machine() in ("x86_64", "AMD64")
+
+
+def small_spec() -> dict[str, Any]:
+    """The paper's case study on 30 points, 2000 realizations on a 21×21 grid (≈ 5 s)."""
+    return get_system("paper").spec(
+        N=30,
+        seed=11,
+        gp={"restarts": 1},
+        bound={"beta": [3.5, 3.5]},
+        montecarlo={"realizations": 2000, "grid": [21, 21], "seed": 0},
+        validation={"starts": 0},
+    )
+
+
+@pytest.fixture(scope="module")
+def signed(tmp_path_factory) -> dict[str, Any]:
+    """One certificate of the small spec, signed; files as ``certify run`` writes them."""
+    d = tmp_path_factory.mktemp("replay")
+    key = generate_private_key()
+    write_keypair(d / "key.pem", key)
+    spec = small_spec()
+    (d / "spec.json").write_text(json.dumps(spec))
+    result = certify(spec, signer=key)
+    assert result.envelope is not None
+    (d / "certificate.dsse.json").write_text(json.dumps(result.envelope))
+    return {"dir": d, "key": key, "spec": spec, "result": result, "envelope": result.envelope}
+
+
+def _env() -> dict[str, str]:
+    return {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith(("CERTIFY_", "OPENBLAS_", "OMP_")) and k != "GITHUB_ACTIONS"
+    }
+
+
+def _cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    full = {**_env(), **(env or {})}
+    return subprocess.run([EXE, *args], capture_output=True, text=True, env=full, timeout=300)
+
+
+def _resign(signed: dict[str, Any], change) -> dict[str, Any]:
+    statement = copy.deepcopy(signed["result"].statement)
+    change(statement["predicate"])
+    return attest.sign_statement(statement, signed["key"])
+
+
+# ------------------------------------------------------------------ the stack in the certificate
+
+
+def test_the_certificate_names_its_numerical_stack_and_the_schema_validates_it(signed) -> None:
+    import scipy
+    from threadpoolctl import threadpool_info
+
+    statement = signed["result"].statement
+    sw = statement["predicate"]["software"]
+    assert sw["python"] == platform.python_version()
+    assert sw["numpy"] == np.__version__ and sw["scipy"] == scipy.__version__
+    loaded = {(i["internal_api"], i.get("version")) for i in threadpool_info()}
+    assert sw["blas"] and {(b["internal_api"], b["version"]) for b in sw["blas"]} <= loaded
+    openblas = [b for b in sw["blas"] if b["internal_api"] == "openblas"]
+    assert all(b["kernel"] and b["num_threads"] >= 1 for b in openblas)
+    assert sw["threads"]["cpus"] == os.cpu_count()
+    assert sw["cpu"] == stack.cpu_model() and sw["cpu"]
+    assert sw["lock"] == stack.lock_digest()
+    validator = jsonschema.Draft202012Validator(json.loads(SCHEMA_PATH.read_text(encoding="utf-8")))
+    validator.validate(statement)
+    bad = copy.deepcopy(statement)
+    bad["predicate"]["software"]["lock"] = "pinned, probably"
+    err = jsonschema.exceptions.best_match(validator.iter_errors(bad))
+    assert err is not None and "'pinned, probably' does not match" in err.message
+    bad["predicate"]["software"]["lock"] = stack.UNLOCKED
+    bad["predicate"]["software"]["blas"][0].pop("kernel")
+    assert not validator.is_valid(bad)
+    # a certificate from before these fields is still valid under the published schema
+    old = copy.deepcopy(statement)
+    old["predicate"]["software"] = {"name": "funnel-certify", "version": "0.1.0"}
+    validator.validate(old)
+
+
+def test_the_lock_digest_is_the_lock_files_sha256_or_unlocked(tmp_path, monkeypatch) -> None:
+    import hashlib
+
+    lock = tmp_path / "requirements.lock"
+    lock.write_bytes(b"numpy==2.4.6 --hash=sha256:00\n")
+    monkeypatch.setenv(stack.LOCK_ENV, str(lock))
+    assert stack.lock_digest() == "sha256:" + hashlib.sha256(lock.read_bytes()).hexdigest()
+    assert stack.collect().lock == stack.lock_digest()
+    monkeypatch.setenv(stack.LOCK_ENV, str(tmp_path / "absent.lock"))
+    assert stack.lock_digest() == stack.UNLOCKED
+
+
+def test_the_cpu_model_falls_back_to_platform(tmp_path) -> None:
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: AMD EPYC  7B13 64-Core Processor\n")
+    assert stack.cpu_model(info) == "AMD EPYC 7B13 64-Core Processor"
+    assert stack.cpu_model(tmp_path / "none") == (
+        platform.processor() or platform.machine() or "unknown"
+    )
+
+
+def test_verify_json_shows_the_stack_and_an_old_certificate_still_verifies(signed) -> None:
+    d = signed["dir"]
+    r = _cli("verify", str(d / "certificate.dsse.json"), "--key", str(d / "key.pub.pem"), "--json")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["software"] == signed["result"].statement["predicate"]["software"]
+    assert doc["software"]["blas"] and "numpy " + np.__version__ in doc["stack"]
+    old = _resign(
+        signed, lambda p: p.update(software={"name": "funnel-certify", "version": "0.1.0"})
+    )
+    (d / "old.dsse.json").write_text(json.dumps(old))
+    r = _cli("verify", str(d / "old.dsse.json"), "--key", str(d / "key.pub.pem"), "--json")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["software"] == {"name": "funnel-certify", "version": "0.1.0"}
+    assert "no numerical stack" in doc["stack"]
+
+
+# ------------------------------------------------------------------------------------ replay
+
+
+def test_replay_on_the_same_stack_reproduces_every_number_exactly(signed) -> None:
+    r = replay(signed["envelope"], signed["spec"], (signed["key"].public_key(),))
+    assert r.reproduced and r.same_stack and r.stack_differences == ()
+    assert r.montecarlo_rule == "exact" and r.failures == ()
+    assert r.differences == (), [c.path for c in r.differences]
+    a = signed["result"].statement["predicate"]["probabilistic_bound"]
+    b = r.statement["predicate"]["probabilistic_bound"]
+    for key in ("successes", "interval", "grid_interval", "per_dimension", "scenario_beta"):
+        assert a[key] == b[key], key
+    judged = {c.rule for c in r.comparisons}
+    assert {"float64", "montecarlo", "exact", "float32-sample"} <= judged
+    assert len(r.comparisons) > 200 and r.skipped > 0
+
+
+def test_a_tampered_spec_is_refused_before_any_work(signed, monkeypatch) -> None:
+    import certify.pipeline
+
+    def never(*a: Any, **k: Any) -> Any:
+        raise AssertionError("the pipeline ran on a spec that is not the certificate's")
+
+    monkeypatch.setattr(certify.pipeline, "certify", never)
+    tampered = copy.deepcopy(signed["spec"])
+    tampered["data"]["y"][0][0] += 1e-3  # one datum
+    with pytest.raises(SpecMismatchError, match="spec_digest") as info:
+        replay(signed["envelope"], tampered, (signed["key"].public_key(),))
+    assert info.value.problems[0].field == "spec"
+    # and a certificate that does not verify is refused first (the SignatureError family)
+    not_a_statement = attest.sign_payload(b'{"_type": "x"}', signed["key"])
+    with pytest.raises(InvalidStatementError):
+        replay(not_a_statement, signed["spec"], (signed["key"].public_key(),))
+
+
+def test_cli_replay_of_a_tampered_spec_exits_2_naming_the_error(signed) -> None:
+    d = signed["dir"]
+    tampered = copy.deepcopy(signed["spec"])
+    tampered["data"]["x"][3][1] = 0.125
+    (d / "tampered.json").write_text(json.dumps(tampered))
+    cert, pub = str(d / "certificate.dsse.json"), str(d / "key.pub.pem")
+    r = _cli("replay", cert, "--spec", str(d / "tampered.json"), "--key", pub, "--json")
+    assert r.returncode == 2, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["error"] == "SpecMismatchError" and doc["problems"][0]["field"] == "spec"
+    assert "spec_digest" in r.stderr
+
+
+def test_a_number_out_of_tolerance_is_not_reproduced_exit_1(signed) -> None:
+    """A certificate (validly signed) stating σ̄ 0.1 % higher and one more success than its
+    spec gives: replay names both and exits 1; the text table shows them."""
+
+    def change(p: dict[str, Any]) -> None:
+        p["gp"]["dimensions"][0]["sigma_bar"] *= 1.001
+        p["probabilistic_bound"]["successes"] += 1
+
+    d = signed["dir"]
+    (d / "off.dsse.json").write_text(json.dumps(_resign(signed, change)))
+    args = ("replay", str(d / "off.dsse.json"), "--spec", str(d / "spec.json"))
+    r = _cli(*args, "--key", str(d / "key.pub.pem"), "--json")
+    assert r.returncode == 1, r.stderr
+    doc = json.loads(r.stdout)
+    assert not doc["reproduced"] and doc["exit_code"] == 1
+    failed = {row["path"]: row for row in doc["rows"] if not row["ok"]}
+    assert "gp.dimensions[0].sigma_bar" in failed and "probabilistic_bound.successes" in failed
+    sb = failed["gp.dimensions[0].sigma_bar"]
+    assert sb["rule"] == "float64" and sb["tolerance"] == FLOAT64_RTOL
+    assert sb["rel_diff"] == pytest.approx(0.001 / 1.001, rel=1e-6)
+    r = _cli(*args, "--key", str(d / "key.pub.pem"))
+    assert r.returncode == 1
+    assert "NOT REPRODUCED" in r.stdout and "gp.dimensions[0].sigma_bar" in r.stdout
+    assert "OUT" in r.stdout and "original    python" in r.stdout
+
+
+@pytest.mark.parametrize(
+    "env,moved",
+    [
+        pytest.param(
+            {"OPENBLAS_CORETYPE": "Sandybridge"},
+            "blas",
+            marks=pytest.mark.skipif(not X86, reason="an x86-64 OpenBLAS kernel"),
+            id="another-kernel",
+        ),
+        pytest.param({"OPENBLAS_NUM_THREADS": "1"}, "threads", id="one-thread"),
+    ],
+)
+def test_replay_under_another_kernel_or_thread_count_stays_within_tolerance(
+    signed, env: dict[str, str], moved: str
+) -> None:
+    """The replay in a subprocess under another OpenBLAS kernel (Sandybridge: AVX, no FMA) or
+    one BLAS thread: its stack says so, what moved is listed, all within tolerance.
+
+    Measured on the 2-core Xeon (SkylakeX kernel by default): under Sandybridge σ̄ moves by
+    ≤ 1.2e-10, β̃ by 2e-9, the radicand by 4e-9, the Kac–Rice lower end by 9e-13; the
+    Monte-Carlo counts and intervals do not move. One thread moves nothing (the fit, σ̄,
+    Monte-Carlo and simulation pin BLAS to one thread already)."""
+    d = signed["dir"]
+    r = _cli(
+        "replay", str(d / "certificate.dsse.json"), "--spec", str(d / "spec.json"),
+        "--key", str(d / "key.pub.pem"), "--json", "--all", env=env,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["reproduced"] and doc["failed"] == 0
+    assert not doc["same_stack"] and moved in doc["stack_differences"]
+    assert doc["montecarlo_rule"] == "within confidence"
+    replayed = doc["stacks"]["replay"]
+    assert replayed["environment"] == env
+    if moved == "threads":
+        assert replayed["threads"]["blas"] == 1
+    else:
+        assert {b["kernel"] for b in replayed["blas"] if b["internal_api"] == "openblas"} == {
+            "Sandybridge"
+        }
+    rows = {row["path"]: row for row in doc["rows"]}
+    for row in rows.values():
+        if row["rule"] == "float64" and row["rel_diff"] is not None:
+            assert row["rel_diff"] <= FLOAT64_RTOL, row
+    mc = rows["probabilistic_bound.successes"]
+    assert mc["rule"] == "montecarlo" and mc["ok"]
+    moved_rows = [row for row in rows.values() if row["original"] != row["replayed"]]
+    print(f"\n{env}: {len(moved_rows)} numbers moved; largest relative change:")
+    for row in sorted(moved_rows, key=lambda x: -(x["rel_diff"] or 0))[:8]:
+        print(f"  {row['path']:<64} {row['rule']:<12} {row['rel_diff']:.2e}")
+
+
+# ------------------------------------------------------------------- the comparison's rules
+
+
+def _pred(successes: int, interval: list[float], n: int = 1000) -> dict[str, Any]:
+    return {
+        "probabilistic_bound": {
+            "realizations": n,
+            "seed": 0,
+            "successes": successes,
+            "estimate": successes / n,
+            "interval": interval,
+            "domain": "grid",
+            "per_dimension": [],
+            "sampler": {"dtype": "float32", "factors": [{"rank": 100}]},
+        }
+    }
+
+
+def test_montecarlo_exact_on_the_same_stack_else_within_its_own_confidence() -> None:
+    a, b = _pred(900, [0.87, 0.925]), _pred(903, [0.873, 0.928])
+    same, _ = compare_predicates(a, b, same_stack=True)
+    assert not all(c.ok for c in same)  # same seed and stack: one success more is a change
+    other, _ = compare_predicates(a, b, same_stack=False)
+    assert all(c.ok for c in other)  # 0.903 ∈ [0.87, 0.925] and 0.9 ∈ [0.873, 0.928]
+    far, _ = compare_predicates(a, _pred(940, [0.915, 0.96]), same_stack=False)
+    assert not any(c.ok for c in far if c.rule == "montecarlo")
+    ru = 100 * 2.0**-24  # γ_r = r·u / (1 − r·u) of the rank-100 float32 product
+    assert float32_rtol(a) == pytest.approx(ru / (1 - ru), rel=1e-12)

@@ -19,6 +19,7 @@ __all__ = [
     "NotFoundError",
     "PayloadTooLargeError",
     "QueueFullError",
+    "ReplayBusyError",
     "RequestTimeoutError",
     "ServiceError",
     "StoreUnavailableError",
@@ -95,6 +96,15 @@ class QueueFullError(ServiceError):
         super().__init__(
             f"{pending} jobs are queued or running (limit {limit}); retry after {retry_after} s"
         )
+
+
+class ReplayBusyError(ServiceError):
+    """A replay is already running in this server process (one at a time: each recomputes a
+    whole certificate); try again after ``retry_after`` seconds."""
+
+    def __init__(self, retry_after: int) -> None:
+        self.retry_after = retry_after
+        super().__init__(f"another replay is running on this server; retry after {retry_after} s")
 
 
 class IdempotencyConflictError(ServiceError):

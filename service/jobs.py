@@ -235,6 +235,13 @@ class _Watch:
             raise CanceledError(f"stopped: {self.reason}", stage)
 
 
+def _spec_digest(result: Any) -> str | None:
+    """The certificate's spec_digest (the store keeps the job's spec under it, for replay)."""
+    statement = getattr(result, "statement", None) or {}
+    digest = (statement.get("predicate") or {}).get("spec_digest")
+    return digest if isinstance(digest, str) else None
+
+
 def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
     """Run one attempt of one job and write its outcome to the store (the worker's body)."""
     from certify.pipeline import RunOptions
@@ -320,6 +327,7 @@ def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
             timings=timings,
             warnings=notes,
             canceled_error=late_cancel,
+            spec_digest=_spec_digest(result),
         ),
         task.lease_s,
         log,

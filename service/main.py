@@ -41,7 +41,7 @@ from service.middleware import (
     RequestContextMiddleware,
 )
 from service.openapi_doc import conform_responses
-from service.routes import certificates, datasets, docs, jobs, meta, reports, verify
+from service.routes import certificates, datasets, docs, jobs, meta, replays, reports, verify
 from service.routes import certify as certify_routes
 from service.schemas import EnvelopePublic
 from service.settings import InsecureSettingsError, ServiceSettings
@@ -225,7 +225,17 @@ def create_app(
     )
     app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_header_bytes)
     app.add_middleware(RequestContextMiddleware, metrics=metrics)
-    for module in (certify_routes, datasets, jobs, certificates, reports, verify, meta, docs):
+    for module in (
+        certify_routes,
+        datasets,
+        jobs,
+        certificates,
+        reports,
+        replays,
+        verify,
+        meta,
+        docs,
+    ):
         app.include_router(module.router)
     app.openapi = _openapi(app)  # type: ignore[method-assign]
     return app

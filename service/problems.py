@@ -37,6 +37,7 @@ from certify.errors import (
     SignatureError,
     SimulationError,
     SpecError,
+    SpecMismatchError,
     StageError,
     TimedOutError,
 )
@@ -53,6 +54,7 @@ from service.errors import (
     NotFoundError,
     PayloadTooLargeError,
     QueueFullError,
+    ReplayBusyError,
     RequestTimeoutError,
     ServiceError,
     StoreUnavailableError,
@@ -75,6 +77,7 @@ __all__ = [
     "PayloadTooLargeError",
     "Problem",
     "QueueFullError",
+    "ReplayBusyError",
     "RequestTimeoutError",
     "ServiceError",
     "StoreUnavailableError",
@@ -125,6 +128,7 @@ class Problem:
 
 # (exception class, status, slug, title); the first matching class wins, so subclasses first.
 _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
+    (SpecMismatchError, 422, "spec-mismatch", "The spec is not the certificate's"),
     (SpecError, 422, "spec-invalid", "The spec is invalid"),
     (InfeasibleError, 422, "infeasible", "No funnel controller exists for this task"),
     (BoxBoundError, 422, "box-bound-unavailable", "No box statement for this model"),
@@ -151,6 +155,7 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (ForbiddenError, 403, "forbidden", "This token's role may not do this"),
     (NotFoundError, 404, "not-found", "Not found"),
     (QueueFullError, 429, "queue-full", "Too many jobs are waiting"),
+    (ReplayBusyError, 429, "replay-busy", "Another replay is running"),
     (IdempotencyConflictError, 422, "idempotency-conflict", "Idempotency-Key reused"),
     (JobFinishedError, 409, "job-finished", "The job has already finished"),
     (StoreUnavailableError, 503, "store-unavailable", "The job store is unavailable"),
@@ -204,6 +209,9 @@ def problem_for(exc: BaseException) -> Problem:
     if isinstance(exc, QueueFullError):
         headers["Retry-After"] = str(exc.retry_after)
         extra = {"retry_after": exc.retry_after, "pending": exc.pending, "limit": exc.limit}
+    if isinstance(exc, ReplayBusyError):
+        headers["Retry-After"] = str(exc.retry_after)
+        extra = {"retry_after": exc.retry_after}
     if isinstance(exc, StoreUnavailableError | UnhealthyError):
         headers["Retry-After"] = "5"
     if isinstance(exc, RequestTimeoutError):
@@ -224,7 +232,7 @@ def problem_for(exc: BaseException) -> Problem:
             elif isinstance(exc, InvalidBodyError):
                 errors = tuple(FieldProblem(f, m) for f, m in exc.problems)
             detail = str(exc) or title
-            if isinstance(exc, SpecError):
+            if isinstance(exc, SpecError) and not isinstance(exc, SpecMismatchError):
                 detail = f"{len(errors)} problem(s) in the spec; each names its field and the fix"
             return Problem(
                 status, slug, title, detail, errors, headers, {**extra, "error": cls.__name__}

@@ -128,6 +128,42 @@ class VerifyPublic(BaseModel):
     detail: str | None = None
 
 
+class ReplayRowPublic(BaseModel):
+    """One number of the certificate, original against replayed (certify.replay.Comparison)."""
+
+    path: str = Field(examples=["gp.dimensions[0].sigma_bar"])
+    rule: Literal["float64", "float32-sample", "montecarlo", "simulation", "exact", "diagnostic"]
+    original: Any = None
+    replayed: Any = None
+    abs_diff: float | None = None
+    rel_diff: float | None = None
+    tolerance: float | None = Field(None, description="relative; null: exact or its own rule")
+    ok: bool
+    note: str = ""
+
+
+class ReplayPublic(BaseModel):
+    """``POST /certificates/{id}/replay``: the certificate recomputed from its spec."""
+
+    reproduced: bool = Field(description="every number within its tolerance")
+    keyid: str
+    spec_digest: str
+    same_stack: bool
+    stack_differences: list[str] = Field(examples=[["blas"]])
+    stacks: dict[str, dict[str, Any]] = Field(
+        description="`original`: the certificate's software section; `replay`: this server's"
+    )
+    montecarlo_rule: str = Field(examples=["exact", "within confidence"])
+    tolerances: dict[str, float | str]
+    compared: int
+    differed: int
+    failed: int
+    skipped: int
+    rows: list[ReplayRowPublic] = Field(
+        description="the numbers that differ or fail (every number with ?all=true)"
+    )
+
+
 class JWKSPublic(BaseModel):
     keys: list[dict[str, str]]
 

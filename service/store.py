@@ -69,8 +69,9 @@ StopReason = Literal["deleted", "superseded", "canceled", "expired"]
 #: Version of the schema this software writes; a store at a lower version is migrated on open,
 #: one at a higher version is refused. 1: jobs and certificates; 2: warnings; 3: leases;
 #: 4: progress_detail (a stage's own report: with montecarlo.stop, the running confidence
-#: sequence); 5: datasets (uploaded data, per owner, addressed by content).
-SCHEMA_VERSION = 5
+#: sequence); 5: datasets (uploaded data, per owner, addressed by content); 6: specs (the
+#: spec of each certificate, by its digest, for replay) and certificates.spec_digest.
+SCHEMA_VERSION = 6
 
 
 class StoreConfigError(ServiceError, ValueError):
@@ -94,7 +95,9 @@ class StoreForeignError(StoreRefusedError):
 
 
 #: Tables of this software's schema (any backend); a version-0 store holding others is foreign.
-OWN_TABLES = frozenset({"jobs", "certificates", "datasets", "certify_schema", "sqlite_sequence"})
+OWN_TABLES = frozenset(
+    {"jobs", "certificates", "datasets", "specs", "certify_schema", "sqlite_sequence"}
+)
 
 
 # --------------------------------------------------------------------------------------------
@@ -150,6 +153,8 @@ class CertificateRecord:
     keyid: str
     envelope: dict[str, Any]
     created: float
+    #: the predicate's spec_digest (None for certificates stored before schema version 6)
+    spec_digest: str | None = None
 
 
 @dataclass(frozen=True)
@@ -635,8 +640,11 @@ class Store(ABC):
         timings: Mapping[str, float],
         warnings: Sequence[str] = (),
         canceled_error: Mapping[str, Any] | None = None,
+        spec_digest: str | None = None,
     ) -> Literal["succeeded", "canceled"] | None:
         """Store the certificate and mark the job succeeded, atomically; None if fenced out.
+        With ``spec_digest`` (the certificate's) the job's spec is kept under that digest
+        too (``specs``, once per digest), so the certificate can be replayed.
 
         A cancel requested while the run was going wins even now (its request was answered
         202): the job becomes ``canceled`` with ``canceled_error``, no certificate is kept,
@@ -671,11 +679,19 @@ class Store(ABC):
             db.execute("DELETE FROM certificates WHERE job_id=?", (job_id,))
             db.execute(
                 self._q(
-                    "INSERT INTO certificates (id, job_id, owner, keyid, envelope, created) "
-                    "VALUES (?, ?, ?, ?, ?, {now})"
+                    "INSERT INTO certificates (id, job_id, owner, keyid, envelope, created, "
+                    "spec_digest) VALUES (?, ?, ?, ?, ?, {now}, ?)"
                 ),
-                (job_id, job_id, row[0], keyid, json.dumps(dict(envelope))),
+                (job_id, job_id, row[0], keyid, json.dumps(dict(envelope)), spec_digest),
             )
+            if spec_digest is not None:
+                db.execute(
+                    self._q(
+                        "INSERT INTO specs (digest, spec, created) SELECT ?, spec, {now} FROM "
+                        "jobs WHERE id=? ON CONFLICT (digest) DO NOTHING"
+                    ),
+                    (spec_digest, job_id),
+                )
         return "succeeded"
 
     def finish_unsuccessful(
@@ -712,26 +728,52 @@ class Store(ABC):
             return self._select_job(db, job_id)
 
     def delete_job(self, job_id: str) -> bool:
-        """Delete a job and its certificate (a running worker notices and stops)."""
+        """Delete a job and its certificate (a running worker notices and stops), and the
+        certificate's spec when no other certificate has it."""
         with self._write() as db:
-            db.execute("DELETE FROM certificates WHERE job_id=?", (job_id,))
+            self._delete_certificates(db, "job_id", job_id)
             cur = db.execute("DELETE FROM jobs WHERE id=?", (job_id,))
             return cur.rowcount == 1
 
     def get_certificate(self, cert_id: str) -> CertificateRecord | None:
         with self._read() as db:
             row = db.execute(
-                "SELECT id, job_id, owner, keyid, envelope, created FROM certificates WHERE id=?",
+                "SELECT id, job_id, owner, keyid, envelope, created, spec_digest FROM "
+                "certificates WHERE id=?",
                 (cert_id,),
             ).fetchone()
         if row is None:
             return None
-        return CertificateRecord(row[0], row[1], row[2], row[3], json.loads(row[4]), row[5])
+        return CertificateRecord(row[0], row[1], row[2], row[3], json.loads(row[4]), row[5], row[6])
 
     def delete_certificate(self, cert_id: str) -> bool:
+        """Delete a certificate, and its spec when no other certificate has it."""
         with self._write() as db:
-            cur = db.execute("DELETE FROM certificates WHERE id=?", (cert_id,))
-            return cur.rowcount == 1
+            return self._delete_certificates(db, "id", cert_id) > 0
+
+    def _delete_certificates(self, db: Connection, column: str, value: str) -> int:
+        digests = [
+            r[0]
+            for r in db.execute(
+                f"SELECT spec_digest FROM certificates WHERE {column}=?", (value,)
+            ).fetchall()
+            if r[0] is not None
+        ]
+        cur = db.execute(f"DELETE FROM certificates WHERE {column}=?", (value,))
+        for digest in digests:
+            db.execute(
+                "DELETE FROM specs WHERE digest=? AND NOT EXISTS (SELECT 1 FROM certificates "
+                "WHERE spec_digest=?)",
+                (digest, digest),
+            )
+        return cur.rowcount
+
+    def get_spec(self, digest: str) -> dict[str, Any] | None:
+        """The spec kept under ``digest`` (a certificate's spec_digest), or None. Access is
+        the caller's business: it is reached through a certificate the caller may read."""
+        with self._read() as db:
+            row = db.execute("SELECT spec FROM specs WHERE digest=?", (digest,)).fetchone()
+        return None if row is None else json.loads(row[0])
 
     # -- datasets -------------------------------------------------------------------------
 

@@ -96,6 +96,16 @@ _V5 = (
 )""",
     "CREATE INDEX IF NOT EXISTS datasets_owner_created ON datasets(owner, created)",
 )
+_V6 = (
+    # the specs certificates were computed from, by digest (replay); shared by certificates
+    """CREATE TABLE IF NOT EXISTS specs (
+    digest TEXT PRIMARY KEY,
+    spec TEXT NOT NULL,
+    created DOUBLE PRECISION NOT NULL
+)""",
+    "ALTER TABLE certificates ADD COLUMN spec_digest TEXT",
+    "CREATE INDEX IF NOT EXISTS certificates_spec ON certificates(spec_digest)",
+)
 
 POSTGRESQL = Dialect(
     name="postgresql",
@@ -104,7 +114,7 @@ POSTGRESQL = Dialect(
     greatest="GREATEST",
     seq="seq",
     claim_lock=" FOR UPDATE SKIP LOCKED",
-    migrations=(_V1, _V2, _V3, _V4, _V5),
+    migrations=(_V1, _V2, _V3, _V4, _V5, _V6),
 )
 
 

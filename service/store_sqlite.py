@@ -88,6 +88,16 @@ _V5 = (
 )""",
     "CREATE INDEX IF NOT EXISTS datasets_owner_created ON datasets(owner, created)",
 )
+_V6 = (
+    # the specs certificates were computed from, by digest (replay); shared by certificates
+    """CREATE TABLE IF NOT EXISTS specs (
+    digest TEXT PRIMARY KEY,
+    spec TEXT NOT NULL,
+    created REAL NOT NULL
+)""",
+    "ALTER TABLE certificates ADD COLUMN spec_digest TEXT",
+    "CREATE INDEX IF NOT EXISTS certificates_spec ON certificates(spec_digest)",
+)
 
 SQLITE = Dialect(
     name="sqlite",
@@ -96,7 +106,7 @@ SQLITE = Dialect(
     greatest="MAX",
     seq="rowid",
     claim_lock="",  # BEGIN IMMEDIATE already excludes every other writer
-    migrations=(_V1, _V2, _V3, _V4, _V5),
+    migrations=(_V1, _V2, _V3, _V4, _V5, _V6),
 )
 
 # Primary result codes that mean "not now" rather than "wrong SQL" (sqlite.org/rescode.html):

@@ -331,11 +331,11 @@ def test_queue_bound_and_idempotency_hold_across_replicas(store_url: str, store:
 # ------------------------------------------------------------------------------ schema, URLs
 
 
-@pytest.mark.parametrize("version", [1, 2, 3, 4])
+@pytest.mark.parametrize("version", [1, 2, 3, 4, 5])
 def test_schema_is_versioned_and_migrated(store_url: str, version: int) -> None:
     """A store written by an earlier schema (1: no warnings, 2: no leases, 3: no progress
-    detail, 4: no datasets) is migrated on open, jobs intact; a store from a newer version is
-    refused."""
+    detail, 4: no datasets, 5: no specs) is migrated on open, jobs intact; a store from a newer
+    version is refused."""
     from service.store_postgres import POSTGRESQL
     from service.store_sqlite import SQLITE
 
@@ -371,6 +371,11 @@ def test_schema_is_versioned_and_migrated(store_url: str, version: int) -> None:
         assert store.set_progress("old", 2, "montecarlo", 1, 2, {"sequential": {"drawn": 128}})
         assert store.get_job("old").progress_detail == {"sequential": {"drawn": 128}}
         assert _upload(store, "o", b'{"x":[[1]]}')[1]  # v5's table
+        # v6: the spec of a certificate is kept by its digest
+        assert store.finish_succeeded(
+            "old", 2, envelope={"e": 1}, keyid="k", timings={}, spec_digest="d" * 64
+        )
+        assert store.get_spec("d" * 64) == {} and store.get_certificate("old").spec_digest
     finally:
         store.close()
     if dialect is SQLITE:
@@ -430,7 +435,7 @@ def test_a_store_of_issue_13s_own_numbering_is_adopted(
             return db.execute("PRAGMA user_version").fetchone()[0], names
 
     assert schema(path) == schema(tmp_path / "fresh.db")
-    assert schema(path)[0] == SCHEMA_VERSION == 5
+    assert schema(path)[0] == SCHEMA_VERSION == 6
 
 
 def test_a_jobs_warnings_are_kept(store: Store) -> None:
@@ -445,6 +450,35 @@ def test_a_jobs_warnings_are_kept(store: Store) -> None:
     done = store.get_job(job.id)
     assert done is not None and done.warnings == ("gp output 0: x",)
     assert job_public(done)["warnings"] == ["gp output 0: x"]
+
+
+def test_a_certificates_spec_is_kept_by_digest_until_its_last_certificate_goes(
+    store: Store,
+) -> None:
+    """Replay (issue 20): finishing a job keeps its spec under the certificate's spec_digest,
+    once for every certificate of the same spec; deleting the last such certificate (or its
+    job) deletes the spec too, and a certificate stored without a digest keeps none."""
+    digest = "a" * 64
+    ids = []
+    for _ in range(2):
+        job, _ = _create(store)
+        claimed = _claim(store)
+        assert claimed is not None
+        assert store.finish_succeeded(
+            job.id, 1, envelope={"e": 1}, keyid="k", timings={}, spec_digest=digest
+        )
+        ids.append(job.id)
+    cert = store.get_certificate(ids[0])
+    assert cert is not None and cert.spec_digest == digest
+    assert store.get_spec(digest) == store.get_job(ids[0]).spec
+    assert store.delete_certificate(ids[0])
+    assert store.get_spec(digest) is not None  # the other certificate still has it
+    assert store.delete_job(ids[1])
+    assert store.get_spec(digest) is None
+    job, _ = _create(store)
+    _claim(store)
+    assert store.finish_succeeded(job.id, 1, envelope={"e": 1}, keyid="k", timings={})
+    assert store.get_certificate(job.id).spec_digest is None
 
 
 # ------------------------------------------------------------------------------ datasets

@@ -304,3 +304,63 @@ def test_montecarlo_exact_on_the_same_stack_else_within_its_own_confidence() -> 
     assert not any(c.ok for c in far if c.rule == "montecarlo")
     ru = 100 * 2.0**-24  # γ_r = r·u / (1 − r·u) of the rank-100 float32 product
     assert float32_rtol(a) == pytest.approx(ru / (1 - ru), rel=1e-12)
+
+
+# ------------------------------------------------------------------------- REST, real server
+
+
+def test_rest_replay_against_a_running_service(tmp_path) -> None:
+    """``certify serve`` (real pipeline, process pool): certify a small spec, then replay it
+    from the spec the service kept by digest; a tampered spec in the body is 422
+    spec-mismatch; another owner's certificate and an unknown one are 404, no token 401."""
+    import httpx
+
+    from service.process import ServiceProcess
+
+    submit, other = "replay-submit-" + "s" * 12, "replay-other-" + "o" * 12
+    key = tmp_path / "signing.pem"
+    write_keypair(key, generate_private_key())
+    env = {"CERTIFY_N_JOBS": "1", "CERTIFY_SIGNING_KEY": str(key)}
+    tokens = f"submit:{submit},submit:{other}"
+    with ServiceProcess(tmp_path / "data", tokens=tokens, env=env) as svc:
+        h = {"Authorization": f"Bearer {submit}"}
+        r = httpx.post(
+            f"{svc.url}/certify",
+            json=small_spec(),
+            headers={**h, "Prefer": "wait=120"},
+            timeout=150,
+        )
+        assert r.status_code == 201, r.text
+        cert_id = r.headers["Location"].rsplit("/", 1)[1]
+        url = f"{svc.url}/certificates/{cert_id}/replay"
+
+        r = httpx.post(url, headers=h, timeout=150)
+        assert r.status_code == 200, r.text
+        doc = r.json()
+        assert doc["reproduced"] and doc["failed"] == 0, doc["rows"]
+        assert doc["spec_digest"] == attest.spec_digest(small_spec())
+        original, replayed = doc["stacks"]["original"], doc["stacks"]["replay"]
+        assert original["numpy"] == replayed["numpy"] == np.__version__
+        assert original["blas"] and replayed["blas"]
+        print(f"\nREST replay: same stack {doc['same_stack']} {doc['stack_differences']}")
+        if doc["same_stack"]:  # the job's worker and the server: one machine, one install
+            assert doc["montecarlo_rule"] == "exact" and doc["differed"] == 0, doc["rows"]
+        r = httpx.post(url, params={"all": "true"}, headers=h, timeout=150)
+        assert r.status_code == 200 and len(r.json()["rows"]) == r.json()["compared"] > 200
+
+        tampered = small_spec()
+        tampered["data"]["y"][5][1] += 0.5
+        r = httpx.post(url, json={"spec": tampered}, headers=h, timeout=30)
+        assert r.status_code == 422, r.text
+        assert r.headers["content-type"].startswith("application/problem+json")
+        problem = r.json()
+        assert problem["type"].endswith("/spec-mismatch")
+        assert problem["error"] == "SpecMismatchError" and problem["errors"][0]["field"] == "spec"
+
+        r = httpx.post(url, json={"spec": 3}, headers=h, timeout=30)
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == "spec"
+        r = httpx.post(url, headers={"Authorization": f"Bearer {other}"}, timeout=30)
+        assert r.status_code == 404
+        r = httpx.post(f"{svc.url}/certificates/nope/replay", headers=h, timeout=30)
+        assert r.status_code == 404
+        assert httpx.post(url, timeout=30).status_code == 401

@@ -420,6 +420,7 @@ def replay_lines(doc: Mapping[str, Any]) -> list[str]:
         f"replay      {summary(stacks['replay'])}",
         f"stack       {'same' if doc['same_stack'] else 'different'} (fields that differ: {moved})",
         f"montecarlo  {doc['montecarlo_rule']}",
+        *(f"not compared {note}" for note in doc.get("not_replayed", ())),
         "tolerances  "
         + ", ".join(f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}" for k, v in
                     doc["tolerances"].items()),
@@ -476,6 +477,14 @@ def cmd_replay(args: argparse.Namespace, console: Console) -> int:
     raw = _read_certificate(args.cert)
     spec = _spec_for_replay(args.cert, args.spec)
     keys = _verification_keys(args.key)
+    truth = None
+    if args.truth:
+        from certify.systems import get_system
+
+        try:
+            truth = get_system(args.truth).f
+        except KeyError as e:
+            raise CertificateFileError(f"--truth: {e.args[0]}") from None
     console.info("recomputing the certificate from its spec ...")
     result = replay(
         raw,
@@ -484,7 +493,10 @@ def cmd_replay(args: argparse.Namespace, console: Console) -> int:
         options=_run_options(args),
         limits=Settings().limits(),
         checkpoint=Checkpoint.within(args.timeout),
+        truth=truth,
     )
+    for note in result.not_replayed:
+        console.warn(f"not replayed: {note}")
     doc = result.to_json(all_rows=args.all)
     code = EXIT_OK
     if not result.reproduced:
@@ -745,6 +757,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--spec", help="the certificate's spec (default: spec.json beside CERT)")
     s.add_argument("--key", help="public key PEM or JWKS .json (default: configured key)")
     s.add_argument("--jobs", type=int, help="Monte-Carlo worker processes")
+    s.add_argument(
+        "--truth",
+        metavar="SYSTEM",
+        help="the built-in system whose true drift the certificate's validation simulated "
+        "(certify demo: paper)",
+    )
     s.add_argument(
         "--all", action="store_true", help="list every number, not only those that differ"
     )

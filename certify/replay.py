@@ -8,8 +8,9 @@ number has a rule (:data:`RULES`, first match by path wins):
 ========================  ==========================================================  =========
 rule                      what                                                        tolerance
 ========================  ==========================================================  =========
-``float64``               σ̄, β̃, the Kac–Rice box lower end, the GP's hyperparameters,  1e-6 rel
-                          the controller (η, ρ, c, d, β, …) and the reach time
+``float64``               σ̄, β̃, the Kac–Rice box lower end, the GP's hyperparameters,  1e-6 rel;
+                          the controller (η, ρ, c, d, β, …) and the reach time        1e-4 rel
+                                                                                      if fitted
 ``float32-sample``        numbers read off the float32 sup statistics T (scenario β;  exact on the
                           in probability mode β itself and all that follows from it)  same stack,
                                                                                       else r·2⁻²⁴
@@ -29,8 +30,11 @@ Why these tolerances (README, "Replay"): every float64 number comes out of a Cho
 with the kernel matrix (condition number ≲ 1e8 here: signal² / (noise² + jitter)), so a BLAS
 kernel with another summation order moves it by about κ·u ≈ 1e8 · 1.1e-16 ≈ 1e-8, and the
 optimisers on top of it (L-BFGS-B for the hyperparameters and σ̄'s polish) stop at a gradient
-tolerance, not at a bit pattern; 1e-6 relative is a hundred times that and still below the six
-significant digits the CLI prints. The Monte-Carlo product runs in float32 (``sampler.dtype``):
+tolerance, not at a bit pattern; with the hyperparameters given, 1e-6 relative is a hundred
+times that and still below the six significant digits the CLI prints. With the hyperparameters
+fitted, the fit itself is the amplifier: L-BFGS-B stops at a relative decrease of ftol = 2.2e-9,
+which leaves θ uncertain by about √ftol ≈ 5e-5, and all after the fit follows θ: 1e-4 relative.
+The Monte-Carlo product runs in float32 (``sampler.dtype``):
 each entry of ``F·Z`` is a rank-r inner product, with rounding error at most γ_r ≈ r·u₃₂
 relative (Higham, Thm 3.1), r the largest factor rank. The sample itself depends only on the
 seed, so on the same stack the counts and intervals must agree exactly; on another stack a
@@ -48,7 +52,7 @@ from __future__ import annotations
 import math
 import re
 import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -56,6 +60,7 @@ from certify import attest, stack
 from certify.errors import ConvergenceWarning, FieldProblem, SpecMismatchError
 
 __all__ = [
+    "FITTED_RTOL",
     "FLOAT64_RTOL",
     "RULES",
     "SIMULATION_RTOL",
@@ -63,6 +68,7 @@ __all__ = [
     "Replay",
     "compare_predicates",
     "float32_rtol",
+    "float64_rtol",
     "replay",
 ]
 
@@ -70,6 +76,11 @@ Rule = Literal["float64", "float32-sample", "montecarlo", "simulation", "exact",
 
 #: Relative tolerance of the float64 pipeline's numbers (see the module's docstring).
 FLOAT64_RTOL = 1e-6
+#: The same when the GP's hyperparameters (or noise) were fitted: L-BFGS-B stops when the
+#: objective's relative decrease is below ftol = 2.2e-9 (scipy's default, factr = 1e7); at a
+#: smooth optimum that leaves the optimiser's θ (log space) uncertain by about √ftol ≈ 4.7e-5,
+#: whichever way round-off steers it, and every number after the fit follows θ to first order.
+FITTED_RTOL = 1e-4
 #: Below this absolute difference two float64 numbers agree whatever their size (numbers that
 #: are zero up to round-off, e.g. an invariant box's corner at -2.999999999999999).
 FLOAT64_ATOL = 1e-12
@@ -158,6 +169,8 @@ class Replay:
     skipped: int
     #: the recomputed (unsigned) statement
     statement: Mapping[str, Any]
+    #: sections not compared, each with the reason (e.g. a validation against the true f)
+    not_replayed: tuple[str, ...] = ()
 
     @property
     def failures(self) -> tuple[Comparison, ...]:
@@ -182,6 +195,7 @@ class Replay:
             "differed": len(self.differences),
             "failed": len(self.failures),
             "skipped": self.skipped,
+            "not_replayed": list(self.not_replayed),
             "rows": [c.to_json() for c in rows],
         }
 
@@ -198,9 +212,14 @@ def replay(
     options: Any = None,
     limits: Any = None,
     checkpoint: Any = None,
+    truth: Callable[[Any], Any] | None = None,
 ) -> Replay:
     """Verify ``envelope`` with ``keys``, check that ``spec`` is its spec, recompute it and
-    compare. ``options``, ``limits``, ``checkpoint``: as for :func:`certify.pipeline.certify`.
+    compare. ``options``, ``limits``, ``checkpoint``, ``truth``: as for
+    :func:`certify.pipeline.certify`. ``truth`` is the true drift f when the certificate's
+    validation simulated it too (``validation.plants.truth``, e.g. ``certify demo``): the spec
+    does not carry f. Without it, such a certificate's ``validation`` section is listed in
+    ``not_replayed`` and not compared.
 
     Raises the SignatureError family (the certificate is not valid), SpecMismatchError (the
     spec's digest is not the certificate's), and whatever the pipeline raises on the spec."""
@@ -221,11 +240,22 @@ def replay(
         )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)  # the certificate has them too
-        result = certify(spec, options=options, limits=limits, checkpoint=checkpoint)
+        result = certify(spec, options=options, limits=limits, checkpoint=checkpoint, truth=truth)
     replayed = result.statement["predicate"]
     old_sw, new_sw = original.get("software") or {}, replayed.get("software") or {}
     moved = stack.stack_differences(old_sw, new_sw)
-    comparisons, skipped = compare_predicates(original, replayed, same_stack=not moved)
+    not_replayed: tuple[str, ...] = ()
+    if truth is None and "truth" in ((original.get("validation") or {}).get("plants") or {}):
+        not_replayed = (
+            "validation: the certificate also simulated the true drift f (validation.plants."
+            "truth), which the spec does not carry; give it (certify replay --truth SYSTEM)",
+        )
+    comparisons, skipped = compare_predicates(
+        original,
+        replayed,
+        same_stack=not moved,
+        skip_sections=("validation",) if not_replayed else (),
+    )
     return Replay(
         reproduced=all(c.ok for c in comparisons),
         keyid=verified.keyid,
@@ -236,7 +266,7 @@ def replay(
         replay_stack=new_sw,
         montecarlo_rule="exact" if not moved else "within confidence",
         tolerances={
-            "float64": FLOAT64_RTOL,
+            "float64": float64_rtol(original),
             "float32-sample": "exact" if not moved else float32_rtol(original),
             "montecarlo": "exact" if not moved else "each estimate inside the other's interval",
             "simulation": SIMULATION_RTOL,
@@ -244,6 +274,7 @@ def replay(
         comparisons=comparisons,
         skipped=skipped,
         statement=result.statement,
+        not_replayed=not_replayed,
     )
 
 
@@ -251,14 +282,24 @@ def replay(
 # Comparing two predicates
 
 
+def float64_rtol(predicate: Mapping[str, Any]) -> float:
+    """FITTED_RTOL when the certificate's hyperparameters or noise were fitted, else
+    FLOAT64_RTOL (hyperparameters given: no optimiser between the data and the numbers)."""
+    gp = predicate.get("gp") or {}
+    fitted = gp.get("hyperparameters_source") == "fitted" or any(
+        d.get("noise_source") == "fitted" for d in gp.get("dimensions") or []
+    )
+    return FITTED_RTOL if fitted else FLOAT64_RTOL
+
+
 def float32_rtol(predicate: Mapping[str, Any]) -> float:
     """γ_r = r·u/(1 − r·u) of the Monte-Carlo product: r the largest factor rank, u the unit
-    round-off of the sampler's dtype (float32: 2⁻²⁴); at least FLOAT64_RTOL."""
+    round-off of the sampler's dtype (float32: 2⁻²⁴); at least :func:`float64_rtol`."""
     sampler = (predicate.get("probabilistic_bound") or {}).get("sampler") or {}
     u = _UNIT_ROUNDOFF.get(str(sampler.get("dtype", "float32")), 2.0**-24)
     ranks = [int(f.get("rank", 0)) for f in sampler.get("factors") or []] or [1]
     ru = max(ranks) * u
-    return max(FLOAT64_RTOL, ru / (1.0 - ru) if ru < 1 else 1.0)
+    return max(float64_rtol(predicate), ru / (1.0 - ru) if ru < 1 else 1.0)
 
 
 def _leaves(obj: Any, path: str = "") -> Iterator[tuple[str, Any]]:
@@ -306,19 +347,24 @@ def _within(a: float, b: float, rtol: float, atol: float) -> bool:
 
 
 def compare_predicates(
-    original: Mapping[str, Any], replayed: Mapping[str, Any], *, same_stack: bool
+    original: Mapping[str, Any],
+    replayed: Mapping[str, Any],
+    *,
+    same_stack: bool,
+    skip_sections: tuple[str, ...] = (),
 ) -> tuple[tuple[Comparison, ...], int]:
-    """Every leaf of both predicates under its rule; returns (comparisons, number skipped)."""
+    """Every leaf of both predicates under its rule, but those of ``skip_sections``; returns
+    (comparisons, number skipped)."""
     a, b = dict(_leaves(original)), dict(_leaves(replayed))
     pb = original.get("probabilistic_bound") or {}
     probability_mode = pb.get("bound_mode") == "probability"
-    f32 = float32_rtol(original)
+    f64, f32 = float64_rtol(original), float32_rtol(original)
     mc_ok = _montecarlo_agrees(original, replayed, same_stack)
     out: list[Comparison] = []
     skipped = 0
     for path in list(a) + [p for p in b if p not in a]:
         shape = _shape(path)
-        if SKIP.match(shape):
+        if SKIP.match(shape) or shape.split(".")[0].split("[")[0] in skip_sections:
             skipped += 1
             continue
         x, y = a.get(path), b.get(path)
@@ -332,7 +378,7 @@ def compare_predicates(
         rule = _rule_of(shape, x, probability_mode)
         if shape in _INTERVALS:
             rule = _interval_rule(path, pb, probability_mode)
-        out.append(_judge(path, rule, x, y, same_stack, f32, mc_ok))
+        out.append(_judge(path, rule, x, y, same_stack, (f64, f32), mc_ok))
     return tuple(out), skipped
 
 
@@ -355,7 +401,13 @@ def _interval_rule(path: str, pb: Mapping[str, Any], probability_mode: bool) -> 
 
 
 def _judge(
-    path: str, rule: Rule, x: Any, y: Any, same_stack: bool, f32: float, mc_ok: bool
+    path: str,
+    rule: Rule,
+    x: Any,
+    y: Any,
+    same_stack: bool,
+    rtols: tuple[float, float],
+    mc_ok: bool,
 ) -> Comparison:
     if rule == "diagnostic":
         return _row(path, rule, x, y, None, True, "round-off level: shown, not judged")
@@ -366,7 +418,7 @@ def _judge(
         return _row(path, "exact", x, y, None, x == y)
     if rule == "float32-sample" and same_stack:
         return _row(path, rule, x, y, None, x == y, "same stack and seed: exact")
-    tol = {"float64": FLOAT64_RTOL, "simulation": SIMULATION_RTOL}.get(rule, f32)
+    tol = {"float64": rtols[0], "simulation": SIMULATION_RTOL}.get(rule, rtols[1])
     return _row(path, rule, x, y, tol, _within(float(x), float(y), tol, FLOAT64_ATOL))
 
 

@@ -26,7 +26,14 @@ from certify.certificate import SCHEMA_PATH
 from certify.errors import InvalidStatementError, SpecMismatchError
 from certify.keys import generate_private_key, write_keypair
 from certify.pipeline import certify
-from certify.replay import FLOAT64_RTOL, compare_predicates, float32_rtol, replay
+from certify.replay import (
+    FITTED_RTOL,
+    FLOAT64_RTOL,
+    compare_predicates,
+    float32_rtol,
+    float64_rtol,
+    replay,
+)
 from certify.systems import get_system
 
 EXE = shutil.which("certify", path=str(Path(sys.executable).parent)) or "certify"
@@ -216,7 +223,7 @@ def test_a_number_out_of_tolerance_is_not_reproduced_exit_1(signed) -> None:
     failed = {row["path"]: row for row in doc["rows"] if not row["ok"]}
     assert "gp.dimensions[0].sigma_bar" in failed and "probabilistic_bound.successes" in failed
     sb = failed["gp.dimensions[0].sigma_bar"]
-    assert sb["rule"] == "float64" and sb["tolerance"] == FLOAT64_RTOL
+    assert sb["rule"] == "float64" and sb["tolerance"] == FITTED_RTOL  # θ was fitted
     assert sb["rel_diff"] == pytest.approx(0.001 / 1.001, rel=1e-6)
     r = _cli(*args, "--key", str(d / "key.pub.pem"))
     assert r.returncode == 1
@@ -267,7 +274,7 @@ def test_replay_under_another_kernel_or_thread_count_stays_within_tolerance(
     rows = {row["path"]: row for row in doc["rows"]}
     for row in rows.values():
         if row["rule"] == "float64" and row["rel_diff"] is not None:
-            assert row["rel_diff"] <= FLOAT64_RTOL, row
+            assert row["tolerance"] == FITTED_RTOL and row["rel_diff"] <= FITTED_RTOL, row
     mc = rows["probabilistic_bound.successes"]
     assert mc["rule"] == "montecarlo" and mc["ok"]
     moved_rows = [row for row in rows.values() if row["original"] != row["replayed"]]
@@ -304,6 +311,9 @@ def test_montecarlo_exact_on_the_same_stack_else_within_its_own_confidence() -> 
     assert not any(c.ok for c in far if c.rule == "montecarlo")
     ru = 100 * 2.0**-24  # γ_r = r·u / (1 − r·u) of the rank-100 float32 product
     assert float32_rtol(a) == pytest.approx(ru / (1 - ru), rel=1e-12)
+    assert float64_rtol(a) == FLOAT64_RTOL  # hyperparameters given: no optimiser in between
+    fitted = {**a, "gp": {"hyperparameters_source": "fitted", "dimensions": []}}
+    assert float64_rtol(fitted) == FITTED_RTOL and float32_rtol(fitted) == FITTED_RTOL
 
 
 # ------------------------------------------------------------------------- REST, real server
@@ -364,3 +374,21 @@ def test_rest_replay_against_a_running_service(tmp_path) -> None:
         r = httpx.post(f"{svc.url}/certificates/nope/replay", headers=h, timeout=30)
         assert r.status_code == 404
         assert httpx.post(url, timeout=30).status_code == 401
+
+
+def test_a_validation_against_the_true_plant_is_named_not_replayed_without_truth(signed) -> None:
+    """``certify demo`` also simulates the true drift f, which no spec carries: replay without
+    ``truth`` says so and compares everything but ``validation``; with it, validation too."""
+    from certify.systems import paper_f
+
+    def with_truth(p: dict[str, Any]) -> None:
+        p["validation"]["plants"]["truth"] = p["validation"]["plants"]["mean"]
+        p["validation"]["trajectories"] += 5
+
+    envelope = _resign(signed, with_truth)
+    keys = (signed["key"].public_key(),)
+    r = replay(envelope, signed["spec"], keys)
+    assert r.reproduced and len(r.not_replayed) == 1 and "--truth" in r.not_replayed[0]
+    assert not any(c.path.startswith("validation") for c in r.comparisons)
+    r = replay(envelope, signed["spec"], keys, truth=paper_f)
+    assert r.not_replayed == () and any(c.path.startswith("validation") for c in r.comparisons)

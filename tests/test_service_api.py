@@ -502,6 +502,7 @@ def test_openapi_documents_the_contract(client) -> None:
         ("/jobs/{job_id}", "delete"),
         ("/certificates/{cert_id}", "get"),
         ("/certificates/{cert_id}", "delete"),
+        ("/certificates/{cert_id}/replay", "post"),
         ("/verify", "post"),
         ("/keys", "get"),
         ("/healthz", "get"),

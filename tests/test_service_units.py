@@ -17,12 +17,14 @@ from certify.errors import (
     SignatureMismatchError,
     SimulationError,
     SpecError,
+    SpecMismatchError,
 )
 from service.auth import Authenticator
 from service.problems import (
     AuthRequiredError,
     IdempotencyConflictError,
     QueueFullError,
+    ReplayBusyError,
     problem_for,
 )
 from service.routes.certify import prefer_wait
@@ -154,6 +156,8 @@ def test_authenticator_roles_and_rejections() -> None:
         (CanceledError("stop"), 409, "canceled"),
         (SignatureMismatchError("bad"), 422, "signature-invalid"),
         (QueueFullError(3, 3, 9), 429, "queue-full"),
+        (SpecMismatchError(FieldProblem("spec", "digest")), 422, "spec-mismatch"),
+        (ReplayBusyError(10), 429, "replay-busy"),
         (IdempotencyConflictError("x"), 422, "idempotency-conflict"),
         (AuthRequiredError("x"), 401, "unauthorized"),
         (SimulationError("closed-loop integration failed: step size"), 500, "simulation-failed"),
@@ -175,6 +179,7 @@ def test_spec_problem_lists_every_field() -> None:
 
 def test_headers_of_problems() -> None:
     assert problem_for(QueueFullError(5, 5, 17)).headers["Retry-After"] == "17"
+    assert problem_for(ReplayBusyError(7)).headers["Retry-After"] == "7"
     assert problem_for(AuthRequiredError("x")).headers["WWW-Authenticate"].startswith("Bearer")
 
 

@@ -229,6 +229,26 @@ class Client:
     def delete_certificate(self, cert_id: str) -> None:
         self.request("DELETE", f"/certificates/{cert_id}")
 
+    def replay(
+        self,
+        cert_id: str,
+        spec: SpecLike | None = None,
+        *,
+        all_rows: bool = False,
+        timeout: float = 3600.0,
+    ) -> dict[str, Any]:
+        """POST /certificates/{id}/replay: the service recomputes the certificate from the spec
+        it kept for it (or ``spec``) and compares every number (certify.replay's JSON:
+        ``reproduced``, both ``stacks``, ``rows`` of what differed; every number with
+        ``all_rows``). ``timeout``: seconds to wait for the answer (a whole certification)."""
+        kw: dict[str, Any] = {"timeout": httpx.Timeout(30.0, read=timeout)}
+        if all_rows:
+            kw["params"] = {"all": "true"}
+        if spec is not None:
+            kw["json"] = {"spec": load_spec(spec)}
+        body: dict[str, Any] = self._json("POST", f"/certificates/{cert_id}/replay", **kw)
+        return body
+
     def verify(self, envelope: Mapping[str, Any]) -> VerifyResult:
         """Ask the service (POST /verify). To trust nobody, use attest.verify_envelope locally."""
         return verify_result(self._json("POST", "/verify", json=dict(envelope)))

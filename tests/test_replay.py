@@ -344,9 +344,10 @@ def test_rest_replay_against_a_running_service(tmp_path) -> None:
         cert_id = r.headers["Location"].rsplit("/", 1)[1]
         url = f"{svc.url}/certificates/{cert_id}/replay"
 
-        r = httpx.post(url, headers=h, timeout=150)
-        assert r.status_code == 200, r.text
-        doc = r.json()
+        from certify.client import Client
+
+        with Client(svc.url, token=submit) as client:  # the SDK: POST .../replay, no body
+            doc = client.replay(cert_id)
         assert doc["reproduced"] and doc["failed"] == 0, doc["rows"]
         assert doc["spec_digest"] == attest.spec_digest(small_spec())
         original, replayed = doc["stacks"]["original"], doc["stacks"]["replay"]

@@ -393,3 +393,18 @@ def test_a_validation_against_the_true_plant_is_named_not_replayed_without_truth
     assert not any(c.path.startswith("validation") for c in r.comparisons)
     r = replay(envelope, signed["spec"], keys, truth=paper_f)
     assert r.not_replayed == () and any(c.path.startswith("validation") for c in r.comparisons)
+
+
+def test_the_report_shows_the_stack_or_that_an_old_certificate_has_none(signed) -> None:
+    from certify.report import report_for
+    from certify.report_fields import Signature
+
+    statement = signed["result"].statement
+    sw = statement["predicate"]["software"]
+    page = report_for(statement, Signature(False), figures=False).html
+    assert "BLAS / LAPACK" in page and sw["blas"][0]["kernel"] in page
+    assert f"{sw['numpy']}, {sw['scipy']}" in page and sw["lock"] in page
+    old = copy.deepcopy(statement)
+    old["predicate"]["software"] = {"name": "funnel-certify", "version": "0.1.0"}
+    page = report_for(old, Signature(False), figures=False).html
+    assert "not recorded (a certificate older than these fields)" in page

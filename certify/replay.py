@@ -114,7 +114,7 @@ RULES: tuple[tuple[re.Pattern[str], Rule], ...] = tuple((re.compile(p), r) for p
 #: other strings (descriptions, messages) are shown when they differ, not judged.
 JUDGED_TEXT = re.compile(
     r"^(.*\.)?(method_name|winner|decision|domain|bound_mode|lipschitz_source|"
-    r"hyperparameters_source|noise_source|kernel|dtype|precision|construction\[\]|form)$"
+    r"hyperparameters_source|noise_source|kernel|dtype|precision|construction\[\]|form|rigour)$"
 )
 
 

@@ -408,3 +408,34 @@ def test_the_report_shows_the_stack_or_that_an_old_certificate_has_none(signed) 
     old["predicate"]["software"] = {"name": "funnel-certify", "version": "0.1.0"}
     page = report_for(old, Signature(False), figures=False).html
     assert "not recorded (a certificate older than these fields)" in page
+
+
+def test_the_service_finds_the_spec_by_digest_or_for_older_certificates_by_its_job(
+    signed, tmp_path
+) -> None:
+    """A certificate stored before the specs table (schema < 6: no spec_digest) is replayed
+    from its job's spec when that has the certificate's digest; another spec is not used."""
+    from types import SimpleNamespace
+
+    from service.routes.replays import stored_spec
+    from service.store import open_store
+
+    store = open_store(f"sqlite:///{tmp_path / 'store.db'}")
+    try:
+        state: Any = SimpleNamespace(store=store)
+        digest = attest.spec_digest(signed["spec"])
+        for spec, kept in ((signed["spec"], None), ({"other": 1}, None), (signed["spec"], digest)):
+            job, _ = store.create_job(
+                owner="o", spec=spec, body_digest="b", realizations=1, idempotency_key=None,
+                max_pending=10, retry_after=1,
+            )  # fmt: skip
+            store.claim_next(owner="r", lease_s=30, max_attempts=3)
+            store.finish_succeeded(
+                job.id, 1, envelope=signed["envelope"], keyid="k", timings={}, spec_digest=kept
+            )
+            cert = store.get_certificate(job.id)
+            assert cert is not None and cert.spec_digest == kept
+            found = stored_spec(state, cert)
+            assert found == (signed["spec"] if spec == signed["spec"] else None)
+    finally:
+        store.close()

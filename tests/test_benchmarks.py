@@ -23,6 +23,7 @@ EXPECTED = {
     "dask_scaling.py": "speed-up vs loky",
     "load.py": "accepted",
     "box_validity.py": "sound at every level: True",
+    "box_reference.py": "unsound rows:",
     "box_cost.py": "ratio box / grid",
     "report.py": "whole page (render_report)",
     "sequential.py": "(goal <= 1.3)",

@@ -151,24 +151,51 @@ def refined_solve_ld(A: LD, L: LD, B: LD, steps: int = 1) -> LD:
     return Xs
 
 
+def gram_ld(model: SEModel) -> LD:
+    """K_y = k(X, X) + (σ_n² + jitter) I in long double."""
+    K = se_kernel_ld(model.X, model.X, model.signal_std, model.lengthscales)
+    return K + np.longdouble(model.noise_var) * np.eye(len(model.X), dtype=np.longdouble)
+
+
 @dataclass(frozen=True, eq=False)
 class PosteriorLD:
-    """The posterior covariance of h = f − μ on a point set P (M, n), in long double.
+    """The posterior covariance of h = f − μ on a point set P (M, n), in long double, written
+    around anchors so that nothing of size s² cancels near a data point.
 
-    ``Kx`` = k(P, X) (M, N), ``V`` = K_y⁻¹ k(X, P) (N, M), ``var`` = C(p, p) (M,).
-    C(P, p) = k(P, p) − Kx V[:, p] (R&W eq. 2.24)."""
+    Every point x has an anchor a_x (its nearest data point within ANCHOR_RADIUS
+    lengthscales; φ_x = 1) or none (φ_x = 0, a_x := x). With Δh_x = h(x) − φ_x h(a_x),
+    σ² = σ_n² + jitter, K_y = K + σ² I, and Δk_x = k(x, X) − φ_x k(a_x, X):
+
+        C(x, y) = φ_xφ_y Cov(h_a, h_b) + φ_y Cov(Δh_x, h_b) + φ_x Cov(h_a, Δh_y)
+                  + Cov(Δh_x, Δh_y),                                     (a = a_x, b = a_y)
+        Cov(h_a, h_b)  = σ² δ_ab − σ⁴ (K_y⁻¹)_ab       (C(X, X) = K − K K_y⁻¹ K = σ²(I − σ² K_y⁻¹))
+        Cov(Δh_x, h_b) = σ² (K_y⁻¹ Δk_x)_b              (K_y⁻¹ k(X, b) = e_b − σ² K_y⁻¹ e_b)
+        Cov(Δh_x, Δh_y) = Δ²k(x, y) − Δk_xᵀ K_y⁻¹ Δk_y,
+
+    with Δ²k the prior covariance of the increments by expm1 (module function
+    :func:`increment_kernel_ld`). Each term is of the size of its own result: at a point w
+    from a data point the covariance ~ σ_n² is formed from terms ~ σ_n², not from s² − s²."""
 
     model: SEModel
     P: Array
-    Kx: LD
-    V: LD
-    var: LD
+    anchor: NDArray[np.int64]  # (M,) index into X, −1: none
+    Dk: LD  # (M, N) Δk_x
+    W: LD  # (N, M) K_y⁻¹ Δk_x
+    Kinv: LD  # (N, N) K_y⁻¹
+    var: LD  # (M,) C(x, x)
 
     def column(self, i: int) -> LD:
         """C(P, P_i) (M,) in long double."""
         m = self.model
-        k = se_kernel_ld(self.P, self.P[i : i + 1], m.signal_std, m.lengthscales)[:, 0]
-        return k - self.Kx @ self.V[:, i]
+        s2 = np.longdouble(m.noise_var)
+        a, b = self.anchor, int(self.anchor[i])
+        col = increment_kernel_ld(m, self.P, a, self.P[i], b) - self.Dk @ self.W[:, i]
+        has = a >= 0
+        if b >= 0:  # φ_y Cov(Δh_x, h_b) and φ_xφ_y Cov(h_a, h_b)
+            col += s2 * self.W[b, :]
+            col[has] += s2 * (a[has] == b) - s2 * s2 * self.Kinv[a[has], b]
+        col[has] += s2 * self.W[a[has], i]  # φ_x Cov(h_a, Δh_y)
+        return col
 
     def correlation_column(self, i: int) -> Array:
         """R(P, P_i) = C(P, P_i)/(σ(P) σ(P_i)) (M,), the correlation of g."""
@@ -177,27 +204,111 @@ class PosteriorLD:
 
     def covariance(self) -> LD:
         """The whole C(P, P) (M, M) — only for small sets (tests)."""
-        m = self.model
-        return se_kernel_ld(self.P, self.P, m.signal_std, m.lengthscales) - self.Kx @ self.V
+        return np.stack([self.column(i) for i in range(len(self.P))], axis=1)
 
 
-def gram_ld(model: SEModel) -> LD:
-    """K_y = k(X, X) + (σ_n² + jitter) I in long double."""
-    K = se_kernel_ld(model.X, model.X, model.signal_std, model.lengthscales)
-    return K + np.longdouble(model.noise_var) * np.eye(len(model.X), dtype=np.longdouble)
+#: Points within this many lengthscales (scaled distance) of a data point are anchored to it.
+ANCHOR_RADIUS = 2.0
+
+
+def anchors(model: SEModel, P: Array) -> NDArray[np.int64]:
+    """The nearest data point of every point if within ANCHOR_RADIUS (scaled), else −1."""
+    l = model.lengthscales
+    out = np.full(len(P), -1, dtype=np.int64)
+    for a in range(0, len(P), 4096):
+        d2 = (((P[a : a + 4096, None, :] - model.X[None, :, :]) / l) ** 2).sum(axis=-1)
+        j = np.argmin(d2, axis=1)
+        ok = d2[np.arange(len(j)), j] <= ANCHOR_RADIUS**2
+        out[a : a + 4096] = np.where(ok, j, -1)
+    return out
+
+
+def increment_kernel_ld(
+    model: SEModel, P: Array, anchor: NDArray[np.int64], y: Array, b: int
+) -> LD:
+    """Δ²k(x, y) = Cov_prior(f(x) − φ_x f(a_x), f(y) − φ_y f(b)) for every x in P, one y.
+
+    In lengthscale units, D = a_x − a_y, u = x − a_x, v = y − a_y (a := the point itself when
+    there is no anchor, so u = 0): k(x, y) = s² e(D) e^γ, k(x, b) = s² e(D) e^α,
+    k(a, y) = s² e(D) e^β, k(a, b) = s² e(D), e(D) = exp(−|D|²/2), α = −D·u − |u|²/2,
+    β = D·v − |v|²/2, γ = α + β + u·v, so
+      both anchored: s² e(D) [expm1(α) expm1(β) + e^{α+β} expm1(u·v)],
+      x only: s² e(D) expm1(α), y only: s² e(D) expm1(β), neither: k(x, y)."""
+    l = np.asarray(model.lengthscales, dtype=np.longdouble)
+    X = np.asarray(model.X, dtype=np.longdouble)
+    Pl = np.asarray(P, dtype=np.longdouble)
+    has = anchor >= 0
+    base = np.where(has[:, None], X[np.maximum(anchor, 0)], Pl)
+    u = (Pl - base) / l
+    yb = X[b] if b >= 0 else np.asarray(y, dtype=np.longdouble)
+    v = (np.asarray(y, dtype=np.longdouble) - yb) / l
+    D = (base - yb) / l
+    eD = np.exp(-0.5 * np.sum(D * D, axis=1))
+    alpha = -np.sum(D * u, axis=1) - 0.5 * np.sum(u * u, axis=1)
+    beta = D @ v - 0.5 * (v @ v)
+    s2 = np.longdouble(model.signal_std) ** 2
+    if b >= 0:
+        uv = u @ v
+        both = np.expm1(alpha) * np.expm1(beta) + np.exp(alpha + beta) * np.expm1(uv)
+        bracket = np.where(has, both, np.expm1(beta))
+    else:
+        bracket = np.where(has, np.expm1(alpha), np.longdouble(1.0))
+    return s2 * eD * bracket
+
+
+def kernel_increments_ld(model: SEModel, P: Array, anchor: NDArray[np.int64]) -> LD:
+    """Δk_x = k(x, X) − φ_x k(a_x, X) (M, N): s² e(a_x − X_j) expm1(−(a_x − X_j)·u − |u|²/2)
+    in lengthscale units (u = x − a_x), or k(x, X) without an anchor."""
+    l = np.asarray(model.lengthscales, dtype=np.longdouble)
+    X = np.asarray(model.X, dtype=np.longdouble)
+    Pl = np.asarray(P, dtype=np.longdouble)
+    has = anchor >= 0
+    base = np.where(has[:, None], X[np.maximum(anchor, 0)], Pl)
+    u = (Pl - base) / l  # (M, n)
+    D = (base[:, None, :] - X[None, :, :]) / l  # (M, N, n)
+    eD = np.exp(-0.5 * np.sum(D * D, axis=-1))
+    alpha = -np.einsum("mjn,mn->mj", D, u) - 0.5 * np.sum(u * u, axis=1)[:, None]
+    bracket = np.where(has[:, None], np.expm1(alpha), np.longdouble(1.0))
+    return np.longdouble(model.signal_std) ** 2 * eD * bracket
 
 
 def posterior_ld(model: SEModel, P: ArrayLike, refine: int = 1) -> PosteriorLD:
-    """The long-double posterior on the points P; σ² = s² − Σ_j Kx_ij V_ji (R&W eq. 2.26)."""
+    """The anchored long-double posterior on the points P (see :class:`PosteriorLD`); K_y⁻¹ by a
+    long-double Cholesky with ``refine`` steps of iterative refinement."""
     P = np.ascontiguousarray(P, dtype=float)
     A = gram_ld(model)
     L = cholesky_ld(A)
-    Kx = se_kernel_ld(P, model.X, model.signal_std, model.lengthscales)
-    V = refined_solve_ld(A, L, np.ascontiguousarray(Kx.T), refine)
-    var = np.longdouble(model.signal_std) ** 2 - np.einsum("ij,ji->i", Kx, V)
+    N = len(A)
+    Kinv = refined_solve_ld(A, L, np.eye(N, dtype=np.longdouble), refine)
+    Kinv = 0.5 * (Kinv + Kinv.T)
+    a = anchors(model, P)
+    Dk = kernel_increments_ld(model, P, a)
+    W = refined_solve_ld(A, L, np.ascontiguousarray(Dk.T), refine)
+    s2 = np.longdouble(model.noise_var)
+    has = a >= 0
+    idx = np.arange(len(P))
+    # C(x, x) = φ(σ² − σ⁴ K_y⁻¹_aa) + 2φ σ² (K_y⁻¹ Δk_x)_a + Δ²k(x, x) − Δk_xᵀ K_y⁻¹ Δk_x
+    u2 = np.sum(
+        ((P - np.where(has[:, None], model.X[np.maximum(a, 0)], P)) / model.lengthscales) ** 2,
+        axis=1,
+    ).astype(np.longdouble)
+    sig2 = np.longdouble(model.signal_std) ** 2
+    d2k = np.where(has, -2.0 * sig2 * np.expm1(-0.5 * u2), sig2)
+    var = d2k - np.einsum("ij,ji->i", Dk, W)
+    var[has] += s2 - s2 * s2 * Kinv[a[has], a[has]] + 2.0 * s2 * W[a[has], idx[has]]
     if not np.all(var > 0):
         raise ValueError("the posterior variance is not positive at every point of the set")
-    return PosteriorLD(model, P, Kx, V, var)
+    return PosteriorLD(model, P, a, Dk, W, Kinv, var)
+
+
+def plain_covariance_ld(model: SEModel, A: ArrayLike, B: ArrayLike, refine: int = 1) -> LD:
+    """C(A, B) = k(A, B) − k(A, X) K_y⁻¹ k(X, B) directly (R&W eq. 2.24), for the tests."""
+    Ky = gram_ld(model)
+    L = cholesky_ld(Ky)
+    kA = se_kernel_ld(A, model.X, model.signal_std, model.lengthscales)
+    kB = se_kernel_ld(B, model.X, model.signal_std, model.lengthscales)
+    V = refined_solve_ld(Ky, L, np.ascontiguousarray(kB.T), refine)
+    return se_kernel_ld(A, B, model.signal_std, model.lengthscales) - kA @ V
 
 
 def derivative_sd(model: SEModel, x: ArrayLike, refine: int = 1) -> Array:
@@ -296,11 +407,14 @@ def point_set(
 
 @dataclass(frozen=True)
 class Factor:
-    """R ≈ F Fᵀ + diag(residual) on the set (F: (M, rank)); unit diagonal exactly."""
+    """R ≈ F Fᵀ + diag(residual) on the set (F: (M, rank)); unit diagonal exactly.
+    ``most_negative``: the most negative residual diagonal met before clamping it to 0 (a sign
+    of an indefinite R, i.e. of rounding in R above the tolerance; ≈ 0 when all is well)."""
 
     F: Array
     residual: Array
     tol: float
+    most_negative: float = 0.0
 
     @property
     def rank(self) -> int:
@@ -314,26 +428,35 @@ def pivoted_cholesky(
     largest residual diagonal d_p, F_k = (R_p − F Fᵀ_p)/√d_p, d ← d − F_k², until max d ≤ tol."""
     max_rank = M if max_rank is None else min(M, max_rank)
     d = np.ones(M)
-    cols: list[Array] = []
-    F = np.empty((M, 0))
-    cap = 0
+    Ft = np.empty((0, M))  # rows are the factor's columns (contiguous for the updates)
+    r = 0
+    neg = 0.0
     for k in range(max_rank):
         p = int(np.argmax(d))
         if d[p] <= tol:
             break
-        if k == cap:  # grow in chunks
-            cap = min(max_rank, max(64, 2 * cap))
-            G = np.empty((M, cap))
-            G[:, :k] = F[:, :k]
-            F = G
-        c = column(p) - F[:, :k] @ F[p, :k]
-        F[:, k] = c / math.sqrt(d[p])
-        d -= F[:, k] ** 2
-        np.maximum(d, 0.0, out=d)
+        if k == len(Ft):  # grow in chunks
+            G = np.empty((min(max_rank, max(64, 2 * k)), M))
+            G[:k] = Ft[:k]
+            Ft = G
+        c = column(p) - Ft[:k, p] @ Ft[:k]
+        Ft[k] = c / math.sqrt(d[p])
+        d -= Ft[k] ** 2
         d[p] = 0.0
-        cols.append(F[:, k])
-    r = len(cols)
-    return Factor(np.ascontiguousarray(F[:, :r]), d, tol)
+        neg = min(neg, float(d.min()))
+        np.maximum(d, 0.0, out=d)
+        r = k + 1
+    return Factor(np.ascontiguousarray(Ft[:r].T), d, tol, neg)
+
+
+def factor_error(column: Callable[[int], Array], factor: Factor, columns: Sequence[int]) -> float:
+    """max |R_ij − (F Fᵀ + diag residual)_ij| over the given columns j (an a-posteriori check)."""
+    err = 0.0
+    for j in columns:
+        approx = factor.F @ factor.F[j]
+        approx[j] += factor.residual[j]
+        err = max(err, float(np.max(np.abs(column(int(j)) - approx))))
+    return err
 
 
 def sample_maxima(
@@ -403,6 +526,8 @@ class Reference:
     dropped_residual: float
     min_sigma_over_s: float
     seconds: float
+    factor_error: float = 0.0  # max |R − F Fᵀ − diag residual| on 16 checked columns
+    most_negative: float = 0.0  # see Factor.most_negative
     info: dict[str, Any] = field(default_factory=dict)
 
     def estimate(self, beta: float, confidence: float = CONFIDENCE) -> Estimate:
@@ -440,6 +565,9 @@ def reference(
     ps = point_set(model, box, grid, cp, u_max, refine)
     post = posterior_ld(model, ps.points, refine)
     fac = pivoted_cholesky(post.correlation_column, len(ps.points), tol, max_rank)
+    check = np.random.default_rng(seed + 99).choice(len(ps.points), min(8, len(ps.points)), False)
+    worst = np.argsort(fac.residual)[-8:]  # and the columns left with the largest residual
+    ferr = factor_error(post.correlation_column, fac, [*check.tolist(), *worst.tolist()])
     maxima = np.sort(sample_maxima(fac, realizations, seed, absolute=absolute))
     dropped = fac.residual[fac.residual <= RESIDUAL_FLOOR]
     sig = np.sqrt(np.asarray(post.var, dtype=float)) / model.signal_std
@@ -454,6 +582,8 @@ def reference(
         dropped_residual=float(dropped.max()) if dropped.size else 0.0,
         min_sigma_over_s=float(sig.min()),
         seconds=time.perf_counter() - t0,
+        factor_error=ferr,
+        most_negative=fac.most_negative,
     )
 
 
@@ -621,7 +751,7 @@ def issue_cases(levels: tuple[float, ...] = (0.9, 0.99, 0.999)) -> list[Case]:
 
 def regime_cases(levels: tuple[float, ...] = (0.9, 0.99, 0.999)) -> list[Case]:
     """n × σ_n/s × design (between nodes, inside), plus on-node and outside variants."""
-    plan = {1: (8, 0.1, 2001), 2: (25, 1.0 / 6, 61), 3: (20, 0.3, 17)}
+    plan = {1: (8, 0.1, 2001), 2: (25, 1.0 / 6, 61), 3: (20, 0.5, 15)}
     cases = []
     for n, (N, ls, grid) in plan.items():
         for ratio in (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1):

@@ -141,6 +141,46 @@ def test_stationary_prior_sup_between_rice_bounds() -> None:
         assert lo_exc >= scipy.stats.norm.sf(u)  # at least the one-point probability
 
 
+@pytest.mark.parametrize("n", [1, 2])
+def test_correlation_at_an_isolated_data_point_is_the_local_closed_form(n: int) -> None:
+    """One data point x_p, σ_n/s = 1e-7: at x_p + w∘t (w_j = σ₀ l_j/s, σ₀ = σ(x_p)) the field is
+    g ≈ (z₀ + z·t)/√(1 + |t|²) with z₀, z iid N(0, 1) (h(x_p) ⟂ ∇h(x_p) exactly for one
+    point), so Corr(g(t_a), g(t_b)) = (1 + t_a·t_b)/√((1 + |t_a|²)(1 + |t_b|²)), up to
+    O(|v|/l) ≈ 1e-6 — a check of the long-double posterior where s² cancels to 1e-14 s²."""
+    l = np.array([1.0, 2.5])[:n]
+    xp = np.full((1, n), 0.3)
+    model = _model(xp, 1.0, tuple(l), 1e-7)
+    sigma0 = float(np.sqrt(br.posterior_ld(model, xp).var[0]))
+    t = br.cluster_offsets(n, 16 if n == 1 else 36)
+    P = xp + sigma0 * l * t
+    post = br.posterior_ld(model, P)
+    R = np.array([post.correlation_column(i) for i in range(len(P))])
+    q = 1.0 + t @ t.T
+    closed = q / np.sqrt(np.outer(np.diag(q), np.diag(q)))
+    assert np.max(np.abs(R - closed)) < 1e-5
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_maximum_near_an_isolated_data_point_is_chi_n_plus_1(n: int) -> None:
+    """sup_t |z₀ + z·t|/√(1 + |t|²) = |(z₀, z)| (Cauchy–Schwarz), so on a box of ±1000 widths
+    around an isolated data point P(max |g| > β) ≈ P(χ²_{n+1} > β²) (the issue's ½·P(χ² > β²)
+    per sign). The cluster (±8.2 widths) and a coarse grid see it; the grid alone does not."""
+    l = np.array([1.0, 2.5])[:n]
+    xp = np.zeros((1, n))
+    model = _model(xp, 1.0, tuple(l), 1e-7)
+    w = 1e-7 * l
+    box = np.stack([-1000.0 * w, 1000.0 * w], axis=1)
+    beta = 2.0
+    chi = float(scipy.stats.chi2.sf(beta**2, n + 1))
+    with threadpool_limits(limits=1, user_api="blas"):
+        ref = br.reference(model, box, grid=11, realizations=50_000, seed=6)
+        grid_only = br.reference(model, box, grid=11, cluster_points=0, realizations=50_000)
+    e = ref.estimate(beta)
+    lo_exc, hi_exc = 1.0 - e.hi, 1.0 - e.lo
+    assert lo_exc <= chi <= hi_exc + 0.003, (lo_exc, chi, hi_exc)
+    assert 1.0 - grid_only.estimate(beta).lo < chi - 0.02
+
+
 def test_clusters_sit_at_the_data_and_inside_the_box() -> None:
     X = np.array([[1.0], [5.0], [10.0 + 2e-5]])  # the last one just outside
     model = _model(X, 1.0, (1.0,), 1e-5)

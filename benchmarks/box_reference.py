@@ -853,6 +853,8 @@ def run_case(case: Case, realizations: int, seed: int = 1) -> tuple[list[Row], d
         "reference_seconds": t_ref,
         "kacrice_seconds": t_kr,
         "refused": cert if isinstance(cert, str) else None,
+        "jitter": [float(p.jitter) for p in model.outputs],
+        "noise_std": float(noise),
         "references": [
             {k: v for k, v in dataclasses.asdict(r).items() if k not in ("maxima", "info")}
             for r in refs

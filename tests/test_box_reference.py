@@ -60,9 +60,10 @@ def _dense_posterior_cov(X: np.ndarray, P: np.ndarray, s: float, l: np.ndarray, 
 def test_posterior_covariance_matches_dense_float64_and_sklearn() -> None:
     rng = np.random.default_rng(0)
     X = rng.uniform(0, 4, size=(12, 2))
-    P = rng.uniform(0, 4, size=(30, 2))
+    P = np.vstack([rng.uniform(0, 4, size=(30, 2)), rng.uniform(7, 9, size=(5, 2))])
     s, l, noise = 1.7, np.array([0.9, 1.4]), 0.05
     post = br.posterior_ld(_model(X, s, tuple(l), noise), P)
+    assert (post.anchor >= 0).sum() >= 30 and (post.anchor < 0).sum() >= 5  # both branches
     C = np.asarray(post.covariance(), dtype=float)
     dense = _dense_posterior_cov(X, P, s, l, noise)
     assert np.max(np.abs(C - dense)) < 1e-9 * s**2
@@ -76,6 +77,62 @@ def test_posterior_covariance_matches_dense_float64_and_sklearn() -> None:
     gpr.fit(X, np.sin(X).sum(axis=1))
     _, sk = gpr.predict(P, return_cov=True)
     assert np.max(np.abs(C - sk)) < 1e-9 * s**2
+
+
+def _decimal_posterior_cov(
+    X: np.ndarray, P: np.ndarray, s: float, l: np.ndarray, noise_var: float
+) -> np.ndarray:
+    """R&W eq. 2.24 in 50-digit decimal arithmetic (stdlib), Gauss–Jordan solve: the truth."""
+    from decimal import Decimal, localcontext
+
+    with localcontext() as ctx:
+        ctx.prec = 50
+
+        def k(a: np.ndarray, b: np.ndarray) -> Decimal:
+            r2 = sum(
+                ((Decimal(float(a[j])) - Decimal(float(b[j]))) / Decimal(float(l[j]))) ** 2
+                for j in range(len(a))
+            )
+            return Decimal(s) ** 2 * (-r2 / 2).exp()
+
+        N, M = len(X), len(P)
+        A = [
+            [k(X[i], X[j]) + (Decimal(noise_var) if i == j else 0) for j in range(N)]
+            + [k(X[i], P[c]) for c in range(M)]
+            for i in range(N)
+        ]
+        for i in range(N):  # Gauss–Jordan on [K_y | k(X, P)] (SPD: no pivoting needed)
+            piv = A[i][i]
+            A[i] = [v / piv for v in A[i]]
+            for r in range(N):
+                if r != i and A[r][i] != 0:
+                    f = A[r][i]
+                    A[r] = [vr - f * vi for vr, vi in zip(A[r], A[i], strict=True)]
+        out = np.empty((M, M))
+        for a in range(M):
+            for b in range(M):
+                c = k(P[a], P[b]) - sum(k(X[q], P[a]) * A[q][N + b] for q in range(N))
+                out[a, b] = float(c)
+        return out
+
+
+@pytest.mark.parametrize("ratio", [1e-5, 1e-7])
+def test_correlation_at_tiny_noise_matches_50_digit_arithmetic(ratio: float) -> None:
+    """Near the data at σ_n/s = 1e-5 … 1e-7 (σ² down to 1e-14 s²) the anchored long-double
+    correlation agrees with 50-digit arithmetic to 1e-12; the direct long-double formula
+    k − kᵀK_y⁻¹k is off by ~1e-9 (1e-5) … 1e-5 (1e-7) there, above the factor's tolerance."""
+    X = np.linspace(0.0, 10.0, 9)[:, None]
+    model = _model(X, 1.0, (1.0,), ratio)
+    w = br.local_widths(model, X[3:4])[0]
+    t = br.cluster_offsets(1, 8)
+    P = np.vstack([X[3] + w * t, X[4] + w * t[:3], X[3:4] + 0.3])
+    exact = _decimal_posterior_cov(X, P, 1.0, model.lengthscales, model.noise_var)
+    sd = np.sqrt(np.diag(exact))
+    R_exact = exact / np.outer(sd, sd)
+    post = br.posterior_ld(model, P)
+    R = np.array([post.correlation_column(i) for i in range(len(P))])
+    assert np.max(np.abs(R - R_exact)) < 1e-12
+    assert np.max(np.abs(np.asarray(post.var, float) / np.diag(exact) - 1.0)) < 1e-12
 
 
 def test_correlation_has_unit_diagonal_at_small_noise() -> None:

@@ -900,7 +900,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             cases += regime_cases()
         S = a.realizations or 20_000
     cases = [c for c in cases if a.match in c.name]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rows: list[Row] = []
     infos = []
     print(f"{S} realizations per output; one-sided Clopper–Pearson at {CONFIDENCE}")
@@ -913,18 +913,24 @@ def main(argv: Sequence[str] | None = None) -> int:
             infos.append(info)
             for r in rs:
                 print(format_row(r), flush=True)
-    total = time.perf_counter() - t0
+    total, cpu = time.perf_counter() - t0, time.process_time() - c0
     unsound = sum(not r.sound for r in rows)
     refused = sum(r.certified is None for r in rows)
     print(f"unsound rows: {unsound} of {len(rows)}; refused rows: {refused}")
     print(
-        f"total time {total:.1f} s (references {sum(i['reference_seconds'] for i in infos):.1f} s, "
-        f"kacrice {sum(i['kacrice_seconds'] for i in infos):.1f} s)"
+        f"total time {total:.1f} s wall, {cpu:.1f} s CPU (references "
+        f"{sum(i['reference_seconds'] for i in infos):.1f} s, kacrice "
+        f"{sum(i['kacrice_seconds'] for i in infos):.1f} s wall)"
     )
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(
-                {"rows": [dataclasses.asdict(r) for r in rows], "cases": infos, "seconds": total},
+                {
+                    "rows": [dataclasses.asdict(r) for r in rows],
+                    "cases": infos,
+                    "seconds": total,
+                    "cpu_seconds": cpu,
+                },
                 fh,
                 indent=1,
                 default=float,

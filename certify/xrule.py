@@ -31,8 +31,8 @@ from certify.errors import BoxBoundUnresolvedError
 
 Array = NDArray[np.float64]
 
-#: A cell's half-width (lengthscale units) is at most KAPPA × the local scale √(ε² + d²).
-KAPPA = 0.5
+#: A cell's half-width along axis j is at most KAPPA·w_pj·√(1 + |u_gap|²) (the local scale).
+KAPPA = 1.0
 #: Distances per block of the a-priori refinement (cells × anchors values at once).
 BLOCK_VALUES = 2**22
 

@@ -424,7 +424,8 @@ def fit_hyperparameters(
         movable[:-1] = False
         bounds = list(zip(lo.tolist(), hi.tolist(), strict=True))
     theta0 = np.clip(start, lo, hi)
-    starts = [theta0] + [rng.uniform(lo, hi) for _ in range(restarts)]
+    # size= makes the draw an array to the type checker too (the same values as without it)
+    starts = [theta0] + [rng.uniform(lo, hi, size=lo.shape) for _ in range(restarts)]
 
     # pair differences reused by every evaluation, unless they would take > 256 MB
     Dsq = squared_differences(X) if X.shape[1] * len(X) ** 2 <= 32e6 else None

@@ -224,7 +224,7 @@ class System:
         per = int(duration / hold) + 2  # set points per run, the start included
         width = X[:, 1] - X[:, 0]
         design = X[:, 0] + width * qmc.LatinHypercube(self.n, seed=rng).random(runs * per)
-        t_eval = np.arange(0.0, duration + 0.5 / sample_rate, 1.0 / sample_rate)
+        t_eval = np.arange(0.0, duration + 0.5 / sample_rate, 1.0 / sample_rate, dtype=np.float64)
         out: list[LoggedRun] = []
         for attempt in range(50 * runs):
             if len(out) == runs:

@@ -19,24 +19,33 @@ def paper_data() -> tuple[np.ndarray, np.ndarray]:
 PAPER_BOX = np.array([[-5.0, 5.0], [-5.0, 5.0]])
 
 
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Every test skipped for want of Chromium or PostgreSQL reports one location (system_deps),
+    so `pytest -ra` folds them into the one line naming the install, not one line a test."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and isinstance(report.longrepr, tuple):
+        import system_deps
+
+        path, line, reason = system_deps.skip_location(str(report.longrepr[2]))
+        if path:
+            report.longrepr = (path, line, reason)
+
+
 # ------------------------------------------------------------------------ job stores (issue 16)
 
 
 @pytest.fixture(scope="session")
 def postgres():
     """A real PostgreSQL server on 127.0.0.1 for the whole session (service.store_pglocal).
-    Missing binaries skip the test on a developer's machine and fail it in CI."""
-    import os
+    Missing binaries skip the test on a developer's machine and fail it in CI (system_deps)."""
+    from system_deps import require_postgres
 
-    from service.store_pglocal import LocalPostgres, PostgresNotInstalledError
+    from service.store_pglocal import LocalPostgres
 
-    try:
-        server = LocalPostgres()
-    except PostgresNotInstalledError as e:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must provide PostgreSQL (.ci/run installs it): {e}")
-        pytest.skip(str(e))
-    with server:
+    require_postgres()
+    with LocalPostgres() as server:
         yield server
 
 

@@ -330,10 +330,10 @@ def test_docs_load_only_local_assets_under_a_strict_csp(server) -> None:
 
 
 def test_docs_render_in_chromium_with_no_violation_and_no_foreign_request(server) -> None:
-    from browser import Browser, chromium_available
+    from browser import Browser
+    from system_deps import require_chromium
 
-    if not chromium_available():
-        pytest.skip("chromium is not installed")
+    require_chromium()
     with Browser(timeout=60) as browser:
         tab = browser.page(1280, 900)
         browser.call(

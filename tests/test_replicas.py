@@ -214,8 +214,11 @@ def test_cancel_keys_tenants_and_queue_bound_hold_across_replicas(
 
 
 def test_a_store_outage_longer_than_the_lease_ends_in_a_rerun(tmp_path, signing_key) -> None:
+    from system_deps import require_postgres
+
     from service.store_pglocal import LocalPostgres
 
+    require_postgres()
     spec = small_spec(150_000, seed=7)
     with LocalPostgres() as pg:
         url = pg.create_database()

@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-from browser import Browser, chromium_available
+from browser import Browser
+from system_deps import require_chromium
 
 from certify import attest
 from certify.keys import generate_private_key, write_keypair
@@ -519,8 +520,7 @@ def test_cli_demo_report(tmp_path, monkeypatch, capsys) -> None:
 
 @pytest.fixture(scope="module")
 def browser():
-    if not chromium_available():
-        pytest.fail("headless Chromium is needed: apt-get install chromium (.ci/run does)")
+    require_chromium()
     with Browser() as b:
         yield b
 

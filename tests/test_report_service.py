@@ -12,7 +12,8 @@ from pathlib import Path
 
 import httpx
 import pytest
-from browser import Browser, chromium_available
+from browser import Browser
+from system_deps import require_chromium
 
 from certify.client import Client
 from certify.keys import generate_private_key, jwks_to_public_keys, keyid, write_keypair
@@ -42,8 +43,7 @@ def bearer(token: str) -> dict[str, str]:
 
 
 def test_report_endpoint_auth_link_and_browser(tmp_path) -> None:
-    if not chromium_available():
-        pytest.fail("headless Chromium is needed: apt-get install chromium (.ci/run does)")
+    require_chromium()
     key = generate_private_key()
     write_keypair(tmp_path / "signing.pem", key)
     env = {

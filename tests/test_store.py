@@ -557,9 +557,12 @@ def test_a_locked_sqlite_store_is_unavailable_not_broken(tmp_path) -> None:
 def test_a_lease_that_expires_during_a_postgres_outage_ends_in_a_rerun() -> None:
     """The server goes away for longer than the lease: meanwhile every call is a
     StoreUnavailableError; afterwards the old run must stop and the job is re-claimed."""
+    from system_deps import require_postgres
+
     from service.store_pglocal import LocalPostgres
     from service.store_postgres import PostgresStore
 
+    require_postgres()
     with LocalPostgres() as pg:
         store = PostgresStore(pg.create_database(), timeout_s=2.0)
         try:
@@ -608,8 +611,11 @@ def test_replica_names_tell_a_dead_local_process_from_a_live_one() -> None:
 
 def test_a_replica_that_starts_before_its_database_waits_for_it() -> None:
     """As in a compose stack: the store opens once the server is up, within the timeout."""
+    from system_deps import require_postgres
+
     from service.store_pglocal import LocalPostgres
 
+    require_postgres()
     with LocalPostgres() as pg:
         url = pg.create_database()
         pg.stop_server()

@@ -4,14 +4,20 @@
 # Build from the repository root:
 #   docker build -f docker/Dockerfile -t funnel-certify .
 
-# ---- build stage: wheels for the package and its runtime dependencies -----------------------
+# ---- build stage: wheels for the package and its locked dependencies -------------------------
 FROM python:3.11-slim AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
+# Every distribution requirements.lock pins, checked against its hashes (tools/lock.sh writes
+# it; one lock for all installs, so the dev tools are fetched here too but never installed).
+COPY requirements.lock ./
+RUN python -m pip wheel --require-hashes --no-deps --wheel-dir /wheels -r requirements.lock \
+ && python -m pip install --no-index --find-links=/wheels setuptools wheel
 COPY pyproject.toml README.md ./
 COPY certify ./certify
 COPY service ./service
-RUN python -m pip wheel --wheel-dir /wheels ".[dask,postgres]" \
+# The package, built with the locked setuptools and without resolving anything.
+RUN python -m pip wheel --no-deps --no-build-isolation --wheel-dir /wheels . \
  && cd /wheels && sha256sum ./*.whl > /wheels.sha256
 
 # ---- final stage: runtime only, no compilers, no dev/test tools -----------------------------
@@ -22,6 +28,8 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
 # The digests of the wheels first: a builder that leaves bind mounts out of its cache key (buildah
 # does) would otherwise reuse the install layer of an older build of the same instructions.
 COPY --from=build /wheels.sha256 /usr/local/share/funnel-certify-wheels.sha256
+# --no-index: the runtime and its extras resolve among the locked wheels only, so the image gets
+# exactly the lock's versions of what it needs and none of the dev tools.
 RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
     python -m pip install --no-index --find-links=/wheels "funnel-certify[dask,postgres]" \
  && useradd --system --uid 10001 --create-home --home-dir /home/certify certify \

@@ -165,7 +165,7 @@ def write_keypair(
     _require_p256(key, str(path))
     priv_path = Path(path)
     pub_path = public_key_path(priv_path)
-    priv_path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    mkdir_private(priv_path.parent)
     if not overwrite:
         for p in (priv_path, pub_path):
             if p.exists():
@@ -451,6 +451,19 @@ class KeyRing:
         )
 
 
+def mkdir_private(directory: Path) -> None:
+    """Create ``directory`` and each missing parent 0700 (``Path.mkdir(mode=, parents=True)``
+    gives the mode to the last one only: the parents get 0777 & ~umask). Existing directories
+    are left as they are."""
+    missing = [d for d in (directory, *directory.parents) if not d.exists()]
+    for d in reversed(missing):
+        try:
+            d.mkdir(mode=0o700)
+        except FileExistsError:  # a concurrent first call made it
+            continue
+        os.chmod(d, 0o700)  # whatever the umask
+
+
 def dev_signing_key(data_dir: str | Path) -> PrivateKey:
     """The development signing key at `data_dir/keys/dev-signing.pem`, generated on first use.
 
@@ -458,7 +471,7 @@ def dev_signing_key(data_dir: str | Path) -> PrivateKey:
     on one key. Every call warns (logging and DevKeyWarning) that a development key is in use.
     """
     path = Path(data_dir) / DEV_KEY_RELPATH
-    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    mkdir_private(path.parent)  # the data directory too, when this creates it
     os.chmod(path.parent, 0o700)
     if path.exists():
         key = load_private_key(path)

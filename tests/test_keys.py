@@ -315,3 +315,23 @@ def test_load_keyring_configured_dev_and_retired(tmp_path: Path) -> None:
     assert len(dev_ring.retired) == 2
     with pytest.raises(KeyLoadError, match=r"nope.pem"):
         keys.load_keyring(tmp_path / "nope.pem", tmp_path / "data")
+
+
+def test_a_data_directory_the_dev_key_creates_is_private(tmp_path: Path) -> None:
+    """`certify demo` on a fresh clone creates ./certify-data through the dev key: 0700 like its
+    keys/ (Path.mkdir(parents=True) left it 0755, which the service then warned about); an
+    existing directory keeps its mode."""
+    old = os.umask(0o022)
+    try:
+        with pytest.warns(keys.DevKeyWarning):
+            keys.dev_signing_key(tmp_path / "certify-data")
+        existing = tmp_path / "mine"
+        existing.mkdir(mode=0o755)
+        os.chmod(existing, 0o755)
+        keys.write_keypair(existing / "a" / "b" / "key.pem", keys.generate_private_key())
+    finally:
+        os.umask(old)
+    assert _mode(tmp_path / "certify-data") == 0o700
+    assert _mode(tmp_path / "certify-data" / "keys") == 0o700
+    assert _mode(existing) == 0o755
+    assert _mode(existing / "a") == _mode(existing / "a" / "b") == 0o700

@@ -35,19 +35,27 @@ TRAJECTORY_CSV = "trajectories.csv"
 #: One derivative kept per 40 samples (0.4 s; more than the window, so errors stay
 #: independent): N ≈ 150 points keeps the demo within a minute or two.
 TRAJECTORY_STRIDE = 40
+#: The demo's rkhs.lipschitz: a constant L_i with |f_i(x) − f_i(x')| ≤ L_i sqrt(‖x − x'‖_∞) on
+#: X. The case study's true constants are 8.37 and 3.48 (sup over a 61×61 grid of X), but
+#: Lemma 5 needs B_i² ≥ y_iᵀ(K_i + σ_f² I)⁻¹y_i − N, which the fitted f_2 meets only from
+#: L_2 ≈ 37 (the estimate from the data, 3.43, gives the radicand −5.92: no β̃). 50 for both is
+#: a valid over-estimate of the true constants with room for that (radicands ≈ 7 and 5).
+DEMO_LIPSCHITZ = (50.0, 50.0)
 
 
 def demo_spec(realizations: int, seed: int = 0) -> dict[str, Any]:
     """The case study of §5: 50 points from simulated runs, fitted GP, 101×101 grid.
 
     The bound asks for the smallest common β certified at probability ≥ 0.99 (the paper's
-    fixed band 0.04 is evaluated from the same realizations and reported beside it).
+    fixed band 0.04 is evaluated from the same realizations and reported beside it); the
+    deterministic β̃ comes from the given :data:`DEMO_LIPSCHITZ`.
     """
     return get_system("paper").spec(
         N=50,
         seed=seed,
         gp={"hyperparameters": None, "restarts": 5},
         bound={"probability": DEMO_PROBABILITY},
+        rkhs={"lipschitz": list(DEMO_LIPSCHITZ)},
         montecarlo={
             "realizations": realizations,
             "confidence": 1.0 - 1e-10,
@@ -92,7 +100,7 @@ def run_demo(
     summary["files"] = [str(p) for p in files]
     summary["figures"] = [str(p) for p in figures]
     summary["warnings"] = list(result.warnings)
-    for line in summary_text(summary):
+    for line in summary_text(summary) + written_text(out, files, figures):
         info(line)
     for note in result.warnings:
         info(f"warning: {note}")
@@ -167,11 +175,27 @@ def run_trajectory_demo(
     summary["files"] = [str(p) for p in files]
     summary["figures"] = [str(p) for p in figures]
     summary["warnings"] = list(result.warnings)
-    for line in trajectory_summary_text(summary, csv_path, spec_path):
+    for line in trajectory_summary_text(summary, csv_path, spec_path) + written_text(
+        out, files, figures
+    ):
         info(line)
     for note in result.warnings:
         info(f"warning: {note}")
     return summary
+
+
+def written_text(out: Path, files: list[Path], figures: list[Path]) -> list[str]:
+    """Where the demo wrote its files: the folder (absolute), then each file in it."""
+    names = ", ".join(str(p.relative_to(out)) for p in files)
+    where = f"{figures[0].parent.relative_to(out)}/ ({len(figures)} figures)" if figures else ""
+    return [
+        f"  wrote              {out.resolve()}/",
+        f"                     {names}{', ' + where if where else ''}",
+        f"  verify             certify verify {out / attest.CERTIFICATE_FILE} --key "
+        f"{out / 'public-key.pem'}"
+        if out / "public-key.pem" in files
+        else "  unsigned           (no signing key: nothing to verify)",
+    ]
 
 
 def trajectory_summary_text(s: Mapping[str, Any], csv_path: Path, spec_path: Path) -> list[str]:

@@ -366,19 +366,43 @@ def golden_numbers(pred) -> dict:
     )
 
 
-def assert_same(got, want, where="predicate"):
-    """Equal structure, equal integers and strings; floats equal to 1e-10 relative (identical
-    on the machine that wrote the golden file; the margin allows another BLAS build)."""
+def golden_rel_tolerance(model) -> float:
+    """How far another BLAS kernel may move this certificate's floats: √n · u · κ(K + σ_f² I).
+
+    Every float here comes through solves with an output's K + σ_f² I: the fit's LML and its
+    gradient, σ̄, the posterior whose grid correlation the Monte-Carlo factors. A kernel
+    (OpenBLAS SkylakeX, Haswell, Sandybridge, Nehalem, MKL, ...) changes only the rounding
+    (summation order, FMA), and a backward-stable Cholesky solve turns rounding into a relative
+    forward error of order u·κ (Higham, Accuracy and Stability, Thm 10.4), with a constant
+    that grows like √n for rounding errors of random sign (Higham and Mary 2019; the worst
+    case is ~n). L-BFGS-B takes the same accept/reject decisions under perturbations this
+    small, so its end point, the fitted θ, moves by O(u·κ) as well, and so does everything
+    downstream. Here κ ≈ 1.5e10 (output 0; 2e9 for output 1) and n = 200, so u·κ ≈ 1.7e-6 and
+    the tolerance ≈ 2.4e-5. Measured against the golden file (written under SkylakeX), the
+    largest relative deviation of any float: SkylakeX 0 (bitwise), Haswell (also what
+    OPENBLAS_CORETYPE=Zen selects on this CPU) 1.8e-6, Sandybridge 1.3e-6, Nehalem 3.9e-6, each
+    at scenario_beta[0] (the fitted s and l move by ≤ 7e-7); 2.2e-7 reported on an AMD EPYC.
+    The old 1e-10 sat below all of them: only the golden file's own machine could pass."""
+    u = float(np.finfo(np.float64).eps) / 2
+    kappa = max(
+        np.linalg.cond(gp.se_ard(o.X, o.X, o.hyper) + o.noise_std**2 * np.eye(len(o.X)))
+        for o in model.outputs
+    )
+    return math.sqrt(len(model.outputs[0].X)) * u * kappa
+
+
+def assert_same(got, want, where="predicate", rel=1e-10):
+    """Equal structure, equal integers and strings; floats equal to ``rel`` relative."""
     if isinstance(want, dict):
         assert isinstance(got, dict) and set(got) == set(want), where
         for k in want:
-            assert_same(got[k], want[k], f"{where}.{k}")
+            assert_same(got[k], want[k], f"{where}.{k}", rel)
     elif isinstance(want, list):
         assert isinstance(got, list) and len(got) == len(want), where
         for i, (a, b) in enumerate(zip(got, want, strict=True)):
-            assert_same(a, b, f"{where}[{i}]")
+            assert_same(a, b, f"{where}[{i}]", rel)
     elif isinstance(want, float):
-        assert got == pytest.approx(want, rel=1e-10, abs=1e-300), where
+        assert got == pytest.approx(want, rel=rel, abs=1e-300), where
     else:
         assert got == want, where
 
@@ -388,6 +412,8 @@ def test_a_given_noise_keeps_todays_certificate():
     (tests/data/given_noise_predicate.json): a given noise_std gives the same certificate."""
     r = certify(small_spec())
     want = json.loads(GOLDEN.read_text(encoding="utf-8"))
-    assert_same(golden_numbers(r.predicate), want)
+    rel = golden_rel_tolerance(r.model)
+    assert 1e-6 < rel < 1e-4  # the conditioning this tolerance was measured at (docstring)
+    assert_same(golden_numbers(r.predicate), want, rel=rel)
     assert all(d["noise_source"] == "given" for d in r.predicate["gp"]["dimensions"])
     assert "noise_std" not in r.predicate["model"]["outputs"][0]

@@ -222,12 +222,41 @@ def test_probability_agrees_with_exact_dense_sampler(paper_model):
         assert scipy.stats.ks_2samp(dense[:, i], ours[:, i]).pvalue > 1e-4
 
 
+def float32_sup_change_bound(rank: int, max_residual_variance: float) -> float:
+    """A bound of |T32 − T64| for one output, from float32 rounding alone (any BLAS kernel).
+
+    Per realization the engine computes a = F z (F the (M, k) correlation factor, k its rank,
+    z ~ N(0, I_k)), then T = max_j |a_j + s_j e_j| with s_j² the residual variance. In float32,
+    z and F are rounded (relative error ≤ u = 2⁻²⁴ each) and the GEMM accumulates in float32:
+    for any summation order, blocked, vectorised or fused (Higham, Accuracy and Stability,
+    Thm 3.5 / §3.5), |â_j − a_j| ≤ (k + 2) u (|F| |z|)_j to first order. Row j of F has
+    ‖F_j‖₂² = 1 − s_j² ≤ 1 (the correlation's unit diagonal), so (|F||z|)_j ≤ ‖z‖₂ by
+    Cauchy–Schwarz, and ‖z‖₂ ≤ √k + 6 for all rows here (χ_k concentrates: P(‖z‖ > √k + t)
+    ≤ e^(−t²/2), 1.5e-8 at t = 6; the seed fixes the draws). max_j |·| is 1-Lipschitz in the
+    sup norm, so that bounds |ΔT| while both runs draw the same residual terms e. They need not:
+    how many points can attain the max (and so how many e are drawn) is decided on â, and a
+    point crossing that threshold shifts the later e of its chunk. Then each T is still within
+    c·s_max of max_j |a_j| (|e| ≤ c = TAIL_CUT, bar a tail draw of probability < 1e-5 per
+    realization), adding 2 c s_max. Measured here: ≤ 3.3e-6 (SkylakeX and Haswell kernels);
+    1.04e-4 reported on an AMD EPYC (SkylakeX), where the residual term shifted: the round
+    1e-4 this replaces sat inside that spread."""
+    u32 = float(np.finfo(np.float32).eps) / 2
+    rounding = (rank + 2) * u32 * (np.sqrt(rank) + 6.0)
+    return rounding + 2.0 * mc.TAIL_CUT * np.sqrt(max_residual_variance)
+
+
 def test_float32_product_does_not_change_T_materially(paper_model):
     a = mc.sample_sup_statistics(paper_model, BOX, [40, 40], 2048, 3, n_jobs=1, dtype="float32")
     b = mc.sample_sup_statistics(paper_model, BOX, [40, 40], 2048, 3, n_jobs=1, dtype="float64")
     assert a.dtype == "float32" and b.dtype == "float64"
     assert all(f.dtype == "float32" for f in a.factors)
-    assert np.max(np.abs(a.T - b.T)) < 1e-4
+    for i, (fa, fb) in enumerate(zip(a.factors, b.factors, strict=True)):
+        assert fa.rank == fb.rank  # the factor is computed in float64 either way
+        bound = float32_sup_change_bound(
+            fa.rank, max(fa.max_residual_variance, fb.max_residual_variance)
+        )
+        assert bound < 2e-3  # "not materially": T ≈ 4.5 moves by < 0.05 %
+        assert np.max(np.abs(a.T[:, i] - b.T[:, i])) <= bound, i
     for beta in (3.0, 3.5, 4.0):
         assert (
             abs(

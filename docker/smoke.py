@@ -82,6 +82,30 @@ class Stack:
         )  # fmt: skip
         return {name.removeprefix(f"{self.project}_"): name for name in out.split()}
 
+    def volumes(self) -> list[str]:
+        """Every volume the project's containers mount: the named ones of compose.yaml and the
+        anonymous ones podman makes for an image's VOLUME that no mount covers (/data of the
+        scheduler and the workers), which `compose down -v` leaves behind."""
+        names = list(self.containers().values())
+        if not names:
+            return []
+        out = sh(
+            "podman", "inspect", "--format",
+            '{{range .Mounts}}{{if eq .Type "volume"}}{{.Name}} {{end}}{{end}}', *names,
+        )  # fmt: skip
+        return sorted(set(out.split()))
+
+    def remove_volumes(self, volumes: list[str]) -> list[str]:
+        """Remove those of ``volumes`` that still exist; return the ones that could not be."""
+        left = []
+        for v in volumes:
+            if subprocess.run(["podman", "volume", "exists", v], check=False).returncode != 0:
+                continue  # gone with `down -v`
+            rm = ["podman", "volume", "rm", "-f", v]
+            if subprocess.run(rm, capture_output=True, check=False).returncode != 0:
+                left.append(v)
+        return left
+
     def logs(self, container: str) -> str:
         r = subprocess.run(["podman", "logs", container], capture_output=True, text=True)
         return r.stdout + r.stderr
@@ -205,13 +229,17 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if not args.keep:
             t = time.monotonic()
+            volumes: list[str] = []
             try:
+                volumes = stack.volumes()  # before `down` removes the containers naming them
                 stack.compose("down", "-v", timeout=300)
             except Exception as e:
                 report["teardown_error"] = str(e)[-500:]
             phases["down_s"] = time.monotonic() - t
             left = stack.containers() if "teardown_error" not in report else {}
             report["containers_left"] = sorted(left)
+            report["volumes_removed"] = len(volumes)
+            report["volumes_left"] = stack.remove_volumes(volumes) if not left else volumes
     phases["total_s"] = time.monotonic() - t0
     report["phases"] = {k: round(v, 1) for k, v in phases.items()}
     report["ok"] = ok

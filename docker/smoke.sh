@@ -3,7 +3,7 @@
 # build the images, bring up docker/compose.yaml with podman-compose (PostgreSQL, two API
 # replicas, the Dask scheduler and two workers), certify a spec through it, SIGKILL one
 # replica and one worker in the middle of the job, check that the certificate equals a local
-# run's, and tear everything down (containers, volumes, network).
+# run's, and tear everything down (containers, named and anonymous volumes, network).
 #
 #   docker/smoke.sh                      # from the repository root; as root; ~5-8 min
 #   PYTHON=/path/to/python docker/smoke.sh

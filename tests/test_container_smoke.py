@@ -40,4 +40,5 @@ def test_the_compose_stack_survives_a_killed_replica_and_worker() -> None:
     assert report["job"]["status"] == "succeeded" and report["job"]["attempts"] >= 2
     assert report["equal_to_local_run"], report["differs"]
     assert report["containers_left"] == []  # torn down
+    assert report["volumes_left"] == []  # the anonymous /data volumes too
     assert r.returncode == 0 and report["ok"]

@@ -29,6 +29,11 @@ SLOW = frozenset(
         "tests/test_case_study.py",  # the paper's case study, fitted and sampled: ~110 s
         "tests/test_certificate.py",  # certifies every built-in system for the schema: ~2 min
         "tests/test_cli.py",  # `certify` subprocesses (each imports the stack: 5-20 s)
+        "tests/test_cli_sequential.py",  # the same, with the sequential gate: ~3 min
+        "tests/test_dask.py",  # Dask LocalClusters: ~2.5 min
+        "tests/test_pipeline.py",  # end-to-end certifications: ~2.5 min
+        "tests/test_report.py",  # certifies 2-d and 3-d systems to render them, browsers: ~4 min
+        "tests/test_service_sequential.py",  # a service and `certify submit` subprocesses
         # single tests
         "tests/test_kacrice.py::test_box_lower_end_is_below_a_fine_grid_probability",
         "tests/test_kacrice.py::"
@@ -45,6 +50,33 @@ SLOW = frozenset(
         "tests/test_bounds.py::test_sigma_bar_matches_dense_search",
         "tests/test_bounds.py::test_sigma_bar_interior_maximum",
         "tests/test_confseq.py::test_interval_at_the_stopping_time_covers_p",
+        "tests/test_files_and_keys.py::test_generated_paths_read_inside_or_are_refused_by_field",
+        "tests/test_files_and_keys.py::test_key_status_rule_in_the_library_and_the_sdk",
+        "tests/test_plots.py::test_all_figures_are_written",
+        "tests/test_diagnostics.py::test_the_pipeline_warns_and_keeps_the_warnings",
+        "tests/test_diagnostics.py::test_the_fit_records_the_winning_runs_verdict",
+        "tests/test_deadline.py::test_cli_run_timeout_exits_2_naming_the_stage",
+        "tests/test_deadline.py::test_every_stage_polls_inside_itself",
+        "tests/test_deadline.py::"
+        "test_a_horizon_beyond_the_step_budget_is_refused_before_integrating",
+        "tests/test_deadline.py::test_relay_stops_tasks_in_other_processes_with_the_callers_reason",
+        "tests/test_sequential.py::"
+        "test_box_gate_passes_on_the_kac_rice_lower_end_after_the_first_chunk",
+        "tests/test_sequential.py::test_stopped_run_is_a_prefix_with_the_replayed_decision",
+        "tests/test_simulate.py::"
+        "test_every_system_true_and_adversarial_plants_stay_in_funnel_and_reach",
+        "tests/test_simulate.py::"
+        "test_a_discontinuous_plant_does_not_make_the_adaptive_integrator_crawl",
+        "tests/test_simulate.py::test_pure_sign_stays_in_the_funnel_and_stays_fast",
+        "tests/test_simulate.py::test_pure_sign_adversarial_plant_converges_to_eta",
+        "tests/test_service_stop.py::test_a_deaf_run_is_killed_and_the_single_worker_goes_on",
+        "tests/test_service_stop.py::"
+        "test_a_deaf_run_in_a_thread_is_recorded_timed_out_and_its_late_result_fenced",
+        "tests/test_service_api.py::test_protected_endpoints_need_a_valid_token",
+        "tests/test_spec_computable.py::"
+        "test_parse_spec_refuses_by_field_or_accepts_only_documented_ranges",
+        "tests/test_gp.py::test_lml_gradient_matches_finite_differences",
+        "tests/test_jsonio.py::test_reads_every_json_document_as_the_standard_library_does",
         "tests/test_large_data.py::test_a_given_noise_keeps_todays_certificate",
         "tests/test_large_data.py::test_learned_noise_optimum_matches_sklearn",
         "tests/test_large_data.py::test_certificate_with_learned_noise_and_reduced_data_verifies",

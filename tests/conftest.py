@@ -77,6 +77,19 @@ SLOW = frozenset(
         "test_parse_spec_refuses_by_field_or_accepts_only_documented_ranges",
         "tests/test_gp.py::test_lml_gradient_matches_finite_differences",
         "tests/test_jsonio.py::test_reads_every_json_document_as_the_standard_library_does",
+        "tests/test_trajectories.py::test_demo_trajectories_end_to_end",
+        "tests/test_trajectories.py::test_every_system_certified_from_logs_alone",
+        "tests/test_spec_computable.py::test_an_accepted_spec_is_computable",
+        "tests/test_spec_computable.py::"
+        "test_the_step_bound_of_the_horizon_rule_bounds_the_simulator",
+        "tests/test_store.py::test_a_lease_that_expires_during_a_postgres_outage_ends_in_a_rerun",
+        "tests/test_store.py::test_a_replica_that_starts_before_its_database_waits_for_it",
+        "tests/test_sequential.py::"
+        "test_pipeline_band_mode_stops_with_a_prefix_and_reports_the_running_interval",
+        "tests/test_store_failures.py::"
+        "test_certify_serve_refuses_a_missing_store_with_a_clear_message",
+        "tests/test_stats.py::test_beta_for_probability_covers_by_simulation",
+        "tests/test_systems.py::test_closed_loop_with_a_gp_fitted_on_generated_data",
         "tests/test_large_data.py::test_a_given_noise_keeps_todays_certificate",
         "tests/test_large_data.py::test_learned_noise_optimum_matches_sklearn",
         "tests/test_large_data.py::test_certificate_with_learned_noise_and_reduced_data_verifies",

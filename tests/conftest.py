@@ -19,24 +19,121 @@ def paper_data() -> tuple[np.ndarray, np.ndarray]:
 PAPER_BOX = np.array([[-5.0, 5.0], [-5.0, 5.0]])
 
 
+#: What the fast lane (`pytest -m "not slow"`) leaves out besides the tests marked slow in their
+#: own files: whole files (every test shares an expensive module fixture or starts `certify` in
+#: a subprocess) and single tests (all their parameters), each ≥ 2.5 s on 2 shared cores
+#: (`pytest --durations=40`). Kept here, one list, so the lane is decided in one place.
+SLOW = frozenset(
+    {
+        # files
+        "tests/test_case_study.py",  # the paper's case study, fitted and sampled: ~110 s
+        "tests/test_certificate.py",  # certifies every built-in system for the schema: ~2 min
+        "tests/test_cli.py",  # `certify` subprocesses (each imports the stack: 5-20 s)
+        "tests/test_cli_sequential.py",  # the same, with the sequential gate: ~3 min
+        "tests/test_dask.py",  # Dask LocalClusters: ~2.5 min
+        "tests/test_pipeline.py",  # end-to-end certifications: ~2.5 min
+        "tests/test_report.py",  # certifies 2-d and 3-d systems to render them, browsers: ~4 min
+        "tests/test_service_sequential.py",  # a service and `certify submit` subprocesses
+        # single tests
+        "tests/test_kacrice.py::test_box_lower_end_is_below_a_fine_grid_probability",
+        "tests/test_kacrice.py::"
+        "test_normalized_covariance_matches_finite_differences_of_the_correlation",
+        "tests/test_kacrice.py::test_two_dimensional_count_against_the_expected_euler_characteristic",
+        "tests/test_kacrice.py::test_neg_neg_mean_matches_double_integral",
+        "tests/test_kacrice.py::test_a_flat_direction_reduces_to_the_one_dimensional_count",
+        "tests/test_kacrice.py::test_neg_part_times_positive_matches_double_integral",
+        "tests/test_kacrice.py::test_three_variable_strata_agree_with_more_inner_nodes",
+        "tests/test_montecarlo.py::test_probability_agrees_with_exact_dense_sampler",
+        "tests/test_montecarlo.py::test_sampled_marginals_are_standard_normal",
+        "tests/test_montecarlo.py::test_identical_T_for_any_workers_and_batch_size",
+        "tests/test_montecarlo.py::test_runs_unchanged_on_a_dask_backend",
+        "tests/test_bounds.py::test_sigma_bar_matches_dense_search",
+        "tests/test_bounds.py::test_sigma_bar_interior_maximum",
+        "tests/test_confseq.py::test_interval_at_the_stopping_time_covers_p",
+        "tests/test_files_and_keys.py::test_generated_paths_read_inside_or_are_refused_by_field",
+        "tests/test_files_and_keys.py::test_key_status_rule_in_the_library_and_the_sdk",
+        "tests/test_plots.py::test_all_figures_are_written",
+        "tests/test_diagnostics.py::test_the_pipeline_warns_and_keeps_the_warnings",
+        "tests/test_diagnostics.py::test_the_fit_records_the_winning_runs_verdict",
+        "tests/test_deadline.py::test_cli_run_timeout_exits_2_naming_the_stage",
+        "tests/test_deadline.py::test_every_stage_polls_inside_itself",
+        "tests/test_deadline.py::"
+        "test_a_horizon_beyond_the_step_budget_is_refused_before_integrating",
+        "tests/test_deadline.py::test_relay_stops_tasks_in_other_processes_with_the_callers_reason",
+        "tests/test_sequential.py::"
+        "test_box_gate_passes_on_the_kac_rice_lower_end_after_the_first_chunk",
+        "tests/test_sequential.py::test_stopped_run_is_a_prefix_with_the_replayed_decision",
+        "tests/test_simulate.py::"
+        "test_every_system_true_and_adversarial_plants_stay_in_funnel_and_reach",
+        "tests/test_simulate.py::"
+        "test_a_discontinuous_plant_does_not_make_the_adaptive_integrator_crawl",
+        "tests/test_simulate.py::test_pure_sign_stays_in_the_funnel_and_stays_fast",
+        "tests/test_simulate.py::test_pure_sign_adversarial_plant_converges_to_eta",
+        "tests/test_service_stop.py::test_a_deaf_run_is_killed_and_the_single_worker_goes_on",
+        "tests/test_service_stop.py::"
+        "test_a_deaf_run_in_a_thread_is_recorded_timed_out_and_its_late_result_fenced",
+        "tests/test_service_api.py::test_protected_endpoints_need_a_valid_token",
+        "tests/test_spec_computable.py::"
+        "test_parse_spec_refuses_by_field_or_accepts_only_documented_ranges",
+        "tests/test_gp.py::test_lml_gradient_matches_finite_differences",
+        "tests/test_jsonio.py::test_reads_every_json_document_as_the_standard_library_does",
+        "tests/test_trajectories.py::test_demo_trajectories_end_to_end",
+        "tests/test_trajectories.py::test_every_system_certified_from_logs_alone",
+        "tests/test_spec_computable.py::test_an_accepted_spec_is_computable",
+        "tests/test_spec_computable.py::"
+        "test_the_step_bound_of_the_horizon_rule_bounds_the_simulator",
+        "tests/test_store.py::test_a_lease_that_expires_during_a_postgres_outage_ends_in_a_rerun",
+        "tests/test_store.py::test_a_replica_that_starts_before_its_database_waits_for_it",
+        "tests/test_sequential.py::"
+        "test_pipeline_band_mode_stops_with_a_prefix_and_reports_the_running_interval",
+        "tests/test_store_failures.py::"
+        "test_certify_serve_refuses_a_missing_store_with_a_clear_message",
+        "tests/test_stats.py::test_beta_for_probability_covers_by_simulation",
+        "tests/test_systems.py::test_closed_loop_with_a_gp_fitted_on_generated_data",
+        "tests/test_large_data.py::test_a_given_noise_keeps_todays_certificate",
+        "tests/test_large_data.py::test_learned_noise_optimum_matches_sklearn",
+        "tests/test_large_data.py::test_certificate_with_learned_noise_and_reduced_data_verifies",
+        "tests/test_large_data.py::test_tampered_reduction_is_refused",  # shares its fixture
+        "tests/test_large_data.py::test_learned_noise_recovers_the_true_level_within_its_interval",
+        "tests/test_large_data.py::test_posterior_on_all_rows_after_a_subset_fit_equals_dense_numpy",
+    }
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        nodeid = item.nodeid.split("[")[0]
+        if nodeid in SLOW or nodeid.split("::")[0] in SLOW:
+            item.add_marker(pytest.mark.slow)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Every test skipped for want of Chromium or PostgreSQL reports one location (system_deps),
+    so `pytest -ra` folds them into the one line naming the install, not one line a test."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and isinstance(report.longrepr, tuple):
+        import system_deps
+
+        path, line, reason = system_deps.skip_location(str(report.longrepr[2]))
+        if path:
+            report.longrepr = (path, line, reason)
+
+
 # ------------------------------------------------------------------------ job stores (issue 16)
 
 
 @pytest.fixture(scope="session")
 def postgres():
     """A real PostgreSQL server on 127.0.0.1 for the whole session (service.store_pglocal).
-    Missing binaries skip the test on a developer's machine and fail it in CI."""
-    import os
+    Missing binaries skip the test on a developer's machine and fail it in CI (system_deps)."""
+    from system_deps import require_postgres
 
-    from service.store_pglocal import LocalPostgres, PostgresNotInstalledError
+    from service.store_pglocal import LocalPostgres
 
-    try:
-        server = LocalPostgres()
-    except PostgresNotInstalledError as e:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must provide PostgreSQL (.ci/run installs it): {e}")
-        pytest.skip(str(e))
-    with server:
+    require_postgres()
+    with LocalPostgres() as server:
         yield server
 
 

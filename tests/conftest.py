@@ -96,6 +96,12 @@ SLOW = frozenset(
         "tests/test_large_data.py::test_tampered_reduction_is_refused",  # shares its fixture
         "tests/test_large_data.py::test_learned_noise_recovers_the_true_level_within_its_interval",
         "tests/test_large_data.py::test_posterior_on_all_rows_after_a_subset_fit_equals_dense_numpy",
+        "tests/test_replay.py",  # recomputes certificates, subprocesses under other BLAS kernels
+        # the box lower end against the independent reference (sampling on grid + clusters)
+        "tests/test_box_reference.py::test_issue21_1d_nine_points_noise_1e5",
+        "tests/test_box_reference.py::test_issue21_1d_nine_points_noise_1e4",
+        "tests/test_box_reference.py::test_issue21_2d_lattice_6x6_noise_1e4",
+        "tests/test_box_resolution.py::test_certify_refuses_an_unresolvable_box_bound_with_its_problem",
     }
 )
 

@@ -294,13 +294,16 @@ def _three(mean: Array, cov: Array, k: int, nodes: int) -> Array:
     m3, c33 = mean[..., 2], cov[..., 2, 2]
     s3 = np.sqrt(c33)
     z, w = np.polynomial.legendre.leggauss(nodes)
+    # the standard normal weight φ(z) holds all but ~φ(9) of its mass within ±9: the rule spans
+    # the part of the half-line inside that window (at a node on a data point z0 = t λ3 / s3
+    # reaches 10⁵, and a rule on [−9, z0] would put no node where φ lives)
     if k == 3:  # weight (V3)^- on V3 ≤ 0: z ≤ z0 = −m3/s3
         z0 = -m3 / s3
         lo = np.minimum(z0, 0.0) - 9.0
-        hi = z0
+        hi = np.minimum(z0, 9.0)
     else:  # weight 1{V3 ≥ 0}: z ≥ z0
         z0 = -m3 / s3
-        lo = z0
+        lo = np.maximum(z0, -9.0)
         hi = np.maximum(z0, 0.0) + 9.0
     half = 0.5 * (hi - lo)
     zz = lo[..., None] + half[..., None] * (z + 1.0)  # (P, T, nodes)

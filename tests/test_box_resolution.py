@@ -241,3 +241,14 @@ def test_certify_refuses_an_unresolvable_box_bound_with_its_problem(monkeypatch)
     body = problem_for(e.value).to_dict("/certify")
     assert body["status"] == 422 and body["type"].endswith("/box-bound-unresolved")
     assert exit_code_for(e.value) == EXIT_INPUT
+
+
+def test_three_variable_stratum_at_a_data_point_keeps_its_mass() -> None:
+    """At a node on a data point the means −tλ_j dwarf the fluctuations (z0 = tλ3/s3 ≈ 10⁵):
+    E[V1^- V2^- V3^-] → ∏ tλ_j. The inner rule once spanned [−9, z0] and returned 0 there."""
+    lam = np.array([[3e4, 5e4, 8e4]])
+    cov = np.diag([0.02, 0.03, 0.05])[None] + 0.004
+    t = np.array([3.0, 4.0])
+    h = kacrice.h_values(_law(cov, 3, lam), t)
+    np.testing.assert_allclose(h[0], np.prod(t[:, None] * lam, axis=1), rtol=1e-3)
+    assert np.all(h[0] >= np.prod(t[:, None] * lam, axis=1))  # Jensen: E[∏ X^-] ≥ ∏ E X^- here

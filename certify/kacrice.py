@@ -77,6 +77,9 @@ NODE_BLOCK = 1024
 #: Relative floor of the conditional variances of the (·)^- variables (raising one only raises
 #: the bound, docs/box_bound.md §4); an indicator variable below it is dropped instead.
 VAR_FLOOR = 1e-12
+#: A data point grades the mesh a priori when its σ-dip is narrower than this fraction of the
+#: uniform rule's fine half-width (wider dips are left to the a-posteriori refinement).
+ANCHOR_RATIO = 0.5
 #: Integrand evaluations per output (all faces, every refinement) before the bound is refused.
 MAX_NODES = 1_500_000
 #: A posteriori refinement: at most this many rounds, until the allowance is at most
@@ -748,6 +751,12 @@ def exceedance_bound(
         [0.5 * (box[j, 1] - box[j, 0]) / max(1, min(cells.values()) // 2) for j in range(n)]
     )
     anchors = anchors_near(post, box, base_half / xrule.KAPPA, precision, check)
+    # a peak wider than ANCHOR_RATIO × the uniform fine half-width is sampled by the uniform
+    # rule's nodes, so its cell's |children − cell| sees it and the a-posteriori refinement
+    # resolves it; only narrower peaks need the a-priori grading (the blind spot)
+    fine_half = np.array([0.5 * (box[j, 1] - box[j, 0]) / max(1, cells[n]) for j in range(n)])
+    narrow = np.any(anchors.width < ANCHOR_RATIO * fine_half[None], axis=1)
+    graded_by = xrule.Anchors(anchors.x[narrow], anchors.width[narrow])
     total = np.zeros(len(t))
     allowance = np.zeros(len(t))
     tail = np.zeros(MAX_DIMENSION + 1)
@@ -762,7 +771,7 @@ def exceedance_bound(
             cells.get(st.dimension, 1),
             q,
             t,
-            anchors,
+            graded_by,
             omega,
             budget=budget,
             precision=precision,

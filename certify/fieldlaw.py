@@ -17,7 +17,9 @@ at y = x, which for the SE-ARD kernel k = s² ∏_j exp(−r_j²/(2 l_j²)), r =
 so kernel derivatives up to fourth order enter (second order in each argument). The data term
 ``D_aᵀ K_y⁻¹ D_b`` cancels the prior term s² down to a posterior variance up to 10¹⁰ times
 smaller, so it is formed in 80-bit extended precision (like the Monte-Carlo factor, see
-``certify.montecarlo``) with one step of iterative refinement of the solve.
+``certify.montecarlo``) with one step of iterative refinement of the solve, whose residual
+``D − K_y x`` is computed to long-double accuracy by exact float64 GEMMs
+(``certify.splitdot``) instead of numpy's long-double loop.
 
 G = A(x) J with the chain rule of g = h/σ (σ_j, σ_jk from v = σ² = C(x, x)):
     g_j  = h_j/σ − h σ_j/σ²,
@@ -38,8 +40,8 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from certify.arrays import polled_dot
 from certify.gp import GPPosterior
+from certify.splitdot import ld_matmul
 
 Array = NDArray[np.float64]
 LD = np.longdouble
@@ -49,8 +51,12 @@ BLOCK = 1024
 #: ... and at most this many long doubles per (block, m, N) array, so memory stays bounded at
 #: large N (2²² values = 64 MiB; the blocks only change scheduling, never a value).
 BLOCK_VALUES = 2**22
-#: Extended precision while P·m·N² (long-double multiply-adds) stays below this.
-EXTENDED_WORK_LIMIT = 4e10
+#: Extended precision while P·m·N² (multiply-adds of the long-double-accurate residual) stays
+#: below this. The residual is formed by exact float64 GEMMs (certify.splitdot), measured 4×
+#: faster than numpy's long-double loop at N = 1000 (benchmarks/large_data.py), so the limit is
+#: 4× the earlier 4e10: a block of NODE_BLOCK = 1024 nodes at N = 5000 (n = 2) stays extended
+#: instead of a float64 pass whose rounding bound then sends nearly every node to a rescue.
+EXTENDED_WORK_LIMIT = 1.6e11
 
 
 def orders(n: int) -> list[tuple[int, ...]]:
@@ -139,9 +145,11 @@ class _Solver:
     def solve(
         self, B: NDArray[np.longdouble], check: Callable[[], None] | None = None
     ) -> NDArray[np.longdouble]:
-        x = scipy.linalg.cho_solve((self.post.L, True), B.astype(np.float64)).astype(LD)
+        x64 = scipy.linalg.cho_solve((self.post.L, True), B.astype(np.float64))
+        x = x64.astype(LD)
         if self.extended:
-            r = B - polled_dot(self.Ky, x, check)  # the long-double product: seconds
+            # the residual to long-double accuracy from exact float64 GEMMs (certify.splitdot)
+            r = B - ld_matmul(self.Ky, x64, check)
             x = x + scipy.linalg.cho_solve((self.post.L, True), r.astype(np.float64))
         return x
 

@@ -89,8 +89,9 @@ UNRESOLVED_FRACTION = 0.25
 #: Largest first-order rounding bound of σ² (relative) accepted from a float64 node; above it
 #: the node is recomputed in long double (or the bound refused where there is none).
 FLOAT64_ROUNDING_MAX = 1e-7
-#: Long-double work (nodes · m · N²) allowed for such recomputations.
-EXTENDED_RESCUE_LIMIT = 2e11
+#: Long-double work (nodes · m · N²) allowed for such recomputations (per block of nodes; 4×
+#: the earlier 2e11 since the long-double residual became 4× cheaper, certify.splitdot).
+EXTENDED_RESCUE_LIMIT = 8e11
 #: c_k = E[|Z|^k]^{1/k} for the tail bound of a stratum of dimension k.
 C_K = {0: 1.0, 1: math.sqrt(2.0 / math.pi), 2: 1.0, 3: (2.0 * math.sqrt(2.0 / math.pi)) ** (1 / 3)}
 
@@ -540,8 +541,16 @@ def anchors_near(
     near = X[np.all(out <= reach[None], axis=1)]
     if len(near) == 0:
         return xrule.Anchors(np.zeros((0, n)), np.zeros((0, n)))
-    law = _law(post, near, precision, check)
-    lam = np.einsum("pjj->pj", law.SG[:, 1 : 1 + n, 1 : 1 + n])
+    # in blocks of NODE_BLOCK like the nodes: each block then gets the same precision decision
+    # (certify.fieldlaw) as a block of nodes, instead of one float64 pass over every data point
+    lam = np.concatenate(
+        [
+            np.einsum("pjj->pj", _law(post, near[a : a + NODE_BLOCK], precision, check).SG)[
+                :, 1 : 1 + n
+            ]
+            for a in range(0, len(near), NODE_BLOCK)
+        ]
+    )
     return xrule.Anchors(near, 1.0 / np.sqrt(np.maximum(lam, 1e-300)))
 
 
@@ -799,6 +808,8 @@ class BoxBound:
     """P(E_box(β)) ≥ ∏_i max(0, 1 − 2 B_i(β_i)) (outputs are independent GPs)."""
 
     outputs: tuple[ExceedanceBound, ...]
+    #: Processes the outputs were computed in (1: in the calling process).
+    workers: int = 1
 
     def lower(self, beta: Sequence[float]) -> float:
         p = 1.0
@@ -842,14 +853,24 @@ def box_bound(
     poll) runs before every block of nodes, in the tasks too (:func:`certify.deadline.relay`).
     """
     posts = model.outputs
-    if n_jobs is None:
-        n_jobs = 1 if len(posts) == 1 else min(len(posts), joblib.effective_n_jobs(-1))
+    jobs = box_jobs(len(posts), n_jobs)
     with relay(check, "box_bound") as remote:
         tasks = (
             joblib.delayed(_one_output)(post, box, t_min, i, cells, precision, remote)
             for i, post in enumerate(posts)
         )
-        return BoxBound(tuple(joblib.Parallel(n_jobs=n_jobs)(tasks)))
+        outputs = tuple(joblib.Parallel(n_jobs=jobs)(tasks))
+    return BoxBound(outputs, workers=min(len(posts), int(joblib.effective_n_jobs(jobs))))
+
+
+def box_jobs(outputs: int, n_jobs: int | None) -> int:
+    """joblib's n_jobs for the box bound: ``n_jobs`` as given (the caller's RunOptions), at
+    most one per output; None: one per output up to the cores (1 for one output)."""
+    if n_jobs is None:
+        return 1 if outputs == 1 else min(outputs, joblib.effective_n_jobs(-1))
+    if n_jobs > 0:
+        return min(outputs, n_jobs)
+    return n_jobs
 
 
 def _one_output(

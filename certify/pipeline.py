@@ -19,6 +19,7 @@ from certify.deadline import Checkpoint
 from certify.diagnostics import convergence_warnings, warn_all
 from certify.errors import CertifyError, InfeasibleError, ModelError, StageError
 from certify.gp import FitReport, GPModel
+from certify.runstats import StageRun, blas_threads
 from certify.spec import BandBound, Limits, ProbabilityBound, Problem, parse_spec
 from certify.subsets import ModelBuild, build_model
 
@@ -89,6 +90,8 @@ class CertificationResult:
     sequential: SequentialBound | None = None
     #: How the model's rows were chosen (fit subset, reduction: certify.subsets).
     build: ModelBuild | None = None
+    #: Per stage: wall and CPU seconds, processes and BLAS threads (the run summary, not signed).
+    stages: tuple[StageRun, ...] = ()
 
     @property
     def predicate(self) -> dict[str, Any]:
@@ -135,6 +138,7 @@ def _box(
     sb: tuple[SigmaBar, ...],
     T: np.ndarray,
     checkpoint: Checkpoint,
+    n_jobs: int | None,
 ) -> tuple[ProbabilisticBound, BetaForProbability | None, BoxStatement, BoxBound]:
     """The box statement (docs/box_bound.md): β from the spec or, in probability mode, the
     smallest common β whose Kac–Rice box lower end reaches p; the upper end from the grid."""
@@ -147,7 +151,7 @@ def _box(
     if isinstance(bound, ProbabilityBound):
         grid_found = stats.beta_for_probability(T, bound.probability, confidence)
         start = max(0.5, (grid_found.beta or 3.0) - 1.0)  # the box β is rarely much smaller
-        kr = kacrice.box_bound(model, box_x, start, check=check)
+        kr = kacrice.box_bound(model, box_x, start, n_jobs=n_jobs, check=check)
         beta = kr.smallest_common_beta(bound.probability)
         if beta is None:
             top = float(min(b.t[-1] for b in kr.outputs))
@@ -158,7 +162,9 @@ def _box(
         prob, search = stats.bound_for_beta(T, beta, confidence), grid_found
     else:
         prob, search = _bound(problem, sb, T)
-        kr = kacrice.box_bound(model, box_x, boxstatement.box_t_min(prob.beta), check=check)
+        kr = kacrice.box_bound(
+            model, box_x, boxstatement.box_t_min(prob.beta), n_jobs=n_jobs, check=check
+        )
     return prob, search, boxstatement.box_statement(prob, kr), kr
 
 
@@ -178,6 +184,7 @@ def _gate(
     sb: tuple[SigmaBar, ...],
     on_update: Callable[[SequentialState], None] | None,
     checkpoint: Checkpoint,
+    n_jobs: int | None,
 ) -> _Gate | None:
     from certify import boxstatement, kacrice, sequential
 
@@ -191,6 +198,7 @@ def _gate(
             model,
             problem.sets.state,
             boxstatement.box_t_min(beta),
+            n_jobs=n_jobs,
             check=checkpoint.poll("box_bound"),
         )
         lower = sequential.FixedLower(kr.lower(beta))  # min(box lower, CS upper end)
@@ -327,13 +335,16 @@ def _certify(
     options = options or RunOptions()
     cp = _checkpoint(checkpoint, cancel)
     timings: dict[str, float] = {}
-    t0 = time.perf_counter()
+    stages: list[StageRun] = []
+    t0, c0 = time.perf_counter(), time.process_time()
 
-    def lap(stage: str) -> None:
-        nonlocal t0
-        now = time.perf_counter()
+    def lap(stage: str, processes: int = 1, threads: int | None = None) -> None:
+        nonlocal t0, c0
+        now, cpu = time.perf_counter(), time.process_time()
         timings[stage] = now - t0
-        t0 = now
+        used = blas_threads() if threads is None else threads
+        stages.append(StageRun(stage, now - t0, cpu - c0, processes, used))
+        t0, c0 = now, cpu
 
     report("validate", 0, 1)
     problem = spec if isinstance(spec, Problem) else parse_spec(spec, limits)
@@ -369,9 +380,9 @@ def _certify(
     mc_spec = problem.montecarlo
     if mc_spec.stop_min_probability is not None and mc_spec.domain == "box":
         report("box_bound", 0, problem.n)
-    gate = _gate(problem, model, sb, on_sequential, cp)
+    gate = _gate(problem, model, sb, on_sequential, cp, options.n_jobs)
     if gate is not None and gate.box is not None:
-        lap("box_bound")
+        lap("box_bound", gate.box.workers, 1)
     mc = montecarlo.sample_sup_statistics(
         model,
         sets.state,
@@ -385,7 +396,7 @@ def _certify(
         stop=None if gate is None else gate.monitor,
         check=cp.poll("montecarlo"),
     )
-    lap("montecarlo")
+    lap("montecarlo", mc.workers, 1)
     box: BoxStatement | None = None
     kr: BoxBound | None = None
     seq: SequentialBound | None = None
@@ -394,8 +405,8 @@ def _certify(
         search, kr = None, gate.box
     elif problem.montecarlo.domain == "box":
         report("box_bound", 0, problem.n)
-        prob, search, box, kr = _box(problem, model, sb, mc.T, cp)
-        lap("box_bound")
+        prob, search, box, kr = _box(problem, model, sb, mc.T, cp, options.n_jobs)
+        lap("box_bound", kr.workers, 1)
     else:
         prob, search = _bound(problem, sb, mc.T)
 
@@ -414,7 +425,7 @@ def _certify(
         seed=problem.validation.seed,
         check=cp.poll("simulate"),
     )
-    lap("simulate")
+    lap("simulate", 1, 1)
 
     report("sign", 0, 1)
     cp.check("sign")
@@ -455,6 +466,7 @@ def _certify(
         box=kr,
         sequential=seq,
         build=built,
+        stages=tuple(stages),
     )
 
 

@@ -391,3 +391,41 @@ def test_a_given_noise_keeps_todays_certificate():
     assert_same(golden_numbers(r.predicate), want)
     assert all(d["noise_source"] == "given" for d in r.predicate["gp"]["dimensions"])
     assert "noise_std" not in r.predicate["model"]["outputs"][0]
+
+
+# ------------------------------------------------------------------------------ n_jobs
+
+
+def test_every_stage_honours_n_jobs(monkeypatch):
+    """RunOptions(n_jobs=1) on a box-domain run with learned noise and a reduction: no stage
+    starts a worker process, every joblib.Parallel runs with one job, and the run summary says
+    one process per stage (the box bound once ran its two outputs in two loky workers)."""
+    import joblib
+    import psutil
+
+    from certify.pipeline import RunOptions
+
+    used: list[int] = []
+    call = joblib.Parallel.__call__
+
+    def recording(self, iterable):
+        used.append(int(joblib.effective_n_jobs(self.n_jobs)))
+        return call(self, iterable)
+
+    monkeypatch.setattr(joblib.Parallel, "__call__", recording)
+    s = small_spec()
+    s["noise_std"] = "fit"
+    s["gp"]["fit_points"] = 60
+    s["data"]["max_points"] = 80
+    s["montecarlo"]["domain"] = "box"
+    me = psutil.Process()
+    before = {p.pid for p in me.children(recursive=True)}
+    r = certify(s, options=RunOptions(n_jobs=1))
+    started = {p.pid for p in me.children(recursive=True)} - before
+    assert r.box is not None and len(r.model.outputs) == 2
+    assert used, "the box bound of two outputs goes through joblib.Parallel"
+    assert set(used) == {1}, f"a stage ran joblib with {used} jobs although n_jobs=1"
+    assert not started, f"worker processes started: {sorted(started)}"
+    assert {s.stage for s in r.stages} >= {"fit", "sigma_bar", "montecarlo", "box_bound"}
+    assert all(s.processes == 1 for s in r.stages), r.stages
+    assert r.box.workers == 1 and r.montecarlo.workers == 1

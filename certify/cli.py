@@ -280,10 +280,22 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     }
     if args.report:
         paths["report"] = str(_report_beside(args.out, result.envelope, (signer.public_key(),)))
+    from certify.runstats import stage_lines, stages_json
+
     if args.json:
-        print(_dump({"files": paths, "statement": result.statement, "warnings": result.warnings}))
+        print(
+            _dump(
+                {
+                    "files": paths,
+                    "statement": result.statement,
+                    "warnings": result.warnings,
+                    "stages": stages_json(result.stages),
+                }
+            )
+        )
     else:
         print("\n".join(summary_lines(result.statement)))
+        print("\n".join(stage_lines(result.stages)))
         console.info(f"wrote {', '.join(paths.values())}")
     for note in result.warnings:
         console.warn(note)

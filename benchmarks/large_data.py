@@ -7,9 +7,14 @@ each peak RSS (resource.getrusage) is that case's own.
    peak RSS (goal ≤ 2 GB).
 2. The subset fit at N = 5000 against the full fit at N = 1000: θ and σ_f, the LML on all 5000
    rows at both θ, and the posteriors (error of μ against the true f on a 101² grid, σ̄).
-3. 20 000 rows (x, ẋ, u) of the paper plant certified end to end (noise_std "fit", the
-   default gp.fit_points 1000 and data.max_points 5000): stage times, peak RSS, what the
-   certificate records, and that it verifies (signature, rows digest, μ/σ from the certificate).
+3. 1000 and 20 000 rows (x, ẋ, u) of the paper plant certified end to end on the box domain
+   (noise_std "fit", the default gp.fit_points 1000 and data.max_points 5000, 20 000
+   realizations on 41², RunOptions(n_jobs=1)): per-stage wall and CPU times, processes and
+   threads side by side, and issue 26's goals: at 1000 rows the stages other than the
+   Monte-Carlo within 3× its time; 20 000 rows within 5× the 1000-row run; peak RSS ≤ 2 GB;
+   the box bound's cost at 5000 kept points; what the certificate records, and that it
+   verifies (signature, rows digest, μ/σ from the certificate). ``--end-to-end-only`` runs
+   this section alone, ``--rows`` sets the large case's rows.
 4. The Monte-Carlo factor's covariance on a grid slice at N = 1000, 5000 and 20 000-reduced:
    the largest correlation and relative variance error of the float64 path and of the
    long-double low-rank path (``extended_low_rank``, used at large N) against a long-double
@@ -246,10 +251,16 @@ def fit_case(
 
 
 def certify_case(
-    N: int, realizations: int, restarts: int, check: dict, quick: dict[str, int] | None = None
+    N: int,
+    realizations: int,
+    restarts: int,
+    check: dict,
+    quick: dict[str, int] | None = None,
+    grid: int = 41,
 ) -> dict[str, Any]:
-    """N rows (x, ẋ, u) of the paper plant, noise learned, certified end to end (``quick``:
-    small fit_points / max_points and a 21² grid-domain run)."""
+    """N rows (x, ẋ, u) of the paper plant, noise learned, certified end to end on the box
+    domain, ``realizations`` on ``grid``² with RunOptions(n_jobs=1) (``quick``: small
+    fit_points / max_points and a 21² grid-domain run)."""
     from certify import attest, certificate
     from certify.keys import generate_private_key
     from certify.pipeline import RunOptions, certify
@@ -263,7 +274,7 @@ def certify_case(
         10,
         seed=0,
         gp={"restarts": restarts},
-        montecarlo={"realizations": realizations, "seed": 0},
+        montecarlo={"realizations": realizations, "seed": 0, "grid": [grid, grid]},
         validation={"starts": 4},
     )
     spec["data"] = {"x": x.tolist(), "xdot": xdot.tolist(), "u": u.tolist()}
@@ -287,14 +298,21 @@ def certify_case(
         np.array_equal(a, b) for a, b in zip(rebuilt.mean_std(Z), r.model.mean_std(Z), strict=True)
     )
     gp = pred["gp"]
+    box = [] if r.box is None else r.box.outputs
     return {
+        "rows": N,
         "total": total,
         "times": dict(r.timings),
+        "stages": [(s.stage, s.seconds, s.cpu_seconds, s.processes, s.threads) for s in r.stages],
+        "box": [(b.nodes, b.seconds, b.precision, dict(b.faces[0].precision)) for b in box],
         "rss": rss,
         "data_points": gp["data_points"],
         "model_points": gp["model_points"],
-        "fit_subset": gp["fit_subset"]["points"],
-        "reduction": {k: gp["reduction"][k] for k in ("rule", "points", "max_residual_variance")},
+        "fit_subset": (gp.get("fit_subset") or {}).get("points"),
+        "reduction": {
+            k: (gp.get("reduction") or {}).get(k)
+            for k in ("rule", "points", "max_residual_variance")
+        },
         "noise": [(d["noise_std"], d["noise_std_interval"]) for d in gp["dimensions"]],
         "factors": [
             (f["precision"], f.get("prior_rank"), f["rank"], f["tolerance"])
@@ -303,7 +321,7 @@ def certify_case(
         "interval": pred["probabilistic_bound"]["interval"],
         "validation_ok": pred["validation"]["ok"],
         "verifies": same,
-        "precision": precision_check(r.model, check["slice"], 0),
+        "precision": precision_check(r.model, check["slice"], 0) if check["slice"] else [],
     }
 
 
@@ -329,22 +347,101 @@ def show_fit(label: str, c: dict[str, Any]) -> tuple[float, float]:
     return total, total_cpu
 
 
+def show_stages(cases: list[dict[str, Any]]) -> None:
+    """Per-stage wall (CPU) seconds and processes x threads of the cases, side by side."""
+    names = list(dict.fromkeys(st[0] for c in cases for st in c["stages"]))
+    print("   " + f"{'stage':<11}" + "".join(f"{str(c['rows']) + ' rows':>34}" for c in cases))
+    for name in names:
+        cells = []
+        for c in cases:
+            row = next((st for st in c["stages"] if st[0] == name), None)
+            cells.append(
+                "-" if row is None else f"{row[1]:.1f} s ({row[2]:.1f} s CPU) {row[3]}x{row[4]}"
+            )
+        print("   " + f"{name:<11}" + "".join(f"{cell:>34}" for cell in cells))
+
+
+def end_to_end(
+    args: argparse.Namespace, small: int, e2e: int, check: dict[str, int]
+) -> dict[str, Any]:
+    """Section 3: the small and the large end-to-end case and the issue-26 goals, side by side."""
+    R = 300 if args.quick else args.realizations
+    grid = 21 if args.quick else 41
+    print(
+        f"3. end to end, rows (x, xdot, u), noise_std 'fit', box domain, {R} realizations on "
+        f"{grid}^2, RunOptions(n_jobs=1)"
+    )
+    s = in_process(certify_case, small, R, 0 if args.quick else 1, check, None, grid)
+    quick = {"fit_points": 100, "max_points": 300} if args.quick else None
+    c = in_process(certify_case, e2e, R, 0 if args.quick else 1, check, quick, grid)
+    show_stages([s, c])
+    mc_s = s["times"].get("montecarlo", 0.0)
+    rest = s["total"] - mc_s
+    print(
+        f"   goal: at {small} rows the stages other than the Monte-Carlo {rest:.1f} s against "
+        f"3 x Monte-Carlo {3 * mc_s:.1f} s: {'met' if rest <= 3 * mc_s else 'missed'}"
+    )
+    print(
+        f"   goal: {e2e} rows end to end {c['total']:.1f} s against 5 x the {small}-row "
+        f"{5 * s['total']:.1f} s: {'met' if c['total'] <= 5 * s['total'] else 'missed'}"
+        + ("" if not args.quick else " (quick: a grid-domain run, not the goal's case)")
+    )
+    rss = max(s["rss"], c["rss"])
+    print(f"   goal: peak RSS {rss:.0f} MB (<= 2048): {'met' if rss <= 2048 else 'missed'}")
+    box = c["times"].get("box_bound")
+    for label, case in (("small", s), ("large", c)):
+        for i, (nodes, secs, prec, counts) in enumerate(case["box"]):
+            print(
+                f"   box bound, {label} case ({case['model_points']} kept points), output {i}: "
+                f"{nodes} nodes, {secs:.1f} s, precision {prec} (interior {counts})"
+            )
+    if box is not None:
+        print(
+            f"   box bound at {c['model_points']} kept points: {box:.1f} s against 5 x the "
+            f"{small}-row end to end {5 * s['total']:.1f} s: "
+            f"{'met' if box <= 5 * s['total'] else 'missed'}"
+        )
+    print(
+        f"   data_points {c['data_points']}, fit subset {c['fit_subset']}, model_points "
+        f"{c['model_points']}, reduction {c['reduction']}"
+    )
+    for i, (sd, ci) in enumerate(c["noise"]):
+        print(
+            f"   output {i}: learned noise_std {sd:.5f} (95% Laplace [{ci[0]:.5f}, "
+            f"{ci[1]:.5f}]; true 0.01)"
+        )
+    print(f"   factors (precision, prior rank, rank, tolerance): {c['factors']}")
+    for case in (s, c):
+        print(
+            f"   {case['rows']} rows: interval {case['interval']}, validation ok "
+            f"{case['validation_ok']}, verifies from the certificate alone {case['verifies']}"
+        )
+    return c
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="100 / 400 / 600 rows, seconds")
     ap.add_argument("--restarts", type=int, default=4, help="L-BFGS-B restarts of case 1")
     ap.add_argument("--no-flint", action="store_true", help="skip the 128-bit reference")
     ap.add_argument("--skip-end-to-end", action="store_true")
+    ap.add_argument("--end-to-end-only", action="store_true", help="only section 3")
+    ap.add_argument("--rows", type=int, help="rows of the large end-to-end case (20 000)")
+    ap.add_argument("--realizations", type=int, default=20_000, help="of both end-to-end cases")
     args = ap.parse_args(argv)
     small, large, e2e, fit_points = (
         (100, 400, 600, 100) if args.quick else (1000, 5000, 20_000, 1000)
     )
+    e2e = args.rows or e2e
     restarts = 0 if args.quick else args.restarts
     check = {
         "slice": 12 if args.quick else 24,
         "flint": 0 if args.no_flint else (4 if args.quick else 6),
     }
 
+    if args.end_to_end_only:
+        end_to_end(args, small, e2e, check | {"slice": 0})
+        return 0
     print(f"1. fit, sigma_bar and posterior, n = 2, {restarts} restarts per output")
     a = in_process(fit_case, large, small, small, restarts, None, check)
     b = in_process(fit_case, large, large, fit_points, restarts, a["theta"], check | {"flint": 0})
@@ -380,30 +477,7 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     if not args.skip_end_to_end:
-        print(f"3. {e2e} rows (x, xdot, u) certified end to end, noise_std 'fit'")
-        quick = {"fit_points": 100, "max_points": 300} if args.quick else None
-        c = in_process(
-            certify_case, e2e, 300 if args.quick else 5000, 0 if args.quick else 1, check, quick
-        )
-        cells = ", ".join(f"{k} {v:.1f}" for k, v in c["times"].items())
-        print(
-            f"   accepted and certified: total {c['total']:.1f} s ({cells} s); "
-            f"peak RSS {c['rss']:.0f} MB (goal <= 2048)"
-        )
-        print(
-            f"   data_points {c['data_points']}, fit subset {c['fit_subset']}, model_points "
-            f"{c['model_points']}, reduction {c['reduction']}"
-        )
-        for i, (s, ci) in enumerate(c["noise"]):
-            print(
-                f"   output {i}: learned noise_std {s:.5f} (95% Laplace [{ci[0]:.5f}, "
-                f"{ci[1]:.5f}]; true 0.01)"
-            )
-        print(f"   factors (precision, prior rank, rank, tolerance): {c['factors']}")
-        print(
-            f"   interval {c['interval']}, validation ok {c['validation_ok']}, "
-            f"verifies from the certificate alone {c['verifies']}"
-        )
+        c = end_to_end(args, small, e2e, check)
     print(
         "4. Monte-Carlo covariance on a grid slice: max correlation error / max relative "
         "variance error"

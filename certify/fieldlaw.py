@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -41,7 +42,7 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from certify.gp import GPPosterior
-from certify.splitdot import ld_matmul
+from certify.splitdot import SplitMatrix, ld_matmul
 
 Array = NDArray[np.float64]
 LD = np.longdouble
@@ -126,6 +127,39 @@ def kernel_derivatives(
     return out
 
 
+def _gram_rows(post: GPPosterior) -> Callable[[slice], NDArray[np.longdouble]]:
+    """Rows of K_y = K + (σ_f² + jitter) I in long double, a block at a time."""
+    l = np.asarray(post.hyper.lengthscales, dtype=LD)
+    Xl = np.asarray(post.X, dtype=LD) / l
+    s2 = LD(post.hyper.signal_std) ** 2
+    nugget = LD(post.noise_std**2 + post.jitter)
+
+    def rows(sl: slice) -> NDArray[np.longdouble]:
+        D = Xl[sl, None, :] - Xl[None, :, :]
+        out = s2 * np.exp(-0.5 * np.sum(D * D, axis=-1))
+        idx = np.arange(len(Xl))[sl]
+        out[np.arange(len(idx)), idx] += nugget
+        return out
+
+    return rows
+
+
+#: The split K_y of the last posterior (one entry, N² · 16 bytes, freed with its posterior),
+#: so the blocks of every face of one output split it once, not once per block of nodes.
+_GRAM: list[tuple[weakref.ref[GPPosterior], SplitMatrix]] = []
+
+
+def split_gram(post: GPPosterior) -> SplitMatrix:
+    """K_y of ``post`` in long double, split for exact products (certify.splitdot); cached."""
+    if _GRAM and _GRAM[0][0]() is post:
+        return _GRAM[0][1]
+    _GRAM.clear()
+    N = len(post.X)
+    split = SplitMatrix.from_rows(_gram_rows(post), N, N)
+    _GRAM.append((weakref.ref(post, lambda _: _GRAM.clear()), split))  # freed with post
+    return split
+
+
 class _Solver:
     """``K_y⁻¹ B`` in long double: the float64 Cholesky factor plus iterative refinement."""
 
@@ -133,14 +167,7 @@ class _Solver:
         self.post, self.extended = post, extended
         self.X = np.asarray(post.X, dtype=LD)
         if extended:
-            l = np.asarray(post.hyper.lengthscales, dtype=LD)
-            Xl = self.X / l
-            D = Xl[:, None, :] - Xl[None, :, :]
-            s2 = LD(post.hyper.signal_std) ** 2
-            N = len(Xl)
-            self.Ky = s2 * np.exp(-0.5 * np.sum(D * D, axis=-1)) + LD(
-                post.noise_std**2 + post.jitter
-            ) * np.eye(N, dtype=LD)
+            self.Ky = split_gram(post)
 
     def solve(
         self, B: NDArray[np.longdouble], check: Callable[[], None] | None = None

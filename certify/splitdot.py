@@ -24,11 +24,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["SLICES", "ld_matmul", "slice_bits"]
+__all__ = ["SLICES", "SplitMatrix", "ld_matmul", "slice_bits"]
 
 LD = np.longdouble
 #: Slices per operand (3 slices of ≥ 20 bits cover float64's 53 and most of long double's 64).
@@ -62,34 +63,78 @@ def _split(r: np.ndarray, beta: int, count: int) -> tuple[list[NDArray[np.float6
     return out, r
 
 
+@dataclass(frozen=True, eq=False)
+class SplitMatrix:
+    """A long-double matrix cut once into its slices, for many products (module docstring).
+
+    The slices are stored exactly in float32 (each entry is an integer of at most β + 1 ≤ 24
+    bits times 2^(−iβ) ≥ 2^−126), the remainder (≤ 2^(−Sβ) of the row scale) rounded to
+    float32 (a relative 2^−24 of a term already below 2^−60): N² · 4 (S + 1) bytes, the size of
+    the long-double matrix itself for S = 3.
+    """
+
+    slices: tuple[NDArray[np.float32], ...]
+    rest: NDArray[np.float32]
+    scale: NDArray[np.float64]  # (M, 1): the row scales e_r
+    beta: int
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(self.rest.shape[0]), int(self.rest.shape[1]))
+
+    @classmethod
+    def of(cls, A: NDArray[np.longdouble]) -> SplitMatrix:
+        """Split A in row blocks (long-double temporaries of ROW_BLOCK rows only)."""
+        return cls.from_rows(lambda rows: A[rows], *A.shape)
+
+    @classmethod
+    def from_rows(
+        cls, rows_of: Callable[[slice], NDArray[np.longdouble]], M: int, N: int
+    ) -> SplitMatrix:
+        """Split the (M, N) matrix whose rows ``rows_of(slice)`` returns, ROW_BLOCK at a time
+        (the whole long-double matrix never exists)."""
+        beta = slice_bits(N)
+        slices = [np.empty((M, N), dtype=np.float32) for _ in range(SLICES)]
+        rest = np.empty((M, N), dtype=np.float32)
+        scale = np.empty((M, 1))
+        for a in range(0, M, ROW_BLOCK):
+            blk = np.asarray(rows_of(slice(a, a + ROW_BLOCK)), dtype=LD)
+            ea = _scale(blk, axis=1)
+            parts, r = _split(blk / ea, beta, SLICES)
+            for out, part in zip(slices, parts, strict=True):
+                out[a : a + ROW_BLOCK] = part  # exact: at most β + 1 bits
+            rest[a : a + ROW_BLOCK] = r
+            scale[a : a + ROW_BLOCK] = ea
+        return cls(tuple(slices), rest, scale, beta)
+
+
 def ld_matmul(
-    A: NDArray[np.longdouble], x: NDArray[np.float64], check: Callable[[], None] | None = None
+    A: NDArray[np.longdouble] | SplitMatrix,
+    x: NDArray[np.float64],
+    check: Callable[[], None] | None = None,
 ) -> NDArray[np.longdouble]:
-    """``A @ x`` (A long double (M, N), x float64 (N, R)) to long-double accuracy (module
-    docstring), in row blocks of A with ``check()`` before each."""
-    M, N = A.shape
-    beta = slice_bits(N)
+    """``A @ x`` (A long double (M, N) or its :class:`SplitMatrix`, x float64 (N, R)) to
+    long-double accuracy (module docstring), in row blocks of A with ``check()`` before each."""
+    S = A if isinstance(A, SplitMatrix) else SplitMatrix.of(A)
+    M = S.shape[0]
     x = np.asarray(x, dtype=np.float64)
     ex = _scale(x, axis=0)  # (1, R)
-    xs, rx = _split(x / ex, beta, SLICES)  # exact: a power-of-two scaling
+    xn = x / ex  # exact: a power-of-two scaling
+    xs, rx = _split(xn, S.beta, SLICES)
     rx64 = np.asarray(rx, dtype=np.float64)
     has_rx = bool(np.any(rx64))
+    # smallest terms first: the long-double sum of the exact slice products
+    terms = sorted(((i, j) for i in range(SLICES) for j in range(SLICES)), key=lambda p: -sum(p))
     out = np.empty((M, x.shape[1]), dtype=LD)
     for a in range(0, M, ROW_BLOCK):
         if check is not None:
             check()
-        blk = np.asarray(A[a : a + ROW_BLOCK], dtype=LD)
-        ea = _scale(blk, axis=1)  # (b, 1)
-        As, ra = _split(blk / ea, beta, SLICES)
-        # smallest terms first: the long-double sum of the exact slice products
-        acc = np.zeros((len(blk), x.shape[1]), dtype=LD)
-        terms = sorted(
-            ((i, j) for i in range(SLICES) for j in range(SLICES)), key=lambda p: -(p[0] + p[1])
-        )
-        acc += np.asarray(ra, dtype=np.float64) @ (x / ex)  # remainder of A (tiny)
-        if has_rx:
-            acc += (blk / ea).astype(np.float64) @ rx64  # remainder of x (tiny)
+        rows = slice(a, a + ROW_BLOCK)
+        As = [np.asarray(sl[rows], dtype=np.float64) for sl in S.slices]
+        acc = np.asarray(np.asarray(S.rest[rows], dtype=np.float64) @ xn, dtype=LD)
+        if has_rx:  # remainder of x (tiny) against A to float64 accuracy
+            acc += sum(As[1:], As[0]) @ rx64
         for i, j in terms:
             acc += As[i] @ xs[j]
-        out[a : a + ROW_BLOCK] = acc * ea.astype(LD) * ex.astype(LD)
+        out[rows] = acc * S.scale[rows].astype(LD) * ex.astype(LD)
     return out

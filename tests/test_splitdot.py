@@ -64,6 +64,7 @@ def test_slices_multiply_exactly_so_blocking_and_threads_change_no_bit() -> None
     finally:
         splitdot.ROW_BLOCK = old
     assert np.array_equal(one, two) and np.array_equal(one, small)
+    assert np.array_equal(one, splitdot.ld_matmul(splitdot.SplitMatrix.of(A), x))
 
 
 def test_slice_bits_keep_n_term_sums_below_2_to_53() -> None:
@@ -83,6 +84,21 @@ def test_field_law_matches_the_long_double_loop(monkeypatch: pytest.MonkeyPatch)
     model, _ = condition_outputs(X, y, reps)
     P = np.concatenate([X[:20] + 1e-3, rng.uniform(-5, 5, (20, 2))])
     new = fieldlaw.normalized_law(model.outputs[0], P, "extended").SG
+    monkeypatch.setattr(fieldlaw, "split_gram", lambda p: fieldlaw._gram_rows(p)(slice(None)))
     monkeypatch.setattr(fieldlaw, "ld_matmul", lambda A, x, check=None: np.dot(A, x.astype(LD)))
     old = fieldlaw.normalized_law(model.outputs[0], P, "extended").SG
     assert np.max(np.abs(new - old)) <= 1e-9 * np.max(np.abs(old))
+
+
+def test_gram_rows_equal_the_dense_long_double_gram() -> None:
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-5, 5, (50, 2))
+    reps = [FitReport(Hyperparameters(2.0, (1.0, 3.0)), 0.0, 0, (), False, noise_std=0.1)]
+    post = condition_outputs(X, X[:, :1], reps)[0].outputs[0]
+    Xl = np.asarray(X, dtype=LD) / np.asarray([1.0, 3.0], dtype=LD)
+    D = Xl[:, None, :] - Xl[None, :, :]
+    dense = LD(4) * np.exp(-0.5 * np.sum(D * D, axis=-1))
+    dense += LD(post.noise_std**2 + post.jitter) * np.eye(50, dtype=LD)
+    rows = fieldlaw._gram_rows(post)
+    assert np.array_equal(np.concatenate([rows(slice(a, a + 7)) for a in range(0, 50, 7)]), dense)
+    assert fieldlaw.split_gram(post) is fieldlaw.split_gram(post)

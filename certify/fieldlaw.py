@@ -53,10 +53,14 @@ BLOCK = 1024
 #: large N (2²² values = 64 MiB; the blocks only change scheduling, never a value).
 BLOCK_VALUES = 2**22
 #: Extended precision while P·m·N² (multiply-adds of the long-double-accurate residual) stays
-#: below this. The residual is formed by exact float64 GEMMs (certify.splitdot), measured 4×
-#: faster than numpy's long-double loop at N = 1000 (benchmarks/large_data.py), so the limit is
-#: 4× the earlier 4e10: a block of NODE_BLOCK = 1024 nodes at N = 5000 (n = 2) stays extended
-#: instead of a float64 pass whose rounding bound then sends nearly every node to a rescue.
+#: below this. The residual is formed by exact float64 GEMMs (certify.splitdot): the product is
+#: 4× faster than numpy's long-double loop (1000 × 1000 × 4096: 10.6 → 2.6 s CPU), a node of
+#: the box bound 2.5× at N = 1000 (14.2 → 5.7 ms CPU) and 6× at N = 5000 (600 → 96 ms), so the
+#: limit is 4× the earlier 4e10. Decision: a block of NODE_BLOCK = 1024 nodes at N = 5000
+#: (n = 2) stays extended, because float64 is not enough there: at N = 1000 with σ_f/s = 3e-3
+#: the float64 rounding bound of σ² exceeded FLOAT64_ROUNDING_MAX at all of 1024 random nodes
+#: (median 2e-6), and the paper plant's fitted σ_f/s ≈ 5e-5 is smaller still (the data points'
+#: bounds reach 4e-2), so a float64 pass would only add its cost before the rescue.
 EXTENDED_WORK_LIMIT = 1.6e11
 
 

@@ -17,7 +17,9 @@ at y = x, which for the SE-ARD kernel k = s² ∏_j exp(−r_j²/(2 l_j²)), r =
 so kernel derivatives up to fourth order enter (second order in each argument). The data term
 ``D_aᵀ K_y⁻¹ D_b`` cancels the prior term s² down to a posterior variance up to 10¹⁰ times
 smaller, so it is formed in 80-bit extended precision (like the Monte-Carlo factor, see
-``certify.montecarlo``) with one step of iterative refinement of the solve.
+``certify.montecarlo``) with one step of iterative refinement of the solve, whose residual
+``D − K_y x`` is computed to long-double accuracy by exact float64 GEMMs
+(``certify.splitdot``) instead of numpy's long-double loop.
 
 G = A(x) J with the chain rule of g = h/σ (σ_j, σ_jk from v = σ² = C(x, x)):
     g_j  = h_j/σ − h σ_j/σ²,
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -38,8 +41,8 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from certify.arrays import polled_dot
 from certify.gp import GPPosterior
+from certify.splitdot import SplitMatrix, ld_matmul
 
 Array = NDArray[np.float64]
 LD = np.longdouble
@@ -49,8 +52,16 @@ BLOCK = 1024
 #: ... and at most this many long doubles per (block, m, N) array, so memory stays bounded at
 #: large N (2²² values = 64 MiB; the blocks only change scheduling, never a value).
 BLOCK_VALUES = 2**22
-#: Extended precision while P·m·N² (long-double multiply-adds) stays below this.
-EXTENDED_WORK_LIMIT = 4e10
+#: Extended precision while P·m·N² (multiply-adds of the long-double-accurate residual) stays
+#: below this. The residual is formed by exact float64 GEMMs (certify.splitdot): the product is
+#: 4× faster than numpy's long-double loop (1000 × 1000 × 4096: 10.6 → 2.6 s CPU), a node of
+#: the box bound 2.5× at N = 1000 (14.2 → 5.7 ms CPU) and 6× at N = 5000 (600 → 96 ms), so the
+#: limit is 4× the earlier 4e10. Decision: a block of NODE_BLOCK = 1024 nodes at N = 5000
+#: (n = 2) stays extended, because float64 is not enough there: at N = 1000 with σ_f/s = 3e-3
+#: the float64 rounding bound of σ² exceeded FLOAT64_ROUNDING_MAX at all of 1024 random nodes
+#: (median 2e-6), and the paper plant's fitted σ_f/s ≈ 5e-5 is smaller still (the data points'
+#: bounds reach 4e-2), so a float64 pass would only add its cost before the rescue.
+EXTENDED_WORK_LIMIT = 1.6e11
 
 
 def orders(n: int) -> list[tuple[int, ...]]:
@@ -120,6 +131,39 @@ def kernel_derivatives(
     return out
 
 
+def _gram_rows(post: GPPosterior) -> Callable[[slice], NDArray[np.longdouble]]:
+    """Rows of K_y = K + (σ_f² + jitter) I in long double, a block at a time."""
+    l = np.asarray(post.hyper.lengthscales, dtype=LD)
+    Xl = np.asarray(post.X, dtype=LD) / l
+    s2 = LD(post.hyper.signal_std) ** 2
+    nugget = LD(post.noise_std**2 + post.jitter)
+
+    def rows(sl: slice) -> NDArray[np.longdouble]:
+        D = Xl[sl, None, :] - Xl[None, :, :]
+        out = s2 * np.exp(-0.5 * np.sum(D * D, axis=-1))
+        idx = np.arange(len(Xl))[sl]
+        out[np.arange(len(idx)), idx] += nugget
+        return out
+
+    return rows
+
+
+#: The split K_y of the last posterior (one entry, N² · 16 bytes, freed with its posterior),
+#: so the blocks of every face of one output split it once, not once per block of nodes.
+_GRAM: list[tuple[weakref.ref[GPPosterior], SplitMatrix]] = []
+
+
+def split_gram(post: GPPosterior) -> SplitMatrix:
+    """K_y of ``post`` in long double, split for exact products (certify.splitdot); cached."""
+    if _GRAM and _GRAM[0][0]() is post:
+        return _GRAM[0][1]
+    _GRAM.clear()
+    N = len(post.X)
+    split = SplitMatrix.from_rows(_gram_rows(post), N, N)
+    _GRAM.append((weakref.ref(post, lambda _: _GRAM.clear()), split))  # freed with post
+    return split
+
+
 class _Solver:
     """``K_y⁻¹ B`` in long double: the float64 Cholesky factor plus iterative refinement."""
 
@@ -127,21 +171,16 @@ class _Solver:
         self.post, self.extended = post, extended
         self.X = np.asarray(post.X, dtype=LD)
         if extended:
-            l = np.asarray(post.hyper.lengthscales, dtype=LD)
-            Xl = self.X / l
-            D = Xl[:, None, :] - Xl[None, :, :]
-            s2 = LD(post.hyper.signal_std) ** 2
-            N = len(Xl)
-            self.Ky = s2 * np.exp(-0.5 * np.sum(D * D, axis=-1)) + LD(
-                post.noise_std**2 + post.jitter
-            ) * np.eye(N, dtype=LD)
+            self.Ky = split_gram(post)
 
     def solve(
         self, B: NDArray[np.longdouble], check: Callable[[], None] | None = None
     ) -> NDArray[np.longdouble]:
-        x = scipy.linalg.cho_solve((self.post.L, True), B.astype(np.float64)).astype(LD)
+        x64 = scipy.linalg.cho_solve((self.post.L, True), B.astype(np.float64))
+        x = x64.astype(LD)
         if self.extended:
-            r = B - polled_dot(self.Ky, x, check)  # the long-double product: seconds
+            # the residual to long-double accuracy from exact float64 GEMMs (certify.splitdot)
+            r = B - ld_matmul(self.Ky, x64, check)
             x = x + scipy.linalg.cho_solve((self.post.L, True), r.astype(np.float64))
         return x
 

@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parent.parent
 #: library), below the CLI.
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"errors", "arrays", "stats", "gaussian"}),
-    frozenset({"userfiles", "jsonio", "stack"}),
+    frozenset({"userfiles", "jsonio", "stack", "splitdot", "runstats", "xrule"}),
     frozenset(
         {
             "canonical",

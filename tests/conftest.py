@@ -8,6 +8,26 @@ import pytest
 from certify.systems import paper_f
 
 
+@pytest.fixture(autouse=True)
+def _thread_environment_restored():
+    """The thread and kernel variables (certify.stack.THREAD_ENV) are as before every test.
+
+    Starting a Dask cluster sets MKL_NUM_THREADS=1 and the like in this process's environment
+    (distributed's pre-spawn environment), and a certificate records those variables as part of
+    its numerical stack: a later test comparing stacks saw a "different" one."""
+    import os
+
+    from certify.stack import THREAD_ENV
+
+    saved = {k: os.environ.get(k) for k in THREAD_ENV}
+    yield
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
 @pytest.fixture(scope="session")
 def paper_data() -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(7)

@@ -8,24 +8,40 @@ import pytest
 from certify.systems import paper_f
 
 
-@pytest.fixture(autouse=True)
-def _thread_environment_restored():
-    """The thread and kernel variables (certify.stack.THREAD_ENV) are as before every test.
-
-    Starting a Dask cluster sets MKL_NUM_THREADS=1 and the like in this process's environment
-    (distributed's pre-spawn environment), and a certificate records those variables as part of
-    its numerical stack: a later test comparing stacks saw a "different" one."""
+def _thread_environment() -> dict[str, str | None]:
     import os
 
     from certify.stack import THREAD_ENV
 
-    saved = {k: os.environ.get(k) for k in THREAD_ENV}
-    yield
-    for k, v in saved.items():
+    return {k: os.environ.get(k) for k in THREAD_ENV}
+
+
+#: The thread and kernel variables as the session found them, before any test module (or what
+#: it imports) ran.
+_THREAD_ENV_AT_START = _thread_environment()
+
+
+def _set_thread_environment(values: dict[str, str | None]) -> None:
+    import os
+
+    for k, v in values.items():
         if v is None:
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
+
+
+@pytest.fixture(autouse=True)
+def _thread_environment_restored():
+    """Every test starts and ends with the thread and kernel variables (certify.stack.THREAD_ENV)
+    the session started with.
+
+    Importing or starting Dask sets MKL_NUM_THREADS=1 and the like in this process's environment
+    (distributed's pre-spawn environment), and a certificate records those variables as part of
+    its numerical stack: a later test comparing stacks saw a "different" one."""
+    _set_thread_environment(_THREAD_ENV_AT_START)
+    yield
+    _set_thread_environment(_THREAD_ENV_AT_START)
 
 
 @pytest.fixture(scope="session")

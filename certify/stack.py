@@ -219,10 +219,26 @@ def collect() -> NumericalStack:
 IDENTITY_FIELDS = ("python", "implementation", "numpy", "scipy", "blas", "threads", "cpu", "lock")
 
 
+def _computing(field: str, value: Any) -> Any:
+    """The part of a ``software`` field that computes the numbers: the BLAS libraries and their
+    threads, not an OpenMP runtime some other package (scikit-learn, say) loaded into the same
+    process, which certify never calls."""
+    if field == "blas" and isinstance(value, list):
+        return [b for b in value if not isinstance(b, Mapping) or b.get("user_api") == "blas"]
+    if field == "threads" and isinstance(value, Mapping):
+        return {k: v for k, v in value.items() if k != "openmp"}
+    return value
+
+
 def stack_differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> tuple[str, ...]:
-    """The fields of IDENTITY_FIELDS in which two ``software`` sections differ; a section
-    without them (a certificate older than these fields) differs in every one."""
-    return tuple(k for k in IDENTITY_FIELDS if k not in a or k not in b or a[k] != b[k])
+    """The fields of IDENTITY_FIELDS in which two ``software`` sections differ (for ``blas`` and
+    ``threads``, in their BLAS part); a section without them (a certificate older than these
+    fields) differs in every one."""
+    return tuple(
+        k
+        for k in IDENTITY_FIELDS
+        if k not in a or k not in b or _computing(k, a[k]) != _computing(k, b[k])
+    )
 
 
 def summary(software: Mapping[str, Any]) -> str:

@@ -621,11 +621,11 @@ def _evaluate(
             check()
         sl = slice(a * per, (a + step) * per)
         law = _law(post, x[sl], precision, check)
-        used = "extended" if law.precision == "mixed" else law.precision
-        counts[used] = counts.get(used, 0) + len(x[sl])
-        if law.precision == "mixed":
-            counts["float64"] = counts.get("float64", 0) + int(np.sum(law.rounding > 0))
-            counts["extended"] -= int(np.sum(law.rounding > 0))
+        # a float64 node carries its rounding bound (> 0); an extended one, rescued or not, 0
+        n64 = int(np.sum(law.rounding > 0))
+        for kind, count in (("float64", n64), ("extended", len(x[sl]) - n64)):
+            if count:
+                counts[kind] = counts.get(kind, 0) + count
         worst = max(worst, float(np.max(law.rounding, initial=0.0)))
         sl_law = stratum_law(law.SG, st, n)
         wp = w[sl] * sl_law.density

@@ -12,7 +12,7 @@ coordinates, each with a tensor Gauss–Legendre rule. The mesh starts uniform a
   u_gap the cell's distance to x_p in those coordinates, for some anchor p: a geometric mesh
   with O(log(cell/w_p)) levels of a few cells around each data point, split only along the
   axes that need it (anisotropic widths do not refine the wide axes);
-- *a posteriori* (:func:`split`), where a cell's rule and the rule on its children disagree
+- *a posteriori* (in certify.kacrice), where a cell's rule and the rule on its children disagree
   most (certify.kacrice decides which).
 
 Pure geometry: nothing here evaluates the integrand.
@@ -92,13 +92,6 @@ def children(cells: Cells) -> Cells:
     half = np.repeat(0.5 * cells.half, 2**k, axis=0)
     center = (cells.center[:, None, :] + 0.5 * cells.half[:, None, :] * s[None]).reshape(-1, k)
     return Cells(center, half)
-
-
-def split(cells: Cells, mask: NDArray[np.bool_]) -> Cells:
-    """The cells with ``mask`` replaced by their children (kept first, then the children)."""
-    keep = Cells(cells.center[~mask], cells.half[~mask])
-    kids = children(Cells(cells.center[mask], cells.half[mask]))
-    return Cells(np.concatenate([keep.center, kids.center]), np.concatenate([keep.half, kids.half]))
 
 
 def nodes(

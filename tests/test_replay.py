@@ -20,6 +20,7 @@ from typing import Any
 import jsonschema
 import numpy as np
 import pytest
+from specs import small_paper_spec
 
 from certify import attest, stack
 from certify.certificate import SCHEMA_PATH
@@ -34,22 +35,9 @@ from certify.replay import (
     float64_rtol,
     replay,
 )
-from certify.systems import get_system
 
 EXE = shutil.which("certify", path=str(Path(sys.executable).parent)) or "certify"
 X86 = platform.machine() in ("x86_64", "AMD64")
-
-
-def small_spec() -> dict[str, Any]:
-    """The paper's case study on 30 points, 2000 realizations on a 21×21 grid (≈ 5 s)."""
-    return get_system("paper").spec(
-        N=30,
-        seed=11,
-        gp={"restarts": 1},
-        bound={"beta": [3.5, 3.5]},
-        montecarlo={"realizations": 2000, "grid": [21, 21], "seed": 0},
-        validation={"starts": 0},
-    )
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +46,7 @@ def signed(tmp_path_factory) -> dict[str, Any]:
     d = tmp_path_factory.mktemp("replay")
     key = generate_private_key()
     write_keypair(d / "key.pem", key)
-    spec = small_spec()
+    spec = small_paper_spec()
     (d / "spec.json").write_text(json.dumps(spec))
     result = certify(spec, signer=key)
     assert result.envelope is not None
@@ -336,7 +324,7 @@ def test_rest_replay_against_a_running_service(tmp_path) -> None:
         h = {"Authorization": f"Bearer {submit}"}
         r = httpx.post(
             f"{svc.url}/certify",
-            json=small_spec(),
+            json=small_paper_spec(),
             headers={**h, "Prefer": "wait=120"},
             timeout=150,
         )
@@ -349,7 +337,7 @@ def test_rest_replay_against_a_running_service(tmp_path) -> None:
         with Client(svc.url, token=submit) as client:  # the SDK: POST .../replay, no body
             doc = client.replay(cert_id)
         assert doc["reproduced"] and doc["failed"] == 0, doc["rows"]
-        assert doc["spec_digest"] == attest.spec_digest(small_spec())
+        assert doc["spec_digest"] == attest.spec_digest(small_paper_spec())
         original, replayed = doc["stacks"]["original"], doc["stacks"]["replay"]
         assert original["numpy"] == replayed["numpy"] == np.__version__
         assert original["blas"] and replayed["blas"]
@@ -359,7 +347,7 @@ def test_rest_replay_against_a_running_service(tmp_path) -> None:
         r = httpx.post(url, params={"all": "true"}, headers=h, timeout=150)
         assert r.status_code == 200 and len(r.json()["rows"]) == r.json()["compared"] > 200
 
-        tampered = small_spec()
+        tampered = small_paper_spec()
         tampered["data"]["y"][5][1] += 0.5
         r = httpx.post(url, json={"spec": tampered}, headers=h, timeout=30)
         assert r.status_code == 422, r.text

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import pytest
 from browser import Browser
+from specs import small_paper_spec
 from system_deps import require_chromium
 
 from certify import attest
@@ -51,24 +52,13 @@ INJECT = '<script>window.__pwned = 1</script><img src=x onerror="window.__pwned 
 DESKTOP, PHONE = (1280, 900, False), (390, 844, True)
 
 
-def small_spec() -> dict:
-    return get_system("paper").spec(
-        N=30,
-        seed=11,
-        gp={"restarts": 1},
-        bound={"beta": [3.5, 3.5]},
-        montecarlo={"realizations": 2000, "grid": [21, 21], "seed": 0},
-        validation={"starts": 0},
-    )
-
-
 @pytest.fixture(scope="module")
 def made(tmp_path_factory) -> dict[str, Any]:
     """The certificate (envelope, statement, key files) and its report, made once."""
     d = tmp_path_factory.mktemp("report")
     key = generate_private_key()
     priv, pub = write_keypair(d / "signing.pem", key)
-    result = certify(small_spec(), signer=key)
+    result = certify(small_paper_spec(), signer=key)
     files = attest.write_certificate_files(d, result.statement, result.envelope)
     statement = result.statement
     keyid = attest.verify_envelope(result.envelope, [pub_key(pub)]).keyid
@@ -283,7 +273,7 @@ def test_the_box_statement_is_stated_with_its_grid_interval_and_allowances(made)
 
 
 def test_a_grid_certificate_keeps_the_grid_caveat(made) -> None:
-    spec = small_spec()
+    spec = small_paper_spec()
     spec["montecarlo"]["domain"] = "grid"
     statement = certify(spec).statement
     pb = statement["predicate"]["probabilistic_bound"]
@@ -486,7 +476,7 @@ def test_cli_report_verdicts_and_exit_codes(made, tmp_path, capsys) -> None:
 
 def test_cli_run_report_writes_a_verified_page_and_report_says_unverified(made, tmp_path) -> None:
     spec = tmp_path / "spec.json"
-    spec.write_text(json.dumps(small_spec()))
+    spec.write_text(json.dumps(small_paper_spec()))
     r = cli("run", str(spec), "--key", str(made["priv"]), "--out", str(tmp_path / "out"),
             "--report", "--json")  # fmt: skip
     assert r.returncode == 0, r.stderr

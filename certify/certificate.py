@@ -14,6 +14,7 @@ a certificate alone.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -280,6 +281,15 @@ class KacRiceSection(Section):
         None,
         exclude_if=_absent_if_none,
         description="the narrowest σ-dip width 1/sd(∂_j g(x_p)) over those data points",
+    )
+    low_rank: dict[str, float] | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="the posterior law from a low-rank prior (docs/box_bound.md §8): its rank, "
+        "the factor's largest residual variance (prior_residual, relative to s²), the data "
+        "residual against the noise (data_residual_over_noise), the float64 rounding level η "
+        "(rounding, an estimate), the largest node inflation ε (epsilon) and κ = (1 + η + ε)/"
+        "(1 − η); the bound is κ^{m/2} B(β/√κ)",
     )
 
 
@@ -848,6 +858,7 @@ def _kac_rice(k: ExceedanceSummary) -> KacRiceSection:
         mesh={kind: dict(v) for kind, v in k.mesh.items()} or None,
         anchors=k.anchors,
         narrowest_width=k.narrowest_width,
+        low_rank=None if k.low_rank is None else dataclasses.asdict(k.low_rank),
     )
 
 

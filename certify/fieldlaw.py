@@ -301,6 +301,8 @@ class NormalizedLaw:
     SG: Array
     precision: str
     rounding: Array
+    #: ε of each node of a low-rank law (``certify.weightspace``), None for an exact one
+    inflation: Array | None = None
 
 
 def normalized_law(

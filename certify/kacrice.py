@@ -32,6 +32,10 @@ Numerics, each only ever raising B (docs/box_bound.md §5):
 - precision: each node's posterior law is formed in long double, or in float64 with a
   first-order bound of σ²'s rounding error; a node whose bound exceeds FLOAT64_ROUNDING_MAX is
   recomputed in long double, or the bound is refused.
+- large N (``certify.weightspace``): where the prior's rank r on the box is ≤ a quarter of N,
+  the law comes from r Nyström features (work m·r² per node instead of m·N²) and B is
+  inflated to κ^{m/2} B(u/√κ), which covers the exact law (proved there, up to the float64
+  rounding level η named in ``rigour``).
 """
 
 from __future__ import annotations
@@ -49,10 +53,10 @@ from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_limits
 
 from certify import gaussian as gs
-from certify import xrule
+from certify import weightspace, xrule
 from certify.deadline import Poll, relay
 from certify.errors import ArgumentError, BoxBoundError, BoxBoundUnresolvedError
-from certify.fieldlaw import HAS_EXTENDED, NormalizedLaw, hessian_index, normalized_law
+from certify.fieldlaw import HAS_EXTENDED, NormalizedLaw, hessian_index, normalized_law, orders
 from certify.gp import GPModel, GPPosterior
 
 Array = NDArray[np.float64]
@@ -397,6 +401,7 @@ class FaceRule:
     rounds: int  # a-posteriori refinement rounds
     precision: dict[str, int]  # evaluations per precision of the posterior law
     max_float64_rounding: float  # largest first-order rounding bound of σ² (relative) kept
+    max_inflation: float = 0.0  # largest ε of a low-rank node (certify.weightspace)
 
 
 #: What each part of the box lower end is (the certificate's ``lower_bound.rigour``):
@@ -419,6 +424,17 @@ def rigour(n: int) -> dict[str, str]:
     return out
 
 
+def rigour_low_rank(n: int) -> dict[str, str]:
+    """:func:`rigour` of a bound whose law came from the low-rank prior: the sandwich and
+    its inflation are proved, the float64 rounding level η is an estimate."""
+    out = rigour(n)
+    out.pop("overall")
+    out["low_rank_inflation"] = "bound"
+    out["low_rank_rounding"] = "estimate"
+    out["overall"] = "estimate"
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class ExceedanceBound:
     """B(u) ≥ P(sup_X g > u) for one output, from values of Σ_F ∫ p h on a t-grid."""
@@ -437,14 +453,29 @@ class ExceedanceBound:
     faces: tuple[FaceRule, ...] = ()
     narrowest_width: float = math.inf  # the narrowest σ-dip width w_pj of a data point
     rigour: dict[str, str] = dataclasses.field(default_factory=dict)
+    #: the low-rank law's largest node ε (0: every node exact) and its prior (or None)
+    inflation: float = 0.0
+    low_rank: weightspace.LowRankSummary | None = None
+
+    def kappa(self) -> float:
+        """κ of certify.weightspace (1 when every node's law is exact)."""
+        return weightspace.inflation_factor(self.inflation) if self.inflation > 0 else 1.0
+
+    def _inflated(self, h: Array, u: float) -> float:
+        """κ^{m/2} ∫_{u/√κ} φ·h (certify.weightspace): exact h when κ = 1."""
+        kappa = self.kappa()
+        m = len(orders(len(self.cells)))
+        value = float(chord_integral(self.t, h, float(u) / math.sqrt(kappa), self.tail))
+        return value if kappa == 1.0 else kappa ** (m / 2) * value
 
     def exceedance(self, u: float) -> float:
-        """Upper bound of E[# local maxima of g above u on the strata] ≥ P(sup_X g > u)."""
-        return float(chord_integral(self.t, self.h + self.allowance, float(u), self.tail))
+        """Upper bound of E[# local maxima of g above u on the strata] ≥ P(sup_X g > u)
+        (with a low-rank law: of the field h/σ_low, whose sup bounds that of |h|/σ)."""
+        return self._inflated(self.h + self.allowance, u)
 
     def allowance_at(self, u: float) -> float:
         """The part of :meth:`exceedance` that is the quadrature allowance."""
-        return self.exceedance(u) - float(chord_integral(self.t, self.h, float(u), self.tail))
+        return self.exceedance(u) - self._inflated(self.h, u)
 
     def sup_abs_exceedance(self, u: float) -> float:
         """Upper bound of P(sup_X |g| > u): 2 B(u) by symmetry, capped at 1."""
@@ -491,6 +522,9 @@ class ExceedanceBound:
             anchors=max((f.anchors for f in self.faces), default=0),
             narrowest_width=self.narrowest_width if math.isfinite(self.narrowest_width) else None,
             rigour=dict(self.rigour),
+            low_rank=None
+            if self.low_rank is None
+            else dataclasses.replace(self.low_rank, epsilon=self.inflation, kappa=self.kappa()),
         )
 
 
@@ -515,6 +549,7 @@ class ExceedanceSummary:
     anchors: int = 0
     narrowest_width: float | None = None
     rigour: dict[str, str] = dataclasses.field(default_factory=dict)
+    low_rank: weightspace.LowRankSummary | None = None
 
 
 def t_grid(t_min: float) -> Array:
@@ -537,7 +572,12 @@ def chord_weights(t: Array, u: float) -> Array:
 
 
 def anchors_near(
-    post: GPPosterior, box: Array, reach: Array, precision: str, check: Poll | None
+    post: GPPosterior,
+    box: Array,
+    reach: Array,
+    precision: str,
+    check: Poll | None,
+    low: weightspace.LowRankPrior | None = None,
 ) -> xrule.Anchors:
     """The data points within ``reach`` (per axis) of the box, with their σ-dip widths
     w_pj = 1/sd(∂_j g(x_p)) from the normalized law at x_p (certify.xrule)."""
@@ -551,7 +591,7 @@ def anchors_near(
     # (certify.fieldlaw) as a block of nodes, instead of one float64 pass over every data point
     lam = np.concatenate(
         [
-            np.einsum("pjj->pj", _law(post, near[a : a + NODE_BLOCK], precision, check).SG)[
+            np.einsum("pjj->pj", _law(post, near[a : a + NODE_BLOCK], precision, check, low).SG)[
                 :, 1 : 1 + n
             ]
             for a in range(0, len(near), NODE_BLOCK)
@@ -560,9 +600,31 @@ def anchors_near(
     return xrule.Anchors(near, 1.0 / np.sqrt(np.maximum(lam, 1e-300)))
 
 
-def _law(post: GPPosterior, x: Array, precision: str, check: Poll | None) -> NormalizedLaw:
-    """The normalized law at x; float64 nodes whose rounding bound exceeds
-    FLOAT64_ROUNDING_MAX are recomputed in long double (or refused without one)."""
+def _law(
+    post: GPPosterior,
+    x: Array,
+    precision: str,
+    check: Poll | None,
+    low: weightspace.LowRankPrior | None = None,
+) -> NormalizedLaw:
+    """The normalized law at x: from the low-rank prior ``low`` where given, but at nodes
+    whose ε exceeds NODE_INFLATION_MAX; there (and without ``low``) the exact law, whose
+    float64 nodes with a rounding bound over FLOAT64_ROUNDING_MAX are recomputed in long
+    double (or refused without one)."""
+    if low is None:
+        return _exact_law(post, x, precision, check)
+    lr = weightspace.law(low, post, x)
+    bad = ~(lr.inflation <= weightspace.NODE_INFLATION_MAX)
+    if not np.any(bad):
+        return weightspace.as_normalized(lr)
+    exact = _exact_law(post, x[bad], precision, check)
+    SG, rounding, eps = lr.SG.copy(), np.zeros(len(x)), lr.inflation.copy()
+    SG[bad], rounding[bad], eps[bad] = exact.SG, exact.rounding, 0.0
+    return NormalizedLaw(SG, "mixed", rounding, eps)
+
+
+def _exact_law(post: GPPosterior, x: Array, precision: str, check: Poll | None) -> NormalizedLaw:
+    """The exact normalized law at x (certify.fieldlaw) with the float64 rescue."""
     law = normalized_law(post, x, precision, check)
     bad = law.rounding > FLOAT64_ROUNDING_MAX
     if law.precision != "float64" or not np.any(bad):
@@ -595,6 +657,7 @@ class _Evaluated:
     tail: Array  # (C, k + 1)
     precision: dict[str, int]
     rounding: float
+    inflation: float = 0.0
 
 
 def _evaluate(
@@ -606,6 +669,7 @@ def _evaluate(
     t: Array,
     precision: str,
     check: Poll | None,
+    low: weightspace.LowRankPrior | None = None,
 ) -> _Evaluated:
     """Σ over each cell's Gauss–Legendre nodes of w · p_{∇_F g}(0) · h(t), and of the tail."""
     n, k = len(box), st.dimension
@@ -614,25 +678,34 @@ def _evaluate(
     values = np.zeros((len(cells), len(t)))
     tail = np.zeros((len(cells), k + 1))
     counts: dict[str, int] = {}
-    worst = 0.0
+    worst = eps = 0.0
     step = max(1, NODE_BLOCK // per)
     for a in range(0, len(cells), step):
         if check is not None:
             check()
         sl = slice(a * per, (a + step) * per)
-        law = _law(post, x[sl], precision, check)
-        # a float64 node carries its rounding bound (> 0); an extended one, rescued or not, 0
-        n64 = int(np.sum(law.rounding > 0))
-        for kind, count in (("float64", n64), ("extended", len(x[sl]) - n64)):
-            if count:
-                counts[kind] = counts.get(kind, 0) + count
+        law = _law(post, x[sl], precision, check, low)
+        for kind, count in _kinds(law).items():
+            counts[kind] = counts.get(kind, 0) + count
         worst = max(worst, float(np.max(law.rounding, initial=0.0)))
+        if law.inflation is not None:
+            eps = max(eps, float(np.max(law.inflation, initial=0.0)))
         sl_law = stratum_law(law.SG, st, n)
         wp = w[sl] * sl_law.density
         b = len(wp) // per
         values[a : a + b] = (wp[:, None] * h_values(sl_law, t)).reshape(b, per, -1).sum(1)
         tail[a : a + b] = (wp[:, None] * tail_polynomial(sl_law)).reshape(b, per, -1).sum(1)
-    return _Evaluated(values, tail, counts, worst)
+    return _Evaluated(values, tail, counts, worst, eps)
+
+
+def _kinds(law: NormalizedLaw) -> dict[str, int]:
+    """Nodes per precision: a low-rank node carries its ε (> 0), a float64 node its rounding
+    bound (> 0), an extended one (rescued or not) neither."""
+    lr = np.zeros(len(law.SG), dtype=bool) if law.inflation is None else law.inflation > 0
+    f64 = (law.rounding > 0) & ~lr
+    out = {"low_rank": int(np.sum(lr)), "float64": int(np.sum(f64))}
+    out["extended"] = len(law.SG) - out["low_rank"] - out["float64"]
+    return {k: v for k, v in out.items() if v}
 
 
 def _merge(a: dict[str, int], b: dict[str, int]) -> dict[str, int]:
@@ -660,6 +733,7 @@ def face_integral(
     budget: int,
     precision: str = "auto",
     check: Poll | None = None,
+    low: weightspace.LowRankPrior | None = None,
 ) -> _FaceIntegral:
     """∫_F p_{∇_F g}(0) h(t) dx at the t-grid, with its allowance (docs/box_bound.md §5).
 
@@ -671,15 +745,18 @@ def face_integral(
     """
     k = st.dimension
     if k == 0:
-        ev = _evaluate(post, box, st, xrule.uniform(box, (), 1), q, t, precision, check)
-        rule = FaceRule(st.describe(), 1, 1, math.inf, 0, 0, ev.precision, ev.rounding)
+        ev = _evaluate(post, box, st, xrule.uniform(box, (), 1), q, t, precision, check, low)
+        rule = FaceRule(
+            st.describe(), 1, 1, math.inf, 0, 0, ev.precision, ev.rounding, ev.inflation
+        )
         return _FaceIntegral(ev.values[0], np.zeros(len(t)), ev.tail[0], rule)
     per_cell = q**k * (1 + 2**k)
     base = xrule.uniform(box, st.free, max(1, per_axis // 2))
     leaves = xrule.graded(base, box, st.free, st.fixed, anchors, max_cells=budget // per_cell)
-    coarse = _evaluate(post, box, st, leaves, q, t, precision, check)
-    kids = _evaluate(post, box, st, xrule.children(leaves), q, t, precision, check)
+    coarse = _evaluate(post, box, st, leaves, q, t, precision, check, low)
+    kids = _evaluate(post, box, st, xrule.children(leaves), q, t, precision, check, low)
     counts, worst = _merge(coarse.precision, kids.precision), max(coarse.rounding, kids.rounding)
+    eps = max(coarse.inflation, kids.inflation)
     used = len(leaves) * per_cell
     c_val, k_val = coarse.values, kids.values.reshape(len(leaves), 2**k, -1)
     k_tail = kids.tail.reshape(len(leaves), 2**k, -1)
@@ -696,8 +773,9 @@ def face_integral(
         mask = np.zeros(len(leaves), dtype=bool)
         mask[take] = True
         new_leaves = xrule.children(xrule.Cells(leaves.center[mask], leaves.half[mask]))
-        new_kids = _evaluate(post, box, st, xrule.children(new_leaves), q, t, precision, check)
+        new_kids = _evaluate(post, box, st, xrule.children(new_leaves), q, t, precision, check, low)
         counts, worst = _merge(counts, new_kids.precision), max(worst, new_kids.rounding)
+        eps = max(eps, new_kids.inflation)
         used += len(new_leaves) * 2**k * q**k
         keep = ~mask
         leaves = xrule.Cells(
@@ -728,6 +806,7 @@ def face_integral(
         rounds,
         counts,
         worst,
+        eps,
     )
     return _FaceIntegral(fine, allowance, k_tail.sum(axis=(0, 1)), rule)
 
@@ -755,11 +834,19 @@ def exceedance_bound(
     q = NODES_PER_CELL[n] if nodes_per_cell is None else int(nodes_per_cell)
     t = t_grid(t_min)
     omega = chord_weights(t, float(t[0]))
+    low = weightspace.cached(post, box, check) if precision in ("auto", "low_rank") else None
+    if precision == "low_rank":
+        if low is None:
+            raise ArgumentError(
+                "precision 'low_rank': the prior's rank on the box exceeds "
+                f"{weightspace.RANK_RATIO} of the data points (or {weightspace.MAX_RANK})"
+            )
+        precision = "auto"
     # a data point farther than this (per axis) cannot ask for a split of a base cell
     base_half = np.array(
         [0.5 * (box[j, 1] - box[j, 0]) / max(1, min(cells.values()) // 2) for j in range(n)]
     )
-    anchors = anchors_near(post, box, base_half / xrule.KAPPA, precision, check)
+    anchors = anchors_near(post, box, base_half / xrule.KAPPA, precision, check, low)
     # a peak wider than ANCHOR_RATIO × the uniform fine half-width is sampled by the uniform
     # rule's nodes, so its cell's |children − cell| sees it and the a-posteriori refinement
     # resolves it; only narrower peaks need the a-priori grading (the blind spot)
@@ -785,6 +872,7 @@ def exceedance_bound(
             budget=budget,
             precision=precision,
             check=check,
+            low=low,
         )
         budget -= fi.rule.nodes
         total += fi.value
@@ -793,6 +881,7 @@ def exceedance_bound(
         by.append((st.describe(), fi.value))
         faces.append(fi.rule)
     kinds = {k for f in faces for k in f.precision}
+    eps = max(f.max_inflation for f in faces)
     return ExceedanceBound(
         output=output,
         t=t,
@@ -807,7 +896,9 @@ def exceedance_bound(
         seconds=time.perf_counter() - t0,
         faces=tuple(faces),
         narrowest_width=float(np.min(anchors.width)) if len(anchors.x) else math.inf,
-        rigour=rigour(n),
+        rigour=rigour_low_rank(n) if eps > 0 else rigour(n),
+        inflation=eps,
+        low_rank=None if eps == 0 or low is None else weightspace.summary(low),
     )
 
 

@@ -230,23 +230,24 @@ def prior_factor_ld(
     tolerance: float,
     max_rank: int,
     check: Poll | None = None,
-) -> tuple[NDArray[np.longdouble], NDArray[np.longdouble]] | None:
+) -> tuple[NDArray[np.longdouble], NDArray[np.longdouble], list[int]] | None:
     """Pivoted Cholesky ``k(U, U) ≈ Φ Φᵀ`` of the SE kernel on points ``Ul`` (already divided by
     the lengthscales) in long double, until every residual variance is ≤ tolerance·s².
 
-    Returns (Φ, residual variances), or None when that needs more than ``max_rank`` columns.
-    ``check`` (a stop poll) runs once per column.
+    Returns (Φ, residual variances, pivots), or None when that needs more than ``max_rank``
+    columns. ``check`` (a stop poll) runs once per column.
     """
     T = len(Ul)
     d = np.full(T, s2, dtype=LD)
     F = np.empty((T, min(max_rank, 128)), dtype=LD)
     k, stop = 0, LD(tolerance) * s2
+    pivots: list[int] = []
     while True:
         if check is not None:
             check()
         p = int(np.argmax(d))
         if d[p] <= stop:
-            return F[:, :k], np.maximum(d, LD(0))
+            return F[:, :k], np.maximum(d, LD(0)), pivots
         if k == max_rank:
             return None
         if k == F.shape[1]:
@@ -257,6 +258,7 @@ def prior_factor_ld(
         F[:, k] = f
         d -= f * f
         d[p] = 0
+        pivots.append(p)
         k += 1
 
 
@@ -289,7 +291,7 @@ class _LowRankExtendedCovariance:
         U = np.concatenate([np.asarray(post.X, dtype=LD), np.asarray(points, dtype=LD)]) / l
         s2 = LD(post.hyper.signal_std) ** 2
         factor = prior_factor_ld(U, s2, PRIOR_TOLERANCE, PRIOR_MAX_RANK, check)
-        return None if factor is None else cls(post, points, *factor)
+        return None if factor is None else cls(post, points, factor[0], factor[1])
 
     def column(self, p: int) -> NDArray[np.longdouble]:
         c = self.sig2 * np.dot(self.W, self.W[p])

@@ -110,17 +110,21 @@ class SplitMatrix:
 
 def ld_matmul(
     A: NDArray[np.longdouble] | SplitMatrix,
-    x: NDArray[np.float64],
+    x: NDArray[np.float64] | NDArray[np.longdouble],
     check: Callable[[], None] | None = None,
 ) -> NDArray[np.longdouble]:
-    """``A @ x`` (A long double (M, N) or its :class:`SplitMatrix`, x float64 (N, R)) to
-    long-double accuracy (module docstring), in row blocks of A with ``check()`` before each."""
+    """``A @ x`` (A long double (M, N) or its :class:`SplitMatrix`, x float64 or long double
+    (N, R)) to long-double accuracy (module docstring), in row blocks of A with ``check()``
+    before each. A long-double x is cut into the same S slices as a float64 one (S β ≥ 60 bits
+    of its 64, the rest in the remainder), so it costs no more GEMMs."""
     S = A if isinstance(A, SplitMatrix) else SplitMatrix.of(A)
     M = S.shape[0]
-    x = np.asarray(x, dtype=np.float64)
+    if np.asarray(x).dtype != LD:
+        x = np.asarray(x, dtype=np.float64)
     ex = _scale(x, axis=0)  # (1, R)
     xn = x / ex  # exact: a power-of-two scaling
     xs, rx = _split(xn, S.beta, SLICES)
+    xn64 = np.asarray(xn, dtype=np.float64)  # against A's remainder (≤ 2^(−Sβ)): float64 is ample
     rx64 = np.asarray(rx, dtype=np.float64)
     has_rx = bool(np.any(rx64))
     # smallest terms first: the long-double sum of the exact slice products
@@ -131,7 +135,7 @@ def ld_matmul(
             check()
         rows = slice(a, a + ROW_BLOCK)
         As = [np.asarray(sl[rows], dtype=np.float64) for sl in S.slices]
-        acc = np.asarray(np.asarray(S.rest[rows], dtype=np.float64) @ xn, dtype=LD)
+        acc = np.asarray(np.asarray(S.rest[rows], dtype=np.float64) @ xn64, dtype=LD)
         if has_rx:  # remainder of x (tiny) against A to float64 accuracy
             acc += sum(As[1:], As[0]) @ rx64
         for i, j in terms:

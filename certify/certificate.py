@@ -513,6 +513,13 @@ class ValidationSection(PlantSection):
     integrator: str
     plants: dict[str, PlantSection]
     ok: bool
+    gp_evaluation: str | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="how the simulation evaluated μ and σ: 'exact', or at large N σ through "
+        "the low-rank identity of certify/fastposterior.py with the largest relative deviation "
+        "bound of σ² from the exact one (μ exact)",
+    )
 
 
 class SetsSection(Section):
@@ -1036,6 +1043,7 @@ def validation_section(v: ValidationResult) -> ValidationSection:
         integrator=v.integrator,
         plants={k: PlantSection(**_plant(s)) for k, s in v.per_plant.items()},
         ok=v.ok,
+        gp_evaluation=None if v.gp_evaluation == "exact" else v.gp_evaluation,
     )
 
 

@@ -18,6 +18,7 @@ from certify.certificate import build_predicate
 from certify.deadline import Checkpoint
 from certify.diagnostics import convergence_warnings, warn_all
 from certify.errors import CertifyError, InfeasibleError, ModelError, StageError
+from certify.fastposterior import fast_model
 from certify.gp import FitReport, GPModel
 from certify.runstats import StageRun, blas_threads
 from certify.spec import BandBound, Limits, ProbabilityBound, Problem, parse_spec
@@ -417,7 +418,7 @@ def _certify(
     report("simulate", 0, 1)
     validation = validate(
         controller,
-        model,
+        fast_model(model, np.asarray(sets.state, dtype=float)),
         initial=sets.initial,
         target=sets.target,
         truth=truth,

@@ -28,7 +28,7 @@ import dataclasses
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import scipy.integrate
@@ -340,6 +340,13 @@ def simulate(
 # Plants and validation
 
 
+@runtime_checkable
+class Described(Protocol):
+    """A model that says how it evaluates μ and σ (``certify.fastposterior.FastModel``)."""
+
+    def describe(self) -> str: ...
+
+
 class _LastCall:
     """``mean_std`` that reuses its last answer when asked again for the same states.
 
@@ -424,6 +431,7 @@ class ValidationResult:
     integrator: str
     seconds: float
     per_plant: Mapping[str, PlantSummary] = field(default_factory=dict)
+    gp_evaluation: str = "exact"  # how μ and σ were evaluated (certify.fastposterior)
 
     @property
     def total(self) -> PlantSummary:
@@ -465,7 +473,9 @@ def validate(
     Plants: the posterior mean μ (``"mean"``), the adversarial in-band plant
     μ + sign(x − η) ∘ β σ (``"adversarial"``), and the true drift when given (``"truth"``).
     ``target`` must be the controller's X_b (the reach check uses it). ``check`` (a stop poll)
-    runs before every plant and in every right-hand-side call.
+    runs before every plant and in every right-hand-side call. ``model`` may evaluate μ and σ
+    otherwise than the controller's (``certify.fastposterior``); if it says how
+    (:class:`Described`), that is recorded in ``gp_evaluation``.
     """
     p = controller.params
     B = np.asarray(target, dtype=float)
@@ -473,6 +483,7 @@ def validate(
         raise ArgumentError("target: differs from the target the controller was built for")
     starts = start_states(initial, k, seed)
     tf = default_t_final(controller) if t_final is None else float(t_final)
+    evaluation = model
     # the law and a GP plant evaluate μ, σ at the same states in every right-hand-side call
     model = _LastCall(model)
     controller = dataclasses.replace(controller, model=model)
@@ -500,4 +511,5 @@ def validate(
         integrator="; ".join(sorted({r.integrator for r in runs})),
         seconds=time.perf_counter() - began,
         per_plant=per,
+        gp_evaluation=evaluation.describe() if isinstance(evaluation, Described) else "exact",
     )

@@ -36,7 +36,8 @@ E[1{g > u} |det H_F| … at ∇_F g = 0] is invariant under (Σ, u) → (cΣ, �
     P(sup_X |h|/σ > u) ≤ 2 κ^{m/2} B_low(u/√κ),   κ = (1 + η + ε*)/(1 − η),
 
 with ε* the largest ε over the bound's nodes (standing for its sup over the faces, like the
-x-quadrature: an estimate) and η the rounding level of the float64 steps (below). ``certify.kacrice`` applies this to the whole bound of one output (ExceedanceBound).
+x-quadrature: an estimate) and η the rounding level of the float64 steps (below).
+``certify.kacrice`` applies this to the whole bound of one output (ExceedanceBound).
 
 Precision. The features need long-double accuracy (an error δ in k(P, x) is amplified by
 1/(smallest pivot) ≈ 10⁹/s): k(P, x) is formed in long double and Φ = L_PP⁻¹ k(P, x) by the
@@ -98,6 +99,7 @@ class LowRankPrior:
     lambda_r: float  # ≥ λ_max(R(X, X)): the trace of the factor's residual on the data
     prior_diag: Array  # Var ∂^a f of the prior (m,)
     prior_residual: float  # largest residual variance of the factor on its points / s²
+    FX: NDArray[np.longdouble]  # F = Φ(X), the data's features (N, r)
 
     @property
     def rank(self) -> int:
@@ -164,6 +166,7 @@ def build(post: GPPosterior, box: Array, check: Poll | None = None) -> LowRankPr
         lambda_r=lam,
         prior_diag=np.asarray(np.diag(prior), dtype=np.float64)[:m],
         prior_residual=float(np.max(d) / s2),
+        FX=FX,
     )
 
 

@@ -37,7 +37,7 @@ LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"spec_ranges"}),
     frozenset({"spec", "montecarlo", "simulate", "attest", "fieldlaw", "subsets"}),
     frozenset({"bounds", "config", "plots", "daskrun", "sdk_core", "weightspace", "sequential"}),
-    frozenset({"kacrice"}),
+    frozenset({"kacrice", "fastposterior"}),
     frozenset({"boxstatement"}),
     frozenset({"certificate", "diagnostics", "_client_async", "_client_sync"}),
     frozenset({"pipeline", "client"}),

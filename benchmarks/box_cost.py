@@ -17,8 +17,8 @@ import argparse
 import time
 from typing import Any
 
+from certify.control.systems import get_system
 from certify.pipeline import certify
-from certify.systems import get_system
 
 PAPER_HYPER = [
     {"signal_std": 316.0, "lengthscales": [2.9, 177.0]},

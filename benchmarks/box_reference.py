@@ -12,7 +12,7 @@ posterior of g **jointly** on
   midpoint grid of (−u_max, u_max) per axis (u_max = 1.45: ±8.2 widths), clipped to the box,
   plus the data point itself (clipped).
 
-Everything here is its own code (no certify.fieldlaw / kacrice / montecarlo): the SE-ARD
+Everything here is its own code (no certify.bounds.fieldlaw / kacrice / montecarlo): the SE-ARD
 kernel, the posterior covariance C(x, y) = k(x, y) − k(x, X) K_y⁻¹ k(X, y) (R&W eq. 2.24) formed
 in long double (np.longdouble) with a long-double Cholesky of K_y = K + (σ_n² + jitter) I and
 iterative refinement of the solve (the subtraction cancels s² against variances down to
@@ -88,7 +88,7 @@ class SEModel:
 
     @classmethod
     def from_posterior(cls, post: Any) -> SEModel:
-        """Read X, s, l, σ_n² + jitter from a certify.gp.GPPosterior (nothing else of it)."""
+        """Read X, s, l, σ_n² + jitter from a certify.model.gp.GPPosterior (nothing else of it)."""
         return cls(
             X=np.asarray(post.X, dtype=float),
             signal_std=float(post.hyper.signal_std),
@@ -609,8 +609,9 @@ class Case:
 def gp_model(
     X: Array, Y: Array, hypers: Sequence[tuple[float, tuple[float, ...]]], noise: float
 ) -> Any:
-    """certify.gp's model with fixed hyperparameters (no fit): GPPosterior.condition per output."""
-    from certify.gp import GPModel, GPPosterior, Hyperparameters
+    """certify.model.gp's model with fixed hyperparameters (no fit): GPPosterior.condition per
+    output."""
+    from certify.model.gp import GPModel, GPPosterior, Hyperparameters
 
     return GPModel(
         tuple(
@@ -627,11 +628,11 @@ def truth(X: Array) -> Array:
 
 def quadrature_axis_nodes(box: Array) -> list[Array]:
     """Per axis, the 1-D positions of the Kac–Rice rule's interior nodes at its defaults
-    (certify.kacrice.face_rule on the interior stratum); if that API is not there any more, a
+    (certify.bounds.kacrice.face_rule on the interior stratum); if that API is not there any more, a
     composite 3-node Gauss–Legendre rule on 32 cells per axis (the defaults of today)."""
     n = len(box)
     try:
-        from certify import kacrice
+        from certify.bounds import kacrice
 
         st = next(s for s in kacrice.strata(n) if s.dimension == n)
         x, _ = kacrice.face_rule(box, st, kacrice.CELLS[n][n], kacrice.NODES_PER_CELL[n])
@@ -714,7 +715,7 @@ PAPER_HYPER = [(316.0, (2.9, 177.0)), (25.3, (1.67, 50.5))]  # benchmarks/box_va
 
 
 def paper_build() -> tuple[Array, Array, list[tuple[float, tuple[float, ...]]], float, Array]:
-    from certify import systems
+    from certify.control import systems
 
     sysm = systems.get_system("paper")
     X, Y = sysm.generate_dataset(50, seed=0)
@@ -786,9 +787,10 @@ class Row:
 
 
 def certified_ends(model: Any, box: Array, betas: Sequence[float]) -> list[list[float]] | str:
-    """max(0, 1 − 2B_i(β)) per output and β from certify.kacrice.box_bound, or the refusal."""
-    from certify import kacrice
-    from certify.errors import BoxBoundError
+    """max(0, 1 − 2B_i(β)) per output and β from certify.bounds.kacrice.box_bound, or the
+    refusal."""
+    from certify.base.errors import BoxBoundError
+    from certify.bounds import kacrice
 
     try:
         bb = kacrice.box_bound(model, box, float(min(betas)), n_jobs=1)

@@ -24,8 +24,9 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from certify import kacrice, montecarlo, stats, systems
-from certify.gp import GPModel, GPPosterior, Hyperparameters, fit_model
+from certify.bounds import kacrice, montecarlo, stats
+from certify.control import systems
+from certify.model.gp import GPModel, GPPosterior, Hyperparameters, fit_model
 
 PAPER_HYPER = [Hyperparameters(316.0, (2.9, 177.0)), Hyperparameters(25.3, (1.67, 50.5))]
 LEVELS = (0.9, 0.95, 0.99, 0.999)

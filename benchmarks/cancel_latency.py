@@ -4,7 +4,7 @@ For each stage (fit at a large N, σ̄, Monte-Carlo, the Kac–Rice box bound, t
 simulation of a slow funnel) a run is started and, once the stage has run for a few offsets
 (``--offsets``), canceled. Two paths:
 
-* ``library``: :func:`certify.pipeline.certify` with a :class:`certify.deadline.Checkpoint`
+* ``library``: :func:`certify.pipeline.certify` with a :class:`certify.base.deadline.Checkpoint`
   whose ``cancel()`` turns True at the offset; the latency ends when CanceledError reaches the
   caller. The same checkpoint gives the time limit (``TimedOutError``), also measured here:
   the time from the limit to the error.
@@ -31,10 +31,10 @@ from typing import Any
 
 import httpx
 
-from certify.deadline import Checkpoint
-from certify.errors import CanceledError, TimedOutError
+from certify.base.deadline import Checkpoint
+from certify.base.errors import CanceledError, TimedOutError
+from certify.control.systems import get_system
 from certify.pipeline import certify
-from certify.systems import get_system
 
 PAPER_HYPER = [
     {"signal_std": 316.0, "lengthscales": [2.9, 177.0]},

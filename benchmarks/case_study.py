@@ -11,8 +11,8 @@ import argparse
 import json
 import sys
 
+from certify.control.systems import get_system
 from certify.pipeline import certify
-from certify.systems import get_system
 
 PUBLISHED = [
     {"signal_std": 316.0, "lengthscales": [2.9, 177.0]},

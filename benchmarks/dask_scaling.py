@@ -26,8 +26,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 from montecarlo import BOX, case_study_model
 
+from certify.bounds.montecarlo import sample_sup_statistics
 from certify.daskrun import dask_backend
-from certify.montecarlo import sample_sup_statistics
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,8 +1,9 @@
 """Derivative estimation from logs against the exact ẋ of the built-in systems.
 
-Logs a few identification runs of each system (certify.systems ``log_runs``: tracking loop plus
+Logs a few identification runs of each system (certify.control.systems ``log_runs``: tracking loop
+plus
 multisine, 4 s each) at several sample rates and measurement-noise levels, estimates ẋ the two
-ways the library does (certify.derivatives) and compares with the exact ẋ = f(x) + g u at the
+ways the library does (certify.model.derivatives) and compares with the exact ẋ = f(x) + g u at the
 samples. Printed per case, side by side:
 
 * ``savgol``: Savitzky–Golay with the plug-in window (``w``: the windows chosen per state),
@@ -26,8 +27,8 @@ import time
 import numpy as np
 import scipy.signal
 
-from certify import derivatives as d
-from certify.systems import SYSTEMS, LoggedRun
+from certify.control.systems import SYSTEMS, LoggedRun
+from certify.model import derivatives as d
 
 EDGE = 5
 

@@ -21,10 +21,10 @@ import time
 
 import numpy as np
 
-from certify.funnel import Controller, synthesize
-from certify.gp import fit_model
-from certify.simulate import validate
-from certify.systems import get_system
+from certify.control.funnel import Controller, synthesize
+from certify.control.simulate import validate
+from certify.control.systems import get_system
+from certify.model.gp import fit_model
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -37,10 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from certify import montecarlo as mc
-from certify.gp import FitReport, GPModel, GPPosterior, Hyperparameters, condition_outputs
-from certify.grid import grid_points
-from certify.systems import get_system
+from certify.bounds import montecarlo as mc
+from certify.control.systems import get_system
+from certify.model.gp import FitReport, GPModel, GPPosterior, Hyperparameters, condition_outputs
+from certify.model.grid import grid_points
 
 PAPER = get_system("paper")
 BOX = np.asarray(PAPER.state, dtype=float)
@@ -194,8 +194,8 @@ def fit_case(
     N: int, rows: int, fit_points: int, restarts: int, other_theta: list[Any] | None, check: dict
 ) -> dict[str, Any]:
     """Fit (subset of ``fit_points``), posterior on all ``rows`` of the N-row data, σ̄."""
-    from certify.bounds import sigma_bars
-    from certify.subsets import build_model
+    from certify.bounds.rkhs import sigma_bars
+    from certify.model.subsets import build_model
 
     x, y = dataset(N)
     if rows < N:
@@ -261,9 +261,9 @@ def certify_case(
     """N rows (x, ẋ, u) of the paper plant, noise learned, certified end to end on the box
     domain, ``realizations`` on ``grid``² with RunOptions(n_jobs=1) (``quick``: small
     fit_points / max_points and a 21² grid-domain run)."""
-    from certify import attest, certificate
-    from certify.keys import generate_private_key
     from certify.pipeline import RunOptions, certify
+    from certify.statement import attest, certificate
+    from certify.statement.keys import generate_private_key
 
     x, y = dataset(N)
     rng = np.random.default_rng(5)

@@ -38,10 +38,10 @@ from urllib.parse import urlparse
 import httpx
 import numpy as np
 
-from certify import attest
-from certify.client import parse_retry_after
-from certify.keys import generate_private_key, write_keypair
-from certify.systems import get_system
+from certify.control.systems import get_system
+from certify.sdk.client import parse_retry_after
+from certify.statement import attest
+from certify.statement.keys import generate_private_key, write_keypair
 from service.process import ServiceProcess
 from service.settings import is_loopback
 from service.store import Store, open_store

@@ -25,8 +25,8 @@ import joblib
 import numpy as np
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from certify import montecarlo as mc
-from certify.gp import GPModel, Hyperparameters, fit_model
+from certify.bounds import montecarlo as mc
+from certify.model.gp import GPModel, Hyperparameters, fit_model
 
 BOX = [[-5.0, 5.0], [-5.0, 5.0]]
 PAPER_HYPER = [Hyperparameters(316.0, (2.9, 177.0)), Hyperparameters(25.3, (1.67, 50.5))]

@@ -19,13 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from certify import report_figures as rf
-from certify.certificate import controller_from_predicate
-from certify.gp import GPModel
+from certify.control.simulate import validate
+from certify.control.systems import get_system
+from certify.model.gp import GPModel
 from certify.pipeline import RunOptions, certify
-from certify.report import Signature, render_report
-from certify.simulate import validate
-from certify.systems import get_system
+from certify.report import figures as rf
+from certify.report.render import Signature, render_report
+from certify.statement.certificate import controller_from_predicate
 
 
 def timed(fn: Callable[[], Any]) -> tuple[float, Any]:

@@ -27,11 +27,11 @@ import numpy as np
 import scipy.stats
 from joblib.externals.loky import get_reusable_executor
 
-from certify.confseq import confidence_sequence, decide, log_mixture
+from certify.bounds.confseq import confidence_sequence, decide, log_mixture
+from certify.bounds.stats import clopper_pearson
+from certify.control.systems import get_system
 from certify.pipeline import certify
-from certify.sequential import StopRule, replay
-from certify.stats import clopper_pearson
-from certify.systems import get_system
+from certify.statement.sequential import StopRule, replay
 
 PUBLISHED = [
     {"signal_std": 316.0, "lengthscales": [2.9, 177.0]},

@@ -19,15 +19,15 @@ from typing import Any
 
 import numpy as np
 
-from certify import attest
-from certify.bounds import estimate_lipschitz, sigma_bars
-from certify.certificate import validation_section
-from certify.funnel import Controller, synthesize
-from certify.gp import fit_model
-from certify.keys import generate_private_key
+from certify.bounds.rkhs import estimate_lipschitz, sigma_bars
+from certify.control.funnel import Controller, synthesize
+from certify.control.simulate import validate
+from certify.control.systems import get_system
+from certify.model.gp import fit_model
 from certify.pipeline import certify
-from certify.simulate import validate
-from certify.systems import get_system
+from certify.statement import attest
+from certify.statement.certificate import validation_section
+from certify.statement.keys import generate_private_key
 
 
 def timed(fn: Callable[[], Any], repeat: int = 1) -> tuple[float, Any]:

@@ -2,7 +2,7 @@
 range and relation checks, on the largest spec the default limits accept.
 
 Prints, for a spec of N points in n dimensions (default: the limits, 5000 × 6, y given): the
-time of ``json.loads`` and of ``certify.jsonio.loads`` on its text (the depth scan and the
+time of ``json.loads`` and of ``certify.base.jsonio.loads`` on its text (the depth scan and the
 duplicate-key hook are the difference), the time of ``parse_spec`` and of its per-field range
 check alone, and how fast the hostile bodies of issue 12 are refused (100 000 ``[``, a repeated
 key, an out-of-range number). Each figure is the median of ``--repeat`` runs.
@@ -23,9 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from certify import jsonio, spec_ranges
-from certify.errors import CertifyError
-from certify.spec import Spec, parse_spec
+from certify.base import jsonio
+from certify.base.errors import CertifyError
+from certify.statement import spec_ranges
+from certify.statement.spec import Spec, parse_spec
 
 
 def median_s(fn: Callable[[], Any], repeat: int) -> float:

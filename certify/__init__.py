@@ -21,23 +21,23 @@ _EXPORTS = {
     "certify": "certify.pipeline",
     "CertificationResult": "certify.pipeline",
     "RunOptions": "certify.pipeline",
-    "parse_spec": "certify.spec",
-    "load_spec_file": "certify.spec",
-    "Problem": "certify.spec",
-    "Limits": "certify.spec",
-    "Statement": "certify.certificate",
-    "Predicate": "certify.certificate",
-    "build_predicate": "certify.certificate",
-    "controller_from_predicate": "certify.certificate",
-    "json_schema": "certify.certificate",
-    "sign_statement": "certify.attest",
-    "verify_envelope": "certify.attest",
-    "Client": "certify.client",
-    "AsyncClient": "certify.client",
-    "CertifyError": "certify.errors",
-    "SpecError": "certify.errors",
-    "ArgumentError": "certify.errors",
-    "ConvergenceWarning": "certify.errors",
+    "parse_spec": "certify.statement.spec",
+    "load_spec_file": "certify.statement.spec",
+    "Problem": "certify.statement.spec",
+    "Limits": "certify.statement.spec",
+    "Statement": "certify.statement.certificate",
+    "Predicate": "certify.statement.certificate",
+    "build_predicate": "certify.statement.certificate",
+    "controller_from_predicate": "certify.statement.certificate",
+    "json_schema": "certify.statement.certificate",
+    "sign_statement": "certify.statement.attest",
+    "verify_envelope": "certify.statement.attest",
+    "Client": "certify.sdk.client",
+    "AsyncClient": "certify.sdk.client",
+    "CertifyError": "certify.base.errors",
+    "SpecError": "certify.base.errors",
+    "ArgumentError": "certify.base.errors",
+    "ConvergenceWarning": "certify.base.errors",
 }
 
 __all__ = [
@@ -75,15 +75,15 @@ def __getattr__(name: str) -> Any:
 
 
 if TYPE_CHECKING:  # the same names, for type checkers and IDEs
-    from certify.attest import sign_statement, verify_envelope
-    from certify.certificate import (
+    from certify.base.errors import ArgumentError, CertifyError, ConvergenceWarning, SpecError
+    from certify.pipeline import CertificationResult, RunOptions, certify
+    from certify.sdk.client import AsyncClient, Client
+    from certify.statement.attest import sign_statement, verify_envelope
+    from certify.statement.certificate import (
         Predicate,
         Statement,
         build_predicate,
         controller_from_predicate,
         json_schema,
     )
-    from certify.client import AsyncClient, Client
-    from certify.errors import ArgumentError, CertifyError, ConvergenceWarning, SpecError
-    from certify.pipeline import CertificationResult, RunOptions, certify
-    from certify.spec import Limits, Problem, load_spec_file, parse_spec
+    from certify.statement.spec import Limits, Problem, load_spec_file, parse_spec

@@ -19,8 +19,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
-from certify import jsonio
-from certify.errors import (
+from certify.base import jsonio
+from certify.base.errors import (
     CanceledError,
     CertifyError,
     ConvergenceWarning,
@@ -68,7 +68,7 @@ def exit_code_for(err: BaseException) -> int:
     if isinstance(err, (*bad_input, CanceledError)):
         return EXIT_INPUT
     try:
-        from certify.client import ServiceUnavailableError
+        from certify.sdk.client import ServiceUnavailableError
 
         if isinstance(err, ServiceUnavailableError):
             return EXIT_UNREACHABLE
@@ -138,7 +138,7 @@ def summary_lines(statement: Mapping[str, Any], keyid: str | None = None) -> lis
     """A human summary of the guarantee of a statement."""
     p = statement["predicate"]
     pb, ctrl = p["probabilistic_bound"], p["controller"]
-    from certify.stats import ConfidenceInterval, round_outward
+    from certify.bounds.stats import ConfidenceInterval, round_outward
 
     # shown rounded outward: the printed interval always contains the certified one
     shown = round_outward(ConfidenceInterval(*pb["interval"]), 6)
@@ -198,7 +198,7 @@ def _signer(key: str | None) -> Any:
     import warnings
 
     from certify.config import Settings
-    from certify.keys import DevKeyWarning, dev_signing_key, load_private_key
+    from certify.statement.keys import DevKeyWarning, dev_signing_key, load_private_key
 
     settings = Settings()
     path = key or (str(settings.signing_key) if settings.signing_key else None)
@@ -259,13 +259,13 @@ def gate_failure(statement: Mapping[str, Any], min_probability: float | None) ->
 
 def cmd_run(args: argparse.Namespace, console: Console) -> int:
     from certify.pipeline import certify
-    from certify.spec import load_spec_file
+    from certify.statement.spec import load_spec_file
 
     spec = with_stop(load_spec_file(args.spec), args.min_probability)
     signer = _signer(args.key)
+    from certify.base.deadline import Checkpoint
     from certify.config import Settings
     from certify.daskrun import backend_for
-    from certify.deadline import Checkpoint
 
     settings = Settings()
     with backend_for(args.dask or settings.dask_scheduler), warnings.catch_warnings():
@@ -278,7 +278,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
             limits=settings.limits(),
             checkpoint=Checkpoint.within(args.timeout),
         )
-    from certify.attest import write_certificate_files
+    from certify.statement.attest import write_certificate_files
 
     paths = {
         k: str(v)
@@ -286,7 +286,7 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     }
     if args.report:
         paths["report"] = str(_report_beside(args.out, result.envelope, (signer.public_key(),)))
-    from certify.runstats import stage_lines, stages_json
+    from certify.base.runstats import stage_lines, stages_json
 
     if args.json:
         print(
@@ -334,8 +334,8 @@ def cmd_demo(args: argparse.Namespace, console: Console) -> int:
     else:
         summary = run_demo(Path(args.out), **common)
     if args.report:
-        from certify.attest import CERTIFICATE_FILE
-        from certify.keys import load_public_key
+        from certify.statement.attest import CERTIFICATE_FILE
+        from certify.statement.keys import load_public_key
 
         out = Path(args.out)
         envelope = jsonio.loads((out / CERTIFICATE_FILE).read_bytes())
@@ -350,7 +350,7 @@ def cmd_demo(args: argparse.Namespace, console: Console) -> int:
 
 def _verification_keys(key: str | None) -> Any:
     from certify.config import Settings
-    from certify.keys import (
+    from certify.statement.keys import (
         DEV_KEY_RELPATH,
         TrustedKeys,
         jwks_file_keys,
@@ -382,8 +382,8 @@ def _verification_keys(key: str | None) -> Any:
 
 
 def cmd_verify(args: argparse.Namespace, console: Console) -> int:
-    from certify import attest
-    from certify.stack import summary
+    from certify.base.stack import summary
+    from certify.statement import attest
 
     raw = _read_certificate(args.cert)
     verified = attest.verify_envelope(raw, _verification_keys(args.key))
@@ -420,7 +420,7 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
 
 def replay_lines(doc: Mapping[str, Any]) -> list[str]:
     """``certify replay``'s text: the verdict, both stacks, then a table of what differed."""
-    from certify.stack import summary
+    from certify.base.stack import summary
 
     stacks = doc["stacks"]
     moved = ", ".join(doc["stack_differences"]) or "none"
@@ -469,7 +469,7 @@ def replay_lines(doc: Mapping[str, Any]) -> list[str]:
 def _spec_for_replay(cert: str, spec: str | None) -> dict[str, Any]:
     """``--spec``, else ``spec.json`` beside the certificate (as ``demo --trajectories``
     writes it)."""
-    from certify.spec import load_spec_file
+    from certify.statement.spec import load_spec_file
 
     if spec is None:
         beside = Path(cert).parent / "spec.json"
@@ -482,8 +482,8 @@ def _spec_for_replay(cert: str, spec: str | None) -> dict[str, Any]:
 
 
 def cmd_replay(args: argparse.Namespace, console: Console) -> int:
+    from certify.base.deadline import Checkpoint
     from certify.config import Settings
-    from certify.deadline import Checkpoint
     from certify.replay import replay
 
     raw = _read_certificate(args.cert)
@@ -491,7 +491,7 @@ def cmd_replay(args: argparse.Namespace, console: Console) -> int:
     keys = _verification_keys(args.key)
     truth = None
     if args.truth:
-        from certify.systems import get_system
+        from certify.control.systems import get_system
 
         try:
             truth = get_system(args.truth).f
@@ -527,10 +527,10 @@ def _read_certificate(path: str) -> bytes:
     """The bytes of a certificate file (a regular file of at most MAX_CERTIFICATE_BYTES); not
     a file, too large or not strict JSON is bad input (exit 2).
 
-    The one strict parser (certify.jsonio) decides, as for ``POST /verify``: a repeated key
+    The one strict parser (certify.base.jsonio) decides, as for ``POST /verify``: a repeated key
     (DuplicateKeyError, naming its JSON path), too deep or too large is refused here too.
     """
-    from certify.userfiles import MAX_CERTIFICATE_BYTES, UserFileError, read_bounded_file
+    from certify.base.userfiles import MAX_CERTIFICATE_BYTES, UserFileError, read_bounded_file
 
     try:
         raw = read_bounded_file(path, "CERT", MAX_CERTIFICATE_BYTES)
@@ -547,7 +547,7 @@ def _read_certificate(path: str) -> bytes:
 
 def _require_sections(statement: Mapping[str, Any]) -> None:
     """A validly signed statement must still carry the contract's sections to be summarised."""
-    from certify.errors import InvalidStatementError
+    from certify.base.errors import InvalidStatementError
 
     pred = statement.get("predicate", {})
     missing = [k for k in ("probabilistic_bound", "controller") if k not in pred]
@@ -557,15 +557,15 @@ def _require_sections(statement: Mapping[str, Any]) -> None:
 
 def _report_beside(out: str | Path, envelope: Any, keys: Any) -> Path:
     """``OUT/report.html`` of an envelope just written, its signature checked against ``keys``."""
-    from certify.report import REPORT_FILE, read_certificate, report_for, write_report
+    from certify.report.render import REPORT_FILE, read_certificate, report_for, write_report
 
     statement, sig = read_certificate(envelope, keys, against="the signing key of this run")
     return write_report(Path(out) / REPORT_FILE, report_for(statement, sig).html)
 
 
 def cmd_report(args: argparse.Namespace, console: Console) -> int:
-    from certify.report import lower_text, read_certificate, report_for, write_report
-    from certify.stats import ConfidenceInterval
+    from certify.bounds.stats import ConfidenceInterval
+    from certify.report.render import lower_text, read_certificate, report_for, write_report
 
     raw = _read_certificate(args.cert)
     keys = _verification_keys(args.key) if args.key else None
@@ -604,7 +604,7 @@ def cmd_report(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_keygen(args: argparse.Namespace, console: Console) -> int:
-    from certify.keys import generate_private_key, keyid, write_keypair
+    from certify.statement.keys import generate_private_key, keyid, write_keypair
 
     key = generate_private_key()
     priv, pub = write_keypair(args.out, key, overwrite=args.force)
@@ -618,8 +618,8 @@ def cmd_keygen(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_plot(args: argparse.Namespace, console: Console) -> int:
-    from certify import attest
     from certify.demo import plot_statement
+    from certify.statement import attest
 
     raw = _read_certificate(args.cert)
     obj = jsonio.loads(raw)
@@ -640,19 +640,19 @@ def cmd_plot(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_submit(args: argparse.Namespace, console: Console) -> int:
-    from certify.client import Client
-    from certify.spec import load_spec_file
+    from certify.sdk.client import Client
+    from certify.statement.spec import load_spec_file
 
     spec = with_stop(load_spec_file(args.spec), args.min_probability)
     with Client(args.server, token=args.token or os.environ.get("CERTIFY_TOKEN")) as client:
         if not args.inline:
             spec = _by_reference(client, spec, console)
         done = client.certify(spec, wait=True, progress=console.progress)
-    from certify.attest import write_certificate_files
+    from certify.statement.attest import write_certificate_files
 
     write_certificate_files(args.out, done.statement, done.envelope)
     if args.report:
-        from certify.report import REPORT_FILE, Signature, report_for, write_report
+        from certify.report.render import REPORT_FILE, Signature, report_for, write_report
 
         # the SDK verified the envelope against the service's /keys (done.keyid)
         sig = Signature(True, keyid=done.keyid, against=f"{args.server}/keys")
@@ -668,7 +668,7 @@ def cmd_submit(args: argparse.Namespace, console: Console) -> int:
 def _by_reference(client: Any, spec: dict[str, Any], console: Console) -> dict[str, Any]:
     """``spec`` with its data uploaded once (POST /datasets, idempotent) and referred to by id;
     inline as it was when the service has no datasets endpoint or this client's quota is full."""
-    from certify.client import ConflictError, NotFoundError, RequestRejectedError
+    from certify.sdk.client import ConflictError, NotFoundError, RequestRejectedError
 
     try:
         return dict(client.with_dataset(spec))

@@ -7,7 +7,7 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from certify.spec import Limits
+from certify.statement.spec import Limits
 
 
 class Settings(BaseSettings):
@@ -40,7 +40,7 @@ class Settings(BaseSettings):
     )
 
     def limits(self) -> Limits:
-        """The size limits as the plain value :func:`certify.spec.parse_spec` takes."""
+        """The size limits as the plain value :func:`certify.statement.spec.parse_spec` takes."""
         return Limits(
             max_points=self.max_points,
             max_model_points=self.max_model_points,

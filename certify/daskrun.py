@@ -1,11 +1,12 @@
 """Run the Monte-Carlo batches on a Dask cluster through joblib's Dask backend.
 
 ``with dask_backend("tcp://scheduler:8786"): certify(spec)`` sends every batch of
-:func:`certify.montecarlo.sample_sup_statistics` to the cluster unchanged: the sampler only
+:func:`certify.bounds.montecarlo.sample_sup_statistics` to the cluster unchanged: the sampler only
 speaks joblib. The sampling payload (the correlation factors, the large arrays) is one object
 passed to every task; joblib's Dask backend scatters an argument once per ``Parallel`` call
 when Dask's ``sizeof`` says it is large, so we register the payload's real size through
-:func:`certify.montecarlo.register_payload_size`; otherwise it would look like a 56-byte object
+:func:`certify.bounds.montecarlo.register_payload_size`; otherwise it would look like a 56-byte
+object
 and be pickled into every task. Streams are defined per fixed
 chunk of realizations, so a cluster gives the same ``T`` as a local run; a task lost with a
 killed worker is recomputed by the scheduler from the same seeds, and its rows are written
@@ -24,7 +25,7 @@ import joblib
 def _register_payload_size() -> None:
     from dask.sizeof import sizeof
 
-    from certify.montecarlo import register_payload_size
+    from certify.bounds.montecarlo import register_payload_size
 
     register_payload_size(sizeof.register)
 

@@ -1,8 +1,9 @@
 """``certify demo``: the paper's case study end to end, and figures from any statement.
 
 ``certify demo --trajectories`` goes the way of real data instead: it logs noisy runs of the
-case-study plant (:meth:`certify.systems.System.log_runs`), writes them as a CSV beside a spec
-that names it, and certifies from that spec alone (ẋ estimated by certify.derivatives).
+case-study plant (:meth:`certify.control.systems.System.log_runs`), writes them as a CSV beside a
+spec
+that names it, and certifies from that spec alone (ẋ estimated by certify.model.derivatives).
 """
 
 from __future__ import annotations
@@ -15,21 +16,24 @@ from typing import Any
 
 import numpy as np
 
-from certify import attest, derivatives, stats
-from certify.certificate import controller_from_predicate
-from certify.errors import ConvergenceWarning
-from certify.keys import public_pem
+from certify.base.errors import ConvergenceWarning
+from certify.bounds import stats
+from certify.bounds.stats import ConfidenceInterval, round_outward
+from certify.control.simulate import validate
+from certify.control.systems import LoggedRun, get_system
+from certify.model import derivatives
 from certify.pipeline import CertificationResult, Progress, RunOptions, certify
-from certify.simulate import validate
-from certify.spec import load_spec_file, trajectory_csv
-from certify.stats import ConfidenceInterval, round_outward
-from certify.systems import LoggedRun, get_system
+from certify.statement import attest
+from certify.statement.certificate import controller_from_predicate
+from certify.statement.keys import public_pem
+from certify.statement.spec import load_spec_file, trajectory_csv
 
 #: The paper's reported σ̄ and band (docs/method.md §3, §5), printed beside ours.
 PAPER_SIGMA_BAR = (0.022, 0.0616)
 PAPER_BAND = (0.04, 0.04)
 DEMO_PROBABILITY = 0.99
-#: The trajectory demo's log: runs of the case-study plant at 100 Hz (certify.systems.LOG_*).
+#: The trajectory demo's log: runs of the case-study plant at 100 Hz
+#: (certify.control.systems.LOG_*).
 TRAJECTORY_RUNS = 20
 TRAJECTORY_CSV = "trajectories.csv"
 #: One derivative kept per 40 samples (0.4 s; more than the window, so errors stay
@@ -109,7 +113,8 @@ def run_demo(
 
 def trajectory_noise_std(logs: tuple[LoggedRun, ...]) -> float:
     """The GP's output noise for estimated derivatives: the largest predicted RMS error of ẋ
-    over the states (:class:`certify.derivatives.DerivativeRecord`), rounded up to 2 digits."""
+    over the states (:class:`certify.model.derivatives.DerivativeRecord`), rounded up to 2
+    digits."""
     runs = [derivatives.Run(r.t, r.x, r.u) for r in logs]
     rec = derivatives.estimate(runs, derivatives.DerivativeRule()).record
     worst = max(rec.derivative_error_std or (0.0,))
@@ -225,7 +230,7 @@ def trajectory_summary_text(s: Mapping[str, Any], csv_path: Path, spec_path: Pat
 
 
 def figures_for(result: CertificationResult, out: Path, *, truth: Any = None) -> list[Path]:
-    from certify.plots import write_figures
+    from certify.report.plots import write_figures
 
     return write_figures(
         out,
@@ -303,7 +308,7 @@ def summary_text(s: Mapping[str, Any]) -> list[str]:
 
 def plot_statement(statement: Mapping[str, Any], out: Path) -> list[Path]:
     """Figures from a statement alone: rebuild μ, σ and the controller, re-simulate."""
-    from certify.plots import write_figures
+    from certify.report.plots import write_figures
 
     pred = statement["predicate"]
     controller = controller_from_predicate(pred)

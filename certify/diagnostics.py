@@ -3,7 +3,8 @@
 The hyperparameter fit (L-BFGS-B on the log marginal likelihood) and the σ̄ polish (L-BFGS-B
 on −σ²(x)) each record their optimiser's verdict in their result (:class:`FitReport`,
 :class:`SigmaBar`); :func:`convergence_warnings` turns those records into messages, which the
-pipeline issues as :class:`~certify.errors.ConvergenceWarning` and the CLI and the service show.
+pipeline issues as :class:`~certify.base.errors.ConvergenceWarning` and the CLI and the service
+show.
 """
 
 from __future__ import annotations
@@ -11,9 +12,9 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 
-from certify.bounds import SigmaBar
-from certify.errors import ConvergenceWarning
-from certify.gp import FitReport
+from certify.base.errors import ConvergenceWarning
+from certify.bounds.rkhs import SigmaBar
+from certify.model.gp import FitReport
 
 __all__ = ["convergence_warnings", "warn_all"]
 

@@ -12,25 +12,25 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from certify import attest
-from certify.bounds import DeterministicBound, SigmaBar, deterministic_bound, sigma_bars
-from certify.certificate import build_predicate
-from certify.deadline import Checkpoint
+from certify.base.deadline import Checkpoint
+from certify.base.errors import CertifyError, InfeasibleError, ModelError, StageError
+from certify.base.runstats import StageRun, blas_threads
+from certify.bounds.rkhs import DeterministicBound, SigmaBar, deterministic_bound, sigma_bars
 from certify.diagnostics import convergence_warnings, warn_all
-from certify.errors import CertifyError, InfeasibleError, ModelError, StageError
-from certify.gp import FitReport, GPModel
-from certify.runstats import StageRun, blas_threads
-from certify.spec import BandBound, Limits, ProbabilityBound, Problem, parse_spec
-from certify.subsets import ModelBuild, build_model
+from certify.model.gp import FitReport, GPModel
+from certify.model.subsets import ModelBuild, build_model
+from certify.statement import attest
+from certify.statement.certificate import build_predicate
+from certify.statement.spec import BandBound, Limits, ProbabilityBound, Problem, parse_spec
 
 if TYPE_CHECKING:
-    from certify.boxstatement import BoxStatement
-    from certify.funnel import Controller, FunnelParameters
-    from certify.kacrice import BoxBound
-    from certify.montecarlo import MonteCarloResult
-    from certify.sequential import SequentialBound, SequentialMonitor, SequentialState
-    from certify.simulate import ValidationResult
-    from certify.stats import BetaForProbability, ProbabilisticBound
+    from certify.bounds.boxstatement import BoxStatement
+    from certify.bounds.kacrice import BoxBound
+    from certify.bounds.montecarlo import MonteCarloResult
+    from certify.bounds.stats import BetaForProbability, ProbabilisticBound
+    from certify.control.funnel import Controller, FunnelParameters
+    from certify.control.simulate import ValidationResult
+    from certify.statement.sequential import SequentialBound, SequentialMonitor, SequentialState
 
 __all__ = [
     "STAGES",
@@ -88,7 +88,7 @@ class CertificationResult:
     box: BoxBound | None = None
     #: With montecarlo.stop: the stopped run and its decision (None for a fixed-size run).
     sequential: SequentialBound | None = None
-    #: How the model's rows were chosen (fit subset, reduction: certify.subsets).
+    #: How the model's rows were chosen (fit subset, reduction: certify.model.subsets).
     build: ModelBuild | None = None
     #: Per stage: wall and CPU seconds, processes and BLAS threads (the run summary, not signed).
     stages: tuple[StageRun, ...] = ()
@@ -102,7 +102,7 @@ def _bound(
     problem: Problem, sb: tuple[SigmaBar, ...], T: np.ndarray
 ) -> tuple[ProbabilisticBound, BetaForProbability | None]:
     """The certified bound for the spec's bound, and for `probability` how β was found."""
-    from certify import stats
+    from certify.bounds import stats
 
     bound = problem.bound
     confidence = problem.montecarlo.confidence
@@ -142,7 +142,7 @@ def _box(
 ) -> tuple[ProbabilisticBound, BetaForProbability | None, BoxStatement, BoxBound]:
     """The box statement (docs/box_bound.md): β from the spec or, in probability mode, the
     smallest common β whose Kac–Rice box lower end reaches p; the upper end from the grid."""
-    from certify import boxstatement, kacrice, stats
+    from certify.bounds import boxstatement, kacrice, stats
 
     bound, confidence = problem.bound, problem.montecarlo.confidence
     box_x = problem.sets.state
@@ -186,7 +186,8 @@ def _gate(
     checkpoint: Checkpoint,
     n_jobs: int | None,
 ) -> _Gate | None:
-    from certify import boxstatement, kacrice, sequential
+    from certify.bounds import boxstatement, kacrice
+    from certify.statement import sequential
 
     rule = sequential.rule_for(problem)
     if rule is None:
@@ -210,7 +211,8 @@ def _stopped(
     gate: _Gate, T: np.ndarray
 ) -> tuple[ProbabilisticBound, SequentialBound, BoxStatement | None]:
     """The stopped run's grid statement (grid CS), its decision, and the box statement."""
-    from certify import boxstatement, sequential
+    from certify.bounds import boxstatement
+    from certify.statement import sequential
 
     rule, lower = gate.monitor.rule, gate.monitor.lower
     seq = sequential.sequential_bound(T, gate.beta, rule, lower)
@@ -221,7 +223,7 @@ def _stopped(
 
 def _synthesize(problem: Problem, beta: np.ndarray) -> FunnelParameters:
     """Theorem 1 for the problem's sets and funnel options with the certified β."""
-    from certify.funnel import synthesize
+    from certify.control.funnel import synthesize
 
     f = problem.funnel
     return synthesize(
@@ -256,12 +258,12 @@ def certify(
     sampling. In the box domain the Kac–Rice bound is then computed before sampling (at the β
     of the beta/band mode): its lower end decides the pass side. Even a pass it decides needs
     no sample, but the first chunk is always drawn, so the upper end exists.
-    ``checkpoint`` (certify.deadline): when to stop — a cancel request or a time limit; every
+    ``checkpoint`` (certify.base.deadline): when to stop — a cancel request or a time limit; every
     stage polls it and the run ends with CanceledError or TimedOutError naming the stage.
     ``cancel()`` (True = stop) is the older form of ``checkpoint.cancel``.
 
-    Errors: the library's named errors (:class:`~certify.errors.CertifyError`) as raised;
-    anything else that fails inside a stage becomes :class:`~certify.errors.StageError` naming
+    Errors: the library's named errors (:class:`~certify.base.errors.CertifyError`) as raised;
+    anything else that fails inside a stage becomes :class:`~certify.base.errors.StageError` naming
     the stage (the last one reported to ``progress``). Exceptions raised by the callbacks
     themselves pass through unchanged.
     """
@@ -328,9 +330,9 @@ def _certify(
     on_sequential: Callable[[SequentialState], None] | None,
     checkpoint: Checkpoint | None,
 ) -> CertificationResult:
-    from certify import montecarlo
-    from certify.funnel import Controller
-    from certify.simulate import validate
+    from certify.bounds import montecarlo
+    from certify.control.funnel import Controller
+    from certify.control.simulate import validate
 
     options = options or RunOptions()
     cp = _checkpoint(checkpoint, cancel)

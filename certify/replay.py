@@ -1,7 +1,7 @@
 """Replay: recompute a certificate from its spec and compare every number it states.
 
 :func:`replay` verifies the certificate, refuses a spec whose digest is not the certificate's
-``spec_digest`` (:class:`~certify.errors.SpecMismatchError`), recomputes the whole certificate
+``spec_digest`` (:class:`~certify.base.errors.SpecMismatchError`), recomputes the whole certificate
 with :func:`certify.pipeline.certify`, and compares the two predicates number by number. Each
 number has a rule (:data:`RULES`, first match by path wins):
 
@@ -44,7 +44,7 @@ versa.
 
 "Same stack" means the certificate's and the replay's ``software`` agree on Python, numpy,
 scipy, the BLAS libraries (version, kernel, threads), the thread counts, the CPU model and the
-lock digest (:func:`certify.stack.stack_differences`).
+lock digest (:func:`certify.base.stack.stack_differences`).
 """
 
 from __future__ import annotations
@@ -56,8 +56,9 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from certify import attest, stack
-from certify.errors import ConvergenceWarning, FieldProblem, SpecMismatchError
+from certify.base import stack
+from certify.base.errors import ConvergenceWarning, FieldProblem, SpecMismatchError
+from certify.statement import attest
 
 __all__ = [
     "FITTED_RTOL",
@@ -85,7 +86,7 @@ FITTED_RTOL = 1e-4
 #: are zero up to round-off, e.g. an invariant box's corner at -2.999999999999999).
 FLOAT64_ATOL = 1e-12
 #: Relative tolerance of the closed-loop simulation's numbers: a hundred times the integrator's
-#: rtol (1e-6; certify.simulate), since its adaptive step control follows any perturbation
+#: rtol (1e-6; certify.control.simulate), since its adaptive step control follows any perturbation
 #: of μ or σ with steps of its own.
 SIMULATION_RTOL = 1e-4
 _UNIT_ROUNDOFF = {"float32": 2.0**-24, "float64": 2.0**-53}
@@ -158,7 +159,7 @@ class Replay:
     keyid: str
     spec_digest: str
     same_stack: bool
-    #: the fields of the stack that differ (certify.stack.IDENTITY_FIELDS)
+    #: the fields of the stack that differ (certify.base.stack.IDENTITY_FIELDS)
     stack_differences: tuple[str, ...]
     original_stack: Mapping[str, Any]
     replay_stack: Mapping[str, Any]

@@ -20,9 +20,9 @@ from typing import Any
 
 import httpx
 
-from certify import attest
-from certify.keys import jwks_to_public_keys
-from certify.systems import get_system
+from certify.control.systems import get_system
+from certify.statement import attest
+from certify.statement.keys import jwks_to_public_keys
 from service.process import free_port
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -2,7 +2,7 @@
 ``data: {"dataset": id}`` of a spec resolved to that data when the spec is submitted.
 
 A dataset's id is ``sha256:`` + the hex SHA-256 of the RFC 8785 canonical JSON of its data
-object — exactly the digest :func:`certify.attest.dataset_digest` puts in a certificate's
+object — exactly the digest :func:`certify.statement.attest.dataset_digest` puts in a certificate's
 subject. The service replaces a reference by the stored data *before* the spec is validated
 and stored with its job, so
 
@@ -23,9 +23,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from certify.canonical import canonical_json
-from certify.errors import FieldProblem, SpecError, UnsignableValueError
-from certify.spec import DATASET_ID, DataShape, data_shape
+from certify.base.canonical import canonical_json
+from certify.base.errors import FieldProblem, SpecError, UnsignableValueError
+from certify.statement.spec import DATASET_ID, DataShape, data_shape
 from service.errors import DatasetTooLargeError
 from service.store import DatasetRecord, Store
 
@@ -59,7 +59,7 @@ def prepare_upload(data: Any, max_bytes: int) -> Upload:
                 "itself (x and y; x, xdot and u; or csv)",
             )
         )
-    shape = data_shape(data)  # every accepted data form, in one place (certify.spec)
+    shape = data_shape(data)  # every accepted data form, in one place (certify.statement.spec)
     canonical = _canonical(data)
     if len(canonical) > max_bytes:
         raise DatasetTooLargeError(len(canonical), max_bytes)

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from certify import jsonio
+from certify.base import jsonio
 from service.auth import Authenticator, Principal
 from service.jobs import JobManager
 from service.metrics import ServiceMetrics
@@ -63,7 +63,7 @@ def visible_job(job: JobRecord | None, caller: Principal, job_id: str) -> JobRec
 
 
 async def json_body(request: Request, max_bytes: int | None = None) -> Any:
-    """The body parsed by the one strict parser (:func:`certify.jsonio.loads`, as the CLI):
+    """The body parsed by the one strict parser (:func:`certify.base.jsonio.loads`, as the CLI):
     415 if declared as non-JSON; 400 if not JSON or nested too deeply; 413 over ``max_bytes``
     (default ``max_body_bytes``; the body-size middleware refuses larger bodies first); 422 for
     a repeated key (named by its JSON path). Every route reads its body here."""

@@ -1,7 +1,7 @@
 """The service's own named errors, free of any HTTP type (FastAPI, Starlette).
 
 The store, the job manager and the routes raise these; :mod:`service.problems` alone maps them
-(and the library's errors in :mod:`certify.errors`) to RFC 9457 problems and status codes.
+(and the library's errors in :mod:`certify.base.errors`) to RFC 9457 problems and status codes.
 """
 
 from __future__ import annotations

@@ -33,9 +33,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol, TypeVar
 
+from certify.base.deadline import Checkpoint
+from certify.base.errors import CanceledError, ConvergenceWarning, StageError, TimedOutError
 from certify.daskrun import backend_for
-from certify.deadline import Checkpoint
-from certify.errors import CanceledError, ConvergenceWarning, StageError, TimedOutError
 from service import leases
 from service.errors import WorkerLostError
 from service.problems import problem_for
@@ -126,7 +126,7 @@ def _resolve(fn: str | CertifyFn) -> CertifyFn:
 
 
 def _keyring(signing_key: str | None, data_dir: str) -> Any:
-    from certify.keys import load_keyring
+    from certify.statement.keys import load_keyring
 
     key = (signing_key, data_dir)
     if key not in _KEYRINGS:
@@ -245,7 +245,7 @@ def _spec_digest(result: Any) -> str | None:
 def run_job(task: JobTask, stop_event: Any = None) -> JobOutcome:
     """Run one attempt of one job and write its outcome to the store (the worker's body)."""
     from certify.pipeline import RunOptions
-    from certify.spec import Limits
+    from certify.statement.spec import Limits
 
     t0 = time.monotonic()
     log = {"job_id": task.job_id, "attempt": task.attempt}

@@ -18,8 +18,8 @@ from typing import Any
 from fastapi import FastAPI
 
 from certify import __version__
-from certify.certificate import Statement
-from certify.spec import Spec
+from certify.statement.certificate import Statement
+from certify.statement.spec import Spec
 from service import problems
 from service.auth import Authenticator
 from service.deps import AppState
@@ -130,7 +130,7 @@ def create_app(
     settings = settings.model_copy(
         update={"api_tokens": "<redacted>" if settings.api_tokens else ""}
     )
-    from certify.keys import load_keyring
+    from certify.statement.keys import load_keyring
 
     private_dir(settings.data_dir)
     keyring = load_keyring(settings.signing_key, settings.data_dir)

@@ -21,7 +21,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from certify.errors import (
+from certify.base.errors import (
     ArgumentError,
     BoxBoundError,
     BoxBoundUnresolvedError,
@@ -143,7 +143,7 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (MalformedBodyError, 400, "malformed-body", "The request body is not valid JSON"),
     (InvalidBodyError, 422, "request-invalid", "The request is invalid"),
     (RequestTimeoutError, 408, "request-timeout", "The request body arrived too slowly"),
-    # the strict parser (certify.jsonio) of every body: the same rules as the CLI's
+    # the strict parser (certify.base.jsonio) of every body: the same rules as the CLI's
     (MalformedJSONError, 400, "malformed-body", "The request body is not valid JSON"),
     (JSONDepthError, 400, "json-too-deep", "The request body is nested too deeply"),
     (JSONSizeError, 413, "payload-too-large", "The request body is too large"),

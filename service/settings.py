@@ -17,8 +17,8 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
+from certify.base.errors import CertifyError
 from certify.config import Settings
-from certify.errors import CertifyError
 
 ROLES = ("submit", "admin")
 Role = Literal["submit", "admin"]
@@ -232,7 +232,7 @@ class ServiceSettings(Settings):
 
 def check_signing_key(signing_key: Path | None, data_dir: Path, where: str) -> None:
     """A configured signing key that is not the development key (``DATA_DIR/keys/dev-...``)."""
-    from certify.keys import DEV_KEY_RELPATH
+    from certify.statement.keys import DEV_KEY_RELPATH
 
     fix = "set CERTIFY_SIGNING_KEY to a PEM from `certify keygen --out key.pem`"
     if signing_key is None or str(signing_key) == "":

@@ -15,7 +15,7 @@ outcome, and notices a process that died. Compared with a ``ProcessPoolExecutor`
   and a thread of its own checks the parent's pid every half second (other systems, and a
   second line of defence): once orphaned, it SIGKILLs its process group — itself and its loky
   workers, even those still starting up. Loky workers also watch their parent from their first
-  stop poll (``certify.deadline.RemoteStop``).
+  stop poll (``certify.base.deadline.RemoteStop``).
 - A worker that died by itself (out of memory, a crash) fails its run with a WorkerLostError
   without ``killed``; the slot is restarted, with a back-off if processes keep dying at start.
 """

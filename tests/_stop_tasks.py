@@ -20,8 +20,8 @@ def stuck_or_quick(spec, *, signer, progress, cancel, limits, **_):  # type: ign
     run), 3 sleeps 4 s without polling, any other seed returns a small signed statement."""
     from types import SimpleNamespace
 
-    from certify import attest
-    from certify.spec import parse_spec
+    from certify.statement import attest
+    from certify.statement.spec import parse_spec
 
     problem = parse_spec(spec, limits)
     progress("fit", 0, problem.n)

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from certify.systems import paper_f
+from certify.control.systems import paper_f
 
 
 def _thread_environment() -> dict[str, str | None]:
     import os
 
-    from certify.stack import THREAD_ENV
+    from certify.base.stack import THREAD_ENV
 
     return {k: os.environ.get(k) for k in THREAD_ENV}
 
@@ -33,7 +33,8 @@ def _set_thread_environment(values: dict[str, str | None]) -> None:
 
 @pytest.fixture(autouse=True)
 def _thread_environment_restored():
-    """Every test starts and ends with the thread and kernel variables (certify.stack.THREAD_ENV)
+    """Every test starts and ends with the thread and kernel variables
+    (certify.base.stack.THREAD_ENV)
     the session started with.
 
     Importing or starting Dask sets MKL_NUM_THREADS=1 and the like in this process's environment

@@ -9,7 +9,7 @@ from typing import Any
 
 from hypothesis import strategies as st
 
-from certify.systems import get_system
+from certify.control.systems import get_system
 
 EDGES = [
     0.0,

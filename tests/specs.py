@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from certify.systems import get_system
+from certify.control.systems import get_system
 
 
 def small_paper_spec() -> dict[str, Any]:

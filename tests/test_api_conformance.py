@@ -29,8 +29,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from certify.keys import generate_private_key, write_keypair
-from certify.systems import get_system
+from certify.control.systems import get_system
+from certify.statement.keys import generate_private_key, write_keypair
 from service.problems import PROBLEM_JSON
 from service.process import ServiceProcess
 from service.routes.docs import ASSETS, DOCS_CSP

@@ -22,8 +22,7 @@ from securesystemslib.dsse import Envelope as SslEnvelope
 from securesystemslib.exceptions import VerificationError
 from securesystemslib.signer import CryptoSigner, SSlibKey
 
-from certify import attest, keys
-from certify.errors import (
+from certify.base.errors import (
     InvalidStatementError,
     KeyLoadError,
     MalformedEnvelopeError,
@@ -34,6 +33,7 @@ from certify.errors import (
     SignatureMismatchError,
     UnsignableValueError,
 )
+from certify.statement import attest, keys
 
 DATA = {"x": [[-4.1, 2.0], [0.5, -1.25]], "y": [[0.3, -1.2], [1e-7, 3.0]]}
 SPEC = {"version": 1, "data": DATA, "noise_std": 0.01, "bound": {"band": [0.04, 0.04]}}
@@ -143,7 +143,7 @@ def test_build_statement_shape(statement: dict[str, Any]) -> None:
     software = pred["software"]
     assert software["name"] == "funnel-certify"
     assert software["version"] == importlib.metadata.version("funnel-certify")
-    # the numerical stack (issue 20): certify.stack.collect() of this process
+    # the numerical stack (issue 20): certify.base.stack.collect() of this process
     assert software["numpy"] == np.__version__ and software["python"] == platform.python_version()
     assert software["lock"] == "unlocked" or software["lock"].startswith("sha256:")
     assert pred["created"] == "2026-12-13T15:20:00Z"

@@ -7,15 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from certify.bounds import (
+from certify.bounds.rkhs import (
     deterministic_bound,
     estimate_lipschitz,
     kernel_derivative_sup,
     sigma_bar,
 )
-from certify.certificate import deterministic_section
-from certify.gp import GPPosterior, Hyperparameters, fit_model
-from certify.grid import grid_points
+from certify.model.gp import GPPosterior, Hyperparameters, fit_model
+from certify.model.grid import grid_points
+from certify.statement.certificate import deterministic_section
 
 PAPER_BOX = np.array([[-5.0, 5.0], [-5.0, 5.0]])
 

@@ -4,7 +4,8 @@
 computation (and scikit-learn's GaussianProcessRegressor) at moderate noise, the unit diagonal
 of the correlation, the marginal law 2Φ(β) − 1 at one point, and Rice's bound for a stationary
 1-D prior.
-(b) The issue's small-noise cases: the certified lower end of certify.kacrice.box_bound must be
+(b) The issue's small-noise cases: the certified lower end of certify.bounds.kacrice.box_bound must
+be
 ≤ the reference's one-sided Clopper–Pearson upper end (confidence 0.999), or a refusal.
 """
 
@@ -259,8 +260,8 @@ def _issue_case(name: str, ratio: float) -> object:
 
 def _check_sound(case: object, level: float, realizations: int) -> None:
     """Certified lower end at the reference's β for ``level`` ≤ the reference's CP upper end."""
-    from certify import kacrice
-    from certify.errors import BoxBoundError
+    from certify.base.errors import BoxBoundError
+    from certify.bounds import kacrice
 
     X, Y, hypers, noise, box = case.build()  # type: ignore[attr-defined]
     model = br.gp_model(X, Y, hypers, noise)

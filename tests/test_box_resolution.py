@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from certify import fieldlaw, gp, kacrice, xrule
-from certify.errors import BoxBoundUnresolvedError
+from certify.base.errors import BoxBoundUnresolvedError
+from certify.bounds import fieldlaw, kacrice, xrule
+from certify.model import gp
 
 
 def _post(X: np.ndarray, y: np.ndarray, s: float, l: tuple[float, ...], noise: float):
@@ -216,8 +217,8 @@ def test_certify_refuses_an_unresolvable_box_bound_with_its_problem(monkeypatch)
     import joblib
 
     from certify.cli import EXIT_INPUT, exit_code_for
+    from certify.control.systems import get_system
     from certify.pipeline import certify
-    from certify.systems import get_system
     from service.problems import problem_for
 
     spec = get_system("paper").spec(

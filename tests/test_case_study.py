@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from certify.certificate import gp_model
-from certify.montecarlo import grid_points
-from certify.systems import get_system
+from certify.bounds.montecarlo import grid_points
+from certify.control.systems import get_system
+from certify.statement.certificate import gp_model
 
 EXE = str(Path(sys.executable).parent / "certify")
 PUBLISHED = [

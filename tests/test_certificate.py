@@ -14,10 +14,10 @@ import jsonschema
 import numpy as np
 import pytest
 
-from certify import certificate
-from certify.errors import InvalidStatementError
+from certify.base.errors import InvalidStatementError
+from certify.control.systems import get_system
 from certify.pipeline import certify
-from certify.systems import get_system
+from certify.statement import certificate
 
 
 def small_spec(**overrides) -> dict:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from certify.systems import get_system
+from certify.control.systems import get_system
 
 EXE = shutil.which("certify", path=str(Path(sys.executable).parent)) or "certify"
 

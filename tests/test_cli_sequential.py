@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from certify.systems import get_system
+from certify.control.systems import get_system
 
 EXE = str(Path(sys.executable).with_name("certify"))
 

@@ -18,8 +18,8 @@ from typing import Any
 import httpx
 import pytest
 
-from certify import attest
-from certify.client import (
+from certify.base.errors import CanceledError, SignatureMismatchError, SpecError
+from certify.sdk.client import (
     AsyncClient,
     AuthError,
     Client,
@@ -35,8 +35,8 @@ from certify.client import (
     WaitTimeoutError,
     parse_retry_after,
 )
-from certify.errors import CanceledError, SignatureMismatchError, SpecError
-from certify.keys import KeyRing, generate_private_key
+from certify.statement import attest
+from certify.statement.keys import KeyRing, generate_private_key
 
 SPEC = {"version": 1, "montecarlo": {"seed": 4}}
 PROBLEM = "application/problem+json"

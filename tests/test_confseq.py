@@ -9,9 +9,9 @@ import pytest
 import scipy.integrate
 import scipy.stats
 
-from certify import confseq
-from certify.confseq import confidence_sequence, decide, log_mixture, lower_end
-from certify.stats import clopper_pearson
+from certify.bounds import confseq
+from certify.bounds.confseq import confidence_sequence, decide, log_mixture, lower_end
+from certify.bounds.stats import clopper_pearson
 
 
 def log_mixture_quad(k: int, n: int, p0: float) -> float:

@@ -10,9 +10,9 @@ import signal
 import numpy as np
 import pytest
 
+from certify.bounds.montecarlo import sample_sup_statistics
 from certify.daskrun import dask_backend
-from certify.gp import Hyperparameters, fit_model
-from certify.montecarlo import sample_sup_statistics
+from certify.model.gp import Hyperparameters, fit_model
 from certify.pipeline import certify
 
 distributed = pytest.importorskip("distributed")
@@ -61,7 +61,7 @@ def small_spec(paper_data) -> dict:
 
 def test_payload_is_sent_once_per_worker_not_per_task(cluster, model, monkeypatch):
     """The factor (the big arrays) is pickled once per worker (broadcast), never per task."""
-    from certify.montecarlo import _Payload
+    from certify.bounds.montecarlo import _Payload
 
     pickled = []
     original = _Payload.__reduce_ex__

@@ -26,9 +26,9 @@ from test_service_api import (  # noqa: F401 (fixtures)
     wait_for,
 )
 
-from certify import attest
-from certify.errors import SpecError
-from certify.spec import data_shape, parse_spec
+from certify.base.errors import SpecError
+from certify.statement import attest
+from certify.statement.spec import data_shape, parse_spec
 
 DATA = spec()["data"]
 

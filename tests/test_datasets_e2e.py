@@ -17,9 +17,9 @@ import pytest
 import rfc8785
 from test_service_e2e import ENV, small_spec
 
-from certify import attest
-from certify.client import Client, ConflictError, NotFoundError, SpecRejectedError
-from certify.keys import generate_private_key, jwks_to_public_keys, write_keypair
+from certify.sdk.client import Client, ConflictError, NotFoundError, SpecRejectedError
+from certify.statement import attest
+from certify.statement.keys import generate_private_key, jwks_to_public_keys, write_keypair
 from service.process import ServiceProcess
 
 pytestmark = pytest.mark.slow

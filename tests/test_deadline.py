@@ -1,4 +1,4 @@
-"""One stop mechanism (certify.deadline): every stage polls it, mid-stage; a time limit ends a
+"""One stop mechanism (certify.base.deadline): every stage polls it, mid-stage; a time limit ends a
 run naming the stage; loky tasks stop through the relayed flag; the CLI's ``--timeout``."""
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from _stop_tasks import polling_task
 
-from certify.deadline import NEVER, Checkpoint, RemoteStop, relay
-from certify.errors import CanceledError, SimulationError, TimedOutError
+from certify.base.deadline import NEVER, Checkpoint, RemoteStop, relay
+from certify.base.errors import CanceledError, SimulationError, TimedOutError
+from certify.control.systems import get_system
 from certify.pipeline import STAGES, certify
-from certify.systems import get_system
 
 
 def spec(domain: str = "grid", **overrides) -> dict:
@@ -102,9 +102,9 @@ def test_relay_stops_tasks_in_other_processes_with_the_callers_reason() -> None:
 
 
 def test_a_horizon_beyond_the_step_budget_is_refused_before_integrating() -> None:
-    from certify.funnel import Controller
-    from certify.simulate import MAX_STEPS, simulate_many
-    from certify.spec import parse_spec
+    from certify.control.funnel import Controller
+    from certify.control.simulate import MAX_STEPS, simulate_many
+    from certify.statement.spec import parse_spec
 
     res = certify(spec(montecarlo={"realizations": 500, "grid": [11, 11], "seed": 0,
                                    "domain": "grid"}))  # fmt: skip

@@ -1,4 +1,5 @@
-"""certify.derivatives: the filter against a hand-written least-squares fit, exact derivatives,
+"""certify.model.derivatives: the filter against a hand-written least-squares fit, exact
+derivatives,
 the error model (bias coefficient, noise estimate, plug-in window), and the estimate's record."""
 
 from __future__ import annotations
@@ -8,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from certify import derivatives as d
-from certify.derivatives import DerivativeRule, Run
+from certify.model import derivatives as d
+from certify.model.derivatives import DerivativeRule, Run
 
 
 def hand_savgol_derivative(x: np.ndarray, dt: float, window: int, polyorder: int) -> np.ndarray:

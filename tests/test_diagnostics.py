@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from certify.bounds import SigmaBar, sigma_bar
+from certify.base.errors import ConvergenceWarning
+from certify.bounds.rkhs import SigmaBar, sigma_bar
+from certify.control.systems import get_system
 from certify.diagnostics import convergence_warnings
-from certify.errors import ConvergenceWarning
-from certify.gp import FitReport, Hyperparameters, fit_hyperparameters, fit_model_with_reports
+from certify.model.gp import FitReport, Hyperparameters, fit_hyperparameters, fit_model_with_reports
 from certify.pipeline import certify
-from certify.systems import get_system
 
 H = Hyperparameters(1.0, (1.0, 1.0))
 
@@ -29,7 +29,7 @@ def test_the_fit_records_the_winning_runs_verdict() -> None:
     X, Y = linear_data()
     r = fit_hyperparameters(X, Y[:, 1], 0.01, box_width=np.array([10.0, 10.0]))
     # the same single L-BFGS-B run, repeated independently, gives the same verdict
-    from certify.gp import initial_hyperparameters, log_marginal_likelihood, theta_bounds
+    from certify.model.gp import initial_hyperparameters, log_marginal_likelihood, theta_bounds
 
     bounds = theta_bounds(X, Y[:, 1], np.array([10.0, 10.0]))
     lo, hi = np.array(bounds).T

@@ -32,9 +32,12 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from certify import attest, sdk_core
-from certify.errors import KeyLoadError, RevokedKeyError, SignatureMismatchError, SpecError
-from certify.keys import (
+from certify.base.errors import KeyLoadError, RevokedKeyError, SignatureMismatchError, SpecError
+from certify.base.userfiles import MAX_CERTIFICATE_BYTES, MAX_DATA_FILE_BYTES, MAX_KEY_BYTES
+from certify.control.systems import get_system
+from certify.sdk import core as sdk_core
+from certify.statement import attest
+from certify.statement.keys import (
     DEV_KEY_RELPATH,
     KeyRing,
     TrustedKeys,
@@ -43,9 +46,7 @@ from certify.keys import (
     public_jwk,
     write_keypair,
 )
-from certify.spec import load_spec_file
-from certify.systems import get_system
-from certify.userfiles import MAX_CERTIFICATE_BYTES, MAX_DATA_FILE_BYTES, MAX_KEY_BYTES
+from certify.statement.spec import load_spec_file
 from service.process import ServiceProcess, free_port
 from service.settings import MIN_TOKEN_CHARS, InsecureSettingsError, ServiceSettings
 

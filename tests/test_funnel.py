@@ -10,19 +10,19 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from certify.certificate import (
-    controller_from_predicate,
-    controller_section,
-    funnel_parameters,
-    model_section,
-)
-from certify.errors import ArgumentError, InfeasibleError, InvalidStatementError
-from certify.funnel import (
+from certify.base.errors import ArgumentError, InfeasibleError, InvalidStatementError
+from certify.control.funnel import (
     Controller,
     FunnelParameters,
     synthesize,
     transformation,
     transformation_inverse,
+)
+from certify.statement.certificate import (
+    controller_from_predicate,
+    controller_section,
+    funnel_parameters,
+    model_section,
 )
 
 PAPER_A = [[-3.0, -2.0], [-3.0, -2.0]]
@@ -336,7 +336,7 @@ def test_from_dict_refuses_missing_or_broken_fields() -> None:
 
 
 def test_controller_from_statement_with_a_fitted_gp() -> None:
-    from certify.gp import fit_model
+    from certify.model.gp import fit_model
 
     rng = np.random.default_rng(5)
     X = rng.uniform(-5, 5, (30, 2))

@@ -9,10 +9,10 @@ import pytest
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
 
-from certify import gp
-from certify.certificate import gp_model, model_section
-from certify.errors import ModelError
-from certify.gp import GPPosterior, Hyperparameters, fit_model_with_reports
+from certify.base.errors import ModelError
+from certify.model import gp
+from certify.model.gp import GPPosterior, Hyperparameters, fit_model_with_reports
+from certify.statement.certificate import gp_model, model_section
 
 
 @pytest.mark.parametrize(
@@ -140,7 +140,7 @@ def test_first_step_does_not_jump_to_a_corner_of_the_bounds():
     """On a 7×7 grid of the case study the LML gradient at the data-driven start is in the
     hundreds; unscaled, L-BFGS-B's first step lands on the bounds (l = 0.01, LML −152). The
     fit from that single start must beat the paper's published θ on the same data."""
-    from certify.systems import paper_f
+    from certify.control.systems import paper_f
 
     g = np.linspace(-5, 5, 7)
     X = np.array([[a, b] for a in g for b in g])

@@ -6,7 +6,7 @@ from html.parser import HTMLParser
 
 import pytest
 
-from certify.html import Markup, attributes, escape, join, tag
+from certify.report.html import Markup, attributes, escape, join, tag
 
 
 class Collect(HTMLParser):

@@ -11,8 +11,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from certify import jsonio
-from certify.errors import DuplicateKeyError, JSONDepthError, JSONSizeError, MalformedJSONError
+from certify.base import jsonio
+from certify.base.errors import DuplicateKeyError, JSONDepthError, JSONSizeError, MalformedJSONError
 
 SETTINGS = settings(
     max_examples=150,

@@ -7,10 +7,10 @@ import pytest
 import scipy.integrate
 import scipy.stats
 
-from certify import fieldlaw, kacrice, montecarlo, stats
-from certify import gaussian as gs
-from certify.errors import ArgumentError, BoxBoundError
-from certify.gp import GPModel, GPPosterior, Hyperparameters
+from certify.base.errors import ArgumentError, BoxBoundError
+from certify.bounds import fieldlaw, kacrice, montecarlo, stats
+from certify.bounds import gaussian as gs
+from certify.model.gp import GPModel, GPPosterior, Hyperparameters
 
 RNG = np.random.default_rng(20261215)
 PAPER_HYPER = (Hyperparameters(316.0, (2.9, 177.0)), Hyperparameters(25.3, (1.67, 50.5)))
@@ -300,7 +300,7 @@ def test_degenerate_gradient_is_refused() -> None:
 
 
 def test_the_spec_refuses_exactly_what_the_bound_cannot_do() -> None:
-    from certify.spec import BOX_MAX_DIMENSION
+    from certify.statement.spec import BOX_MAX_DIMENSION
 
     assert BOX_MAX_DIMENSION == kacrice.MAX_DIMENSION
     with pytest.raises(ArgumentError, match="1 to 3 dimensions"):

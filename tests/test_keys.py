@@ -16,8 +16,8 @@ import pytest
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 
-from certify import keys
-from certify.errors import KeyFileExistsError, KeyLoadError, UnsupportedKeyError
+from certify.base.errors import KeyFileExistsError, KeyLoadError, UnsupportedKeyError
+from certify.statement import keys
 
 
 def _mode(path: Path) -> int:
@@ -262,7 +262,7 @@ def test_dev_key_generated_once_with_0600_and_warning(
 ) -> None:
     path = tmp_path / "keys" / "dev-signing.pem"
     with (
-        caplog.at_level(logging.WARNING, logger="certify.keys"),
+        caplog.at_level(logging.WARNING, logger="certify.statement.keys"),
         pytest.warns(keys.DevKeyWarning, match="DEVELOPMENT"),
     ):
         first = keys.dev_signing_key(tmp_path)
@@ -274,7 +274,7 @@ def test_dev_key_generated_once_with_0600_and_warning(
 
     caplog.clear()
     with (
-        caplog.at_level(logging.WARNING, logger="certify.keys"),
+        caplog.at_level(logging.WARNING, logger="certify.statement.keys"),
         pytest.warns(keys.DevKeyWarning),
     ):
         second = keys.dev_signing_key(tmp_path)

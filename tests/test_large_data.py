@@ -1,4 +1,4 @@
-"""Issue 14 §2–3: learned noise, the fit subset and the data reduction (certify.subsets).
+"""Issue 14 §2–3: learned noise, the fit subset and the data reduction (certify.model.subsets).
 
 Independent references: scikit-learn's GaussianProcessRegressor (LML and optimum with a
 WhiteKernel), a dense brute-force greedy for the pivoted-Cholesky selection, dense numpy for
@@ -18,15 +18,16 @@ import pytest
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
-from certify import attest, certificate, gp, subsets
-from certify import montecarlo as mc
-from certify.deadline import Checkpoint
-from certify.errors import CanceledError, InvalidStatementError, SpecError
-from certify.gp import Hyperparameters
-from certify.keys import generate_private_key
+from certify.base.deadline import Checkpoint
+from certify.base.errors import CanceledError, InvalidStatementError, SpecError
+from certify.bounds import montecarlo as mc
+from certify.control.systems import get_system, paper_f
+from certify.model import gp, subsets
+from certify.model.gp import Hyperparameters
 from certify.pipeline import certify
-from certify.spec import Limits, parse_spec
-from certify.systems import get_system, paper_f
+from certify.statement import attest, certificate
+from certify.statement.keys import generate_private_key
+from certify.statement.spec import Limits, parse_spec
 
 KEY = generate_private_key()
 GOLDEN = Path(__file__).with_name("data") / "given_noise_predicate.json"

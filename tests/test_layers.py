@@ -1,92 +1,107 @@
-"""The allowed import layers of the library, so the one-way data flow stays one-way.
+"""The allowed imports of the library, so the one-way data flow stays one-way.
 
-A module may import only modules of lower layers (every import counts: at the top, inside a
-function, or for type checking only). The library never imports the service (but for the CLI's
-``serve``), and the service's store and named errors never import an HTTP framework.
+The library is a stack of packages (``LAYERS``, lowest first). A module may import modules of
+its own package and of lower layers only; two packages on one layer (the report and the SDK)
+never import each other. Every import counts: at the top, inside a function, or for type
+checking only. Between modules the import graph has no cycle, in the library and in the service.
+The library never imports the service (but for the CLI's ``serve``), and the service's store and
+named errors never import an HTTP framework. The graph is the one ``tools/layers.py`` prints.
 """
 
 from __future__ import annotations
 
 import ast
+import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
-#: Lowest first. Foundations, then the mathematics, then the results and the certificate,
-#: then the one entry point, then the shells (SDK, demo, the report, CLI). The report is a view
-#: of a certificate: above it (and the safe-HTML builder, which imports only the standard
-#: library), below the CLI.
+_spec = importlib.util.spec_from_file_location("_layers_tool", ROOT / "tools" / "layers.py")
+assert _spec is not None and _spec.loader is not None
+layers = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = layers
+_spec.loader.exec_module(layers)
+
+#: Lowest first; the top level of ``certify`` (the pipeline, the CLI, the demo, replay, the
+#: settings, the Dask runner) is the last layer. The controller knows nothing of the GP: model
+#: and control are siblings; the statement (spec, certificate) sits on both the bounds and the
+#: controller; the report and the SDK are two views of a statement, side by side.
 LAYERS: tuple[frozenset[str], ...] = (
-    frozenset({"errors", "arrays", "stats", "gaussian"}),
-    frozenset({"userfiles", "jsonio", "stack", "splitdot", "runstats", "xrule"}),
-    frozenset(
-        {
-            "canonical",
-            "deadline",
-            "grid",
-            "gp",
-            "keys",
-            "funnel",
-            "systems",
-            "confseq",
-            "derivatives",
-        }
-    ),
-    frozenset({"spec_ranges"}),
-    frozenset({"spec", "montecarlo", "simulate", "attest", "fieldlaw", "subsets"}),
-    frozenset({"bounds", "config", "plots", "daskrun", "sdk_core", "kacrice", "sequential"}),
-    frozenset({"boxstatement"}),
-    frozenset({"certificate", "diagnostics", "_client_async", "_client_sync"}),
-    frozenset({"pipeline", "client"}),
-    frozenset({"demo", "replay"}),
-    frozenset({"html", "report_figures"}),
-    frozenset({"report_fields"}),
-    frozenset({"report_sections"}),
-    frozenset({"report"}),
-    frozenset({"cli"}),
+    frozenset({"certify.base"}),
+    frozenset({"certify.model", "certify.control"}),
+    frozenset({"certify.bounds"}),
+    frozenset({"certify.statement"}),
+    frozenset({"certify.report", "certify.sdk"}),
+    frozenset({"certify"}),
 )
 LAYER = {name: i for i, names in enumerate(LAYERS) for name in names}
+SUBPACKAGES = sorted(LAYER.keys() - {"certify"})
+
+GRAPH = layers.graph(ROOT, ["certify", "service"])
+MODULES = sorted(m for m in GRAPH if m.startswith("certify."))
 
 
 def imports_of(path: Path) -> set[str]:
-    """Top-level package names and ``certify.<module>`` names a file imports, anywhere."""
+    """Every module name a file imports, anywhere (``from a import b``: ``a`` and ``a.b``)."""
     out: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         if isinstance(node, ast.Import):
             out.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            if node.module == "certify":  # from certify import attest, __version__
-                out.update(f"certify.{a.name}" for a in node.names)
-            else:
-                out.add(node.module)
+            out.add(node.module)
+            out.update(f"{node.module}.{a.name}" for a in node.names)
     return out
 
 
-def certify_modules() -> list[str]:
-    return sorted(p.stem for p in (ROOT / "certify").glob("*.py") if p.stem != "__init__")
+def test_every_package_has_a_layer() -> None:
+    found = {"certify." + p.parent.name for p in (ROOT / "certify").glob("*/__init__.py")} | {
+        "certify"
+    }
+    assert found == set(LAYER)
+    assert {layers.package_of(m) for m in MODULES} <= set(LAYER)
 
 
-def test_every_module_has_a_layer() -> None:
-    assert set(certify_modules()) == set(LAYER)
+@pytest.mark.parametrize("package", SUBPACKAGES)
+def test_every_subpackage_says_what_it_owns(package: str) -> None:
+    """A docstring (what the package owns, what it may import) and nothing else: no re-exports."""
+    tree = ast.parse((ROOT / package.replace(".", "/") / "__init__.py").read_text("utf-8"))
+    assert ast.get_docstring(tree), f"{package} has no docstring"
+    assert "import" in (ast.get_docstring(tree) or "").lower(), f"{package}: say what it may import"
+    assert len(tree.body) == 1, f"{package}/__init__.py holds more than its docstring"
 
 
-@pytest.mark.parametrize("module", certify_modules())
+@pytest.mark.parametrize("module", MODULES)
 def test_imports_go_down_only(module: str) -> None:
-    mine = LAYER[module]
-    for name in imports_of(ROOT / "certify" / f"{module}.py"):
-        top = name.split(".")[0]
-        if module != "cli":  # `certify serve` starts the service: the CLI is a shell over both
-            assert top != "service", f"certify.{module} imports the service ({name})"
-        if top != "certify" or name.count(".") == 0:
+    mine = layers.package_of(module)
+    for target in GRAPH[module]:
+        if module != "certify.cli":  # `certify serve` starts the service: a shell over both
+            assert not target.startswith("service"), f"{module} imports the service ({target})"
+        if not target.startswith("certify."):
             continue
-        target = name.split(".")[1]
-        if target not in LAYER:  # certify.__version__ and the like: the package root
+        theirs = layers.package_of(target)
+        if theirs == mine:
             continue
-        assert LAYER[target] < mine, (
-            f"certify.{module} (layer {mine}) imports {name} (layer {LAYER[target]})"
+        assert LAYER[theirs] < LAYER[mine], (
+            f"{module} ({mine}, layer {LAYER[mine]}) imports {target} "
+            f"({theirs}, layer {LAYER[theirs]})"
         )
+
+
+def test_no_import_cycles() -> None:
+    assert [c for c in layers.cycles(GRAPH) if c[0].startswith("certify")] == []
+
+
+def test_the_graph_sees_every_module() -> None:
+    """The AST walk resolves the import forms the code uses (a regression guard of the tool)."""
+    assert "certify.base.errors" in GRAPH["certify.bounds.montecarlo"]
+    assert (
+        "certify.statement.attest"
+        in GRAPH["certify.statement.certificate"] | GRAPH["certify.pipeline"]
+    )
+    assert len(MODULES) == len(list((ROOT / "certify").rglob("*.py"))) - 1 - len(SUBPACKAGES)
 
 
 @pytest.mark.parametrize("module", ["store", "errors", "settings", "jobs"])

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from certify import montecarlo as mc
-from certify.certificate import sampler_section
-from certify.errors import ArgumentError, CanceledError
-from certify.gp import GPModel, Hyperparameters, fit_model
-from certify.stats import bound_for_beta
+from certify.base.errors import ArgumentError, CanceledError
+from certify.bounds import montecarlo as mc
+from certify.bounds.stats import bound_for_beta
+from certify.model.gp import GPModel, Hyperparameters, fit_model
+from certify.statement.certificate import sampler_section
 
 BOX = [[-5.0, 5.0], [-5.0, 5.0]]
 PAPER_HYPER = [Hyperparameters(316.0, (2.9, 177.0)), Hyperparameters(25.3, (1.67, 50.5))]

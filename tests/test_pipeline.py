@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 import rfc8785
 
-from certify import attest, certificate, stats
-from certify.errors import InfeasibleError, SpecError
-from certify.keys import generate_private_key
+from certify.base.errors import InfeasibleError, SpecError
+from certify.bounds import stats
+from certify.control.systems import get_system
 from certify.pipeline import certify
-from certify.systems import get_system
+from certify.statement import attest, certificate
+from certify.statement.keys import generate_private_key
 
 
 def spec(**overrides) -> dict:
@@ -118,7 +119,7 @@ def test_box_and_grid_statements_share_the_sample_and_the_upper_end():
 
 
 def test_box_domain_is_refused_beyond_three_dimensions():
-    from certify.spec import parse_spec
+    from certify.statement.spec import parse_spec
 
     s = get_system("paper").spec(N=20, seed=0)
     n = 4

@@ -10,10 +10,10 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from certify.funnel import Controller, synthesize
-from certify.plots import probability_curve, slice_grid, slice_pairs, write_figures
-from certify.simulate import validate
-from certify.systems import SYSTEMS
+from certify.control.funnel import Controller, synthesize
+from certify.control.simulate import validate
+from certify.control.systems import SYSTEMS
+from certify.report.plots import probability_curve, slice_grid, slice_pairs, write_figures
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -22,10 +22,8 @@ import numpy as np
 import pytest
 from specs import small_paper_spec
 
-from certify import attest, stack
-from certify.certificate import SCHEMA_PATH
-from certify.errors import InvalidStatementError, SpecMismatchError
-from certify.keys import generate_private_key, write_keypair
+from certify.base import stack
+from certify.base.errors import InvalidStatementError, SpecMismatchError
 from certify.pipeline import certify
 from certify.replay import (
     FITTED_RTOL,
@@ -35,6 +33,9 @@ from certify.replay import (
     float64_rtol,
     replay,
 )
+from certify.statement import attest
+from certify.statement.certificate import SCHEMA_PATH
+from certify.statement.keys import generate_private_key, write_keypair
 
 EXE = shutil.which("certify", path=str(Path(sys.executable).parent)) or "certify"
 X86 = platform.machine() in ("x86_64", "AMD64")
@@ -332,7 +333,7 @@ def test_rest_replay_against_a_running_service(tmp_path) -> None:
         cert_id = r.headers["Location"].rsplit("/", 1)[1]
         url = f"{svc.url}/certificates/{cert_id}/replay"
 
-        from certify.client import Client
+        from certify.sdk.client import Client
 
         with Client(svc.url, token=submit) as client:  # the SDK: POST .../replay, no body
             doc = client.replay(cert_id)
@@ -368,7 +369,7 @@ def test_rest_replay_against_a_running_service(tmp_path) -> None:
 def test_a_validation_against_the_true_plant_is_named_not_replayed_without_truth(signed) -> None:
     """``certify demo`` also simulates the true drift f, which no spec carries: replay without
     ``truth`` says so and compares everything but ``validation``; with it, validation too."""
-    from certify.systems import paper_f
+    from certify.control.systems import paper_f
 
     def with_truth(p: dict[str, Any]) -> None:
         p["validation"]["plants"]["truth"] = p["validation"]["plants"]["mean"]
@@ -384,8 +385,8 @@ def test_a_validation_against_the_true_plant_is_named_not_replayed_without_truth
 
 
 def test_the_report_shows_the_stack_or_that_an_old_certificate_has_none(signed) -> None:
-    from certify.report import report_for
-    from certify.report_fields import Signature
+    from certify.report.fields import Signature
+    from certify.report.render import report_for
 
     statement = signed["result"].statement
     sw = statement["predicate"]["software"]

@@ -19,9 +19,9 @@ import httpx
 import pytest
 from test_service_e2e import _bound, small_spec
 
-from certify import attest
-from certify.keys import generate_private_key, jwks_to_public_keys, write_keypair
 from certify.pipeline import RunOptions, certify
+from certify.statement import attest
+from certify.statement.keys import generate_private_key, jwks_to_public_keys, write_keypair
 from service.process import ServiceProcess
 from service.store import Store, open_store
 

@@ -30,10 +30,11 @@ from browser import Browser
 from specs import small_paper_spec
 from system_deps import require_chromium
 
-from certify import attest
-from certify.keys import generate_private_key, write_keypair
+from certify.bounds.stats import ConfidenceInterval
+from certify.control.systems import get_system
 from certify.pipeline import certify
-from certify.report import (
+from certify.report.figures import report_figures
+from certify.report.render import (
     CSP,
     ReportError,
     Signature,
@@ -43,9 +44,8 @@ from certify.report import (
     render_report,
     verdict,
 )
-from certify.report_figures import report_figures
-from certify.stats import ConfidenceInterval
-from certify.systems import get_system
+from certify.statement import attest
+from certify.statement.keys import generate_private_key, write_keypair
 
 EXE = shutil.which("certify", path=str(Path(sys.executable).parent)) or "certify"
 INJECT = '<script>window.__pwned = 1</script><img src=x onerror="window.__pwned = 2">'
@@ -85,7 +85,7 @@ def made(tmp_path_factory) -> dict[str, Any]:
 
 
 def pub_key(path: Path) -> Any:
-    from certify.keys import load_public_key
+    from certify.statement.keys import load_public_key
 
     return load_public_key(path)
 
@@ -322,7 +322,7 @@ def test_the_box_curve_recomputes_the_certified_lower_end_from_the_model(made) -
     box = np.array([curve.bound.lower(s * beta) for s in scales])
     assert np.all(np.diff(box) >= 0) and box[-1] > box[0]
     # sound against the grid: box lower end ≤ the grid's Clopper–Pearson upper end at every β
-    from certify.stats import bound_for_beta
+    from certify.bounds.stats import bound_for_beta
 
     T = np.asarray(made["result"].montecarlo.T)
     for s, lo in zip(scales, box, strict=True):
@@ -414,7 +414,7 @@ def test_read_certificate_verifies_or_says_not_verified(made) -> None:
     assert sig.verified and sig.keyid == made["keyid"] and st == made["statement"]
     st2, sig2 = read_certificate(raw, None)
     assert not sig2.verified and sig2.claimed_keyid == made["keyid"] and st2 == st
-    from certify.errors import SignatureError
+    from certify.base.errors import SignatureError
 
     with pytest.raises(SignatureError):
         read_certificate(raw, [generate_private_key().public_key()])
@@ -452,7 +452,7 @@ def test_cli_report_verdicts_and_exit_codes(made, tmp_path, capsys) -> None:
                  "--out", str(tmp_path / "forged.html")])  # fmt: skip
     assert code == 3 and not (tmp_path / "forged.html").exists()
 
-    from certify.keys import KeyRing, load_private_key
+    from certify.statement.keys import KeyRing, load_private_key
 
     jwks = tmp_path / "keys.json"
     jwks.write_text(json.dumps(KeyRing(load_private_key(made["priv"])).jwks()))

@@ -15,10 +15,10 @@ import pytest
 from browser import Browser
 from system_deps import require_chromium
 
-from certify.client import Client
-from certify.keys import generate_private_key, jwks_to_public_keys, keyid, write_keypair
-from certify.report import CSP, interval_text
-from certify.systems import get_system
+from certify.control.systems import get_system
+from certify.report.render import CSP, interval_text
+from certify.sdk.client import Client
+from certify.statement.keys import generate_private_key, jwks_to_public_keys, keyid, write_keypair
 from service.process import ServiceProcess
 
 pytestmark = pytest.mark.slow

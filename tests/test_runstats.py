@@ -1,4 +1,5 @@
-"""Per-stage times, processes and threads of a run (certify.runstats), printed by `certify run`."""
+"""Per-stage times, processes and threads of a run (certify.base.runstats), printed by `certify
+run`."""
 
 from __future__ import annotations
 
@@ -7,9 +8,9 @@ import json
 import pytest
 
 from certify import cli
+from certify.base.runstats import StageRun, stage_lines, stages_json
+from certify.control.systems import get_system
 from certify.pipeline import RunOptions, certify
-from certify.runstats import StageRun, stage_lines, stages_json
-from certify.systems import get_system
 
 
 def tiny_spec() -> dict:

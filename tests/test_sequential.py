@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from certify import confseq, sequential, stats
-from certify.gp import Hyperparameters, fit_model
-from certify.montecarlo import CHUNK, sample_sup_statistics
-from certify.sequential import SequentialMonitor, StopRule, replay, sequential_bound
+from certify.bounds import confseq, stats
+from certify.bounds.montecarlo import CHUNK, sample_sup_statistics
+from certify.model.gp import Hyperparameters, fit_model
+from certify.statement import sequential
+from certify.statement.sequential import SequentialMonitor, StopRule, replay, sequential_bound
 
 BOX = np.array([[-5.0, 5.0], [-5.0, 5.0]])
 HYPER = [Hyperparameters(316.0, (2.9, 177.0)), Hyperparameters(25.3, (1.67, 50.5))]
@@ -136,7 +137,7 @@ def test_stop_rule_rejects_bad_values():
 
 
 def gate_spec(**mc) -> dict:
-    from certify.systems import get_system
+    from certify.control.systems import get_system
 
     return get_system("paper").spec(
         N=30,
@@ -149,8 +150,8 @@ def gate_spec(**mc) -> dict:
 
 
 def test_spec_rejects_stop_with_probability_mode_and_bad_values():
-    from certify.errors import SpecError
-    from certify.spec import parse_spec
+    from certify.base.errors import SpecError
+    from certify.statement.spec import parse_spec
 
     spec = gate_spec(stop={"min_probability": 0.9})
     assert parse_spec(spec).montecarlo.stop_min_probability == 0.9
@@ -199,7 +200,7 @@ def validate_statement(statement: dict) -> None:
 
     import jsonschema
 
-    from certify import certificate
+    from certify.statement import certificate
 
     schema = json.loads(certificate.SCHEMA_PATH.read_text(encoding="utf-8"))
     jsonschema.validate(statement, schema, cls=jsonschema.Draft202012Validator)
@@ -229,8 +230,8 @@ def box_runs():
 
 
 def test_box_gate_passes_on_the_kac_rice_lower_end_after_the_first_chunk(box_runs):
-    from certify import kacrice
-    from certify.boxstatement import box_t_min
+    from certify.bounds import kacrice
+    from certify.bounds.boxstatement import box_t_min
 
     run = box_runs["pass"]
     full = box_runs["undecided"].montecarlo.T  # ran to the cap: all 3000 rows (T is β-free)

@@ -18,11 +18,11 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from certify import attest
-from certify.certificate import SCHEMA_PATH
-from certify.errors import CanceledError, InfeasibleError
-from certify.keys import generate_private_key, jwks_to_public_keys, keyid, write_keypair
-from certify.spec import parse_spec
+from certify.base.errors import CanceledError, InfeasibleError
+from certify.statement import attest
+from certify.statement.certificate import SCHEMA_PATH
+from certify.statement.keys import generate_private_key, jwks_to_public_keys, keyid, write_keypair
+from certify.statement.spec import parse_spec
 from service.jobs import ThreadJobExecutor
 from service.leases import ReplicaId, this_machine
 from service.main import create_app
@@ -190,7 +190,7 @@ def test_submit_progress_certificate_verify(client, fake) -> None:
 
 
 def test_keys_are_the_configured_key(client, tmp_path) -> None:
-    from certify.keys import load_private_key
+    from certify.statement.keys import load_private_key
 
     key = load_private_key(tmp_path / "signing.pem")
     (pub,) = jwks_to_public_keys(client.get("/keys").json())

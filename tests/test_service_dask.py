@@ -12,9 +12,9 @@ import pytest
 from fastapi.testclient import TestClient
 from test_service_e2e import small_spec
 
-from certify import attest
-from certify.keys import generate_private_key, write_keypair
 from certify.pipeline import RunOptions, certify
+from certify.statement import attest
+from certify.statement.keys import generate_private_key, write_keypair
 from service.jobs import DaskJobExecutor, JobExecutor, ThreadJobExecutor
 from service.main import create_app
 from service.settings import ServiceSettings

@@ -14,10 +14,10 @@ from pathlib import Path
 import httpx
 import pytest
 
-from certify import attest
-from certify.client import Client
-from certify.keys import generate_private_key, jwks_to_public_keys, write_keypair
-from certify.systems import get_system
+from certify.control.systems import get_system
+from certify.sdk.client import Client
+from certify.statement import attest
+from certify.statement.keys import generate_private_key, jwks_to_public_keys, write_keypair
 from service.process import ServiceProcess, free_port, session_processes
 
 pytestmark = pytest.mark.slow

@@ -9,10 +9,10 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from certify.keys import generate_private_key, write_keypair
-from certify.sequential import SequentialState
-from certify.stats import ConfidenceInterval
-from certify.systems import get_system
+from certify.bounds.stats import ConfidenceInterval
+from certify.control.systems import get_system
+from certify.statement.keys import generate_private_key, write_keypair
+from certify.statement.sequential import SequentialState
 from service.jobs import JobTask, ThreadJobExecutor, _Watch
 from service.main import create_app
 from service.settings import ServiceSettings

@@ -11,9 +11,9 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from certify.keys import generate_private_key, write_keypair
+from certify.control.systems import get_system
 from certify.pipeline import STAGES
-from certify.systems import get_system
+from certify.statement.keys import generate_private_key, write_keypair
 from service.main import create_app
 from service.process import ServiceProcess
 from service.settings import ServiceSettings

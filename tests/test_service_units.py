@@ -6,7 +6,7 @@ import hashlib
 
 import pytest
 
-from certify.errors import (
+from certify.base.errors import (
     ArgumentError,
     BoxBoundError,
     BoxBoundUnresolvedError,

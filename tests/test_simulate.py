@@ -14,10 +14,9 @@ import pytest
 import scipy.integrate
 import scipy.optimize
 
-from certify.certificate import validation_section
-from certify.errors import ArgumentError
-from certify.funnel import Controller, synthesize
-from certify.simulate import (
+from certify.base.errors import ArgumentError
+from certify.control.funnel import Controller, synthesize
+from certify.control.simulate import (
     adversarial_plant,
     box_excess,
     fixed_step,
@@ -27,7 +26,8 @@ from certify.simulate import (
     start_states,
     validate,
 )
-from certify.systems import SYSTEMS, System
+from certify.control.systems import SYSTEMS, System
+from certify.statement.certificate import validation_section
 
 CONTRACT_KEYS = {"trajectories", "reached", "funnel_violations", "max_reach_time", "max_abs_u"}
 

@@ -8,9 +8,9 @@ import json
 import numpy as np
 import pytest
 
+from certify.base.errors import ArgumentError, SpecError
 from certify.config import Settings
-from certify.errors import ArgumentError, SpecError
-from certify.spec import (
+from certify.statement.spec import (
     BandBound,
     BetaBound,
     Limits,

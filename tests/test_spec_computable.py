@@ -17,12 +17,12 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from spec_strategies import apply, base, counts, leaves, mutations, numbers, wrong_types
 
-from certify import spec_ranges
-from certify.errors import InfeasibleError, ModelError, SpecError
-from certify.funnel import synthesize
+from certify.base.errors import InfeasibleError, ModelError, SpecError
+from certify.control.funnel import synthesize
+from certify.control.simulate import validate
 from certify.pipeline import certify
-from certify.simulate import validate
-from certify.spec import Spec, parse_spec
+from certify.statement import spec_ranges
+from certify.statement.spec import Spec, parse_spec
 
 
 def documented_range(path: str) -> spec_ranges.NumberRange | None:
@@ -129,8 +129,8 @@ def test_an_accepted_spec_is_computable(mutation) -> None:
 def test_the_step_bound_of_the_horizon_rule_bounds_the_simulator() -> None:
     """funnel.integration_steps (what the HORIZON relation counts) is ≥ the steps the real
     validation takes, for the pure sign (fixed step) and the boundary layer (adaptive)."""
-    from certify.funnel import Controller, integration_steps
-    from certify.gp import fit_model
+    from certify.control.funnel import Controller, integration_steps
+    from certify.model.gp import fit_model
 
     spec = base()
     problem = parse_spec(spec)
@@ -200,8 +200,8 @@ def test_issue_examples_name_the_field(path: str, value: Any, field: str | None)
 def test_an_unexpected_exception_in_a_stage_is_a_stage_error(monkeypatch) -> None:
     """The stage is the last one reported; the cause is kept; the shells map it once."""
     from certify import pipeline
+    from certify.base.errors import StageError
     from certify.cli import EXIT_INPUT, exit_code_for
-    from certify.errors import StageError
     from service.problems import problem_for
 
     def broken(*args: Any, **kw: Any) -> Any:

@@ -1,4 +1,4 @@
-"""The long-double-accurate product from exact float64 GEMMs (certify.splitdot)."""
+"""The long-double-accurate product from exact float64 GEMMs (certify.bounds.splitdot)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from certify import fieldlaw, splitdot
-from certify.gp import FitReport, Hyperparameters, condition_outputs
+from certify.bounds import fieldlaw, splitdot
+from certify.model.gp import FitReport, Hyperparameters, condition_outputs
 
 LD = np.longdouble
 HAS_EXTENDED = bool(np.finfo(LD).eps < np.finfo(np.float64).eps)

@@ -11,7 +11,7 @@ import pytest
 import scipy.optimize
 import scipy.stats
 
-from certify.stats import (
+from certify.bounds.stats import (
     ConfidenceInterval,
     beta_for_probability,
     bound_for_beta,

@@ -21,7 +21,7 @@ import pytest
 from fastapi.testclient import TestClient
 from test_service_e2e import _bound, small_spec
 
-from certify.keys import generate_private_key, write_keypair
+from certify.statement.keys import generate_private_key, write_keypair
 from service.main import create_app
 from service.process import ServiceProcess
 from service.settings import ServiceSettings
@@ -220,7 +220,7 @@ def test_an_unwritable_store_mid_job_ends_in_a_rerun_and_healthz_says_so(tmp_pat
             job["attempts"] == 1 and "retrying the write" in log
         ), (job, log[-3000:])
         envelope = http.get(job["certificate_url"]).json()
-    from certify import attest
+    from certify.statement import attest
 
     rerun = attest.verify_envelope(envelope, [private.public_key()]).statement
     assert _bound(rerun) == _bound(certify(spec, options=RunOptions(n_jobs=1)).statement)

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import scipy.integrate
 
-from certify.certificate import validation_section
-from certify.funnel import Controller, synthesize
-from certify.gp import fit_model
-from certify.simulate import validate
-from certify.spec import BandBound, parse_spec
-from certify.systems import SYSTEMS, get_system
+from certify.control.funnel import Controller, synthesize
+from certify.control.simulate import validate
+from certify.control.systems import SYSTEMS, get_system
+from certify.model.gp import fit_model
+from certify.statement.certificate import validation_section
+from certify.statement.spec import BandBound, parse_spec
 
 
 def test_paper_system_is_section_v_exactly() -> None:

@@ -12,19 +12,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from certify import attest
-from certify.errors import ConvergenceWarning, SpecError
-from certify.keys import generate_private_key
-from certify.montecarlo import grid_points
+from certify.base.errors import ConvergenceWarning, SpecError
+from certify.bounds.montecarlo import grid_points
+from certify.control.systems import SYSTEMS, get_system
 from certify.pipeline import certify
-from certify.spec import (
+from certify.statement import attest
+from certify.statement.keys import generate_private_key
+from certify.statement.spec import (
     DataShape,
     data_shape,
     parse_spec,
     parse_trajectory_csv,
     trajectory_csv,
 )
-from certify.systems import SYSTEMS, get_system
 
 
 def runs_json(k: int = 3, L: int = 80, dt: float = 0.01) -> list[dict]:
@@ -96,7 +96,7 @@ def test_csv_and_json_give_the_identical_problem_in_any_row_order():
 def test_csv_file_through_data_file(tmp_path):
     import json
 
-    from certify.spec import load_spec_file
+    from certify.statement.spec import load_spec_file
 
     trajectories = runs_json()
     (tmp_path / "log.csv").write_text(trajectory_csv(trajectories))
@@ -308,8 +308,8 @@ def test_every_system_certified_from_logs_alone(name, key):
 
 
 def test_report_data_section_shows_the_derivative_method():
-    from certify.certificate import data_record_section
-    from certify.report_sections import data_section
+    from certify.report.sections import data_section
+    from certify.statement.certificate import data_record_section
 
     p = parse_spec(spec_with({"trajectories": runs_json()}))
     record = data_record_section(p)
@@ -373,7 +373,7 @@ def test_demo_trajectories_end_to_end(tmp_path):
 
 
 def test_the_point_limit_names_the_trajectories():
-    from certify.spec import Limits
+    from certify.statement.spec import Limits
 
     with pytest.raises(SpecError) as e:
         parse_spec(spec_with({"trajectories": runs_json()}), Limits(max_points=3))

@@ -1,6 +1,7 @@
-"""Write (or check) README.md's table of the spec's numeric ranges, from certify.spec_ranges.
+"""Write (or check) README.md's table of the spec's numeric ranges, from
+certify.statement.spec_ranges.
 
-    python tools/spec_ranges.py           # after changing certify/spec_ranges.py
+    python tools/spec_ranges.py           # after changing certify/statement/spec_ranges.py
     python tools/spec_ranges.py --check   # exit 1 if README.md is not current
 
 The table sits between ``<!-- spec-ranges:begin -->`` and ``<!-- spec-ranges:end -->``;
@@ -13,7 +14,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from certify.spec_ranges import markdown_table
+from certify.statement.spec_ranges import markdown_table
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 BEGIN, END = "<!-- spec-ranges:begin -->\n", "<!-- spec-ranges:end -->"

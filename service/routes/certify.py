@@ -15,8 +15,8 @@ from fastapi import APIRouter, Header, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from certify.attest import canonical_json
-from certify.spec import parse_spec
+from certify.statement.attest import canonical_json
+from certify.statement.spec import parse_spec
 from service.datasets import resolve_dataset
 from service.deps import AppState, Caller, State, json_body
 from service.problems import PROBLEM_JSON, QueueFullError

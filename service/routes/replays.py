@@ -19,11 +19,11 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query, Request
 from fastapi.concurrency import run_in_threadpool
 
-from certify import attest
-from certify.deadline import Checkpoint
-from certify.errors import SignatureError
+from certify.base.deadline import Checkpoint
+from certify.base.errors import SignatureError
 from certify.pipeline import RunOptions
 from certify.replay import replay
+from certify.statement import attest
 from service.datasets import resolve_dataset
 from service.deps import AppState, Caller, State, json_body
 from service.errors import ReplayBusyError

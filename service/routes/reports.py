@@ -1,7 +1,8 @@
 """``/certificates/{id}/report``: the certificate as one self-contained HTML page.
 
 Same access as the certificate itself (its owner or an admin; anyone else gets 404). The page
-is :func:`certify.report.render_report` of the stored envelope, verified against the service's
+is :func:`certify.report.render.render_report` of the stored envelope, verified against the
+service's
 current and retired keys. Rendering redraws the figures (about a second or two of CPU), so it
 runs in the thread pool, never on the event loop, and recent pages are kept in memory.
 """
@@ -16,8 +17,8 @@ from collections import OrderedDict
 from fastapi import APIRouter
 from fastapi.responses import HTMLResponse
 
-from certify.errors import SignatureError
-from certify.report import CSP, read_certificate, report_for
+from certify.base.errors import SignatureError
+from certify.report.render import CSP, read_certificate, report_for
 from service.deps import Caller, State
 from service.problems import PROBLEM_JSON, NotFoundError
 from service.schemas import ProblemPublic

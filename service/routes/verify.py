@@ -5,8 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 
-from certify.attest import verify_envelope
-from certify.errors import SignatureError
+from certify.base.errors import SignatureError
+from certify.statement.attest import verify_envelope
 from service.deps import State, json_body
 from service.problems import PROBLEM_JSON, InvalidBodyError
 from service.schemas import ProblemPublic, VerifyPublic

@@ -10,7 +10,7 @@ original job, every certificate verifies against GET /keys.
     python benchmarks/load.py --jobs 40 --concurrency 8 --workers 2
     python benchmarks/load.py --quick      # a smoke run of a few seconds
 
-With ``--replicas`` it starts a PostgreSQL server (service.store_pglocal) and runs the same
+With ``--replicas`` it starts a PostgreSQL server (service.store.pglocal) and runs the same
 jobs three times, each on a fresh database: on one replica, on two replicas (submissions
 spread over both, replays sent to the other one), and on two replicas of which the first is
 SIGKILLed as soon as it runs a job (clients fail over to the other, which re-runs the lost
@@ -44,7 +44,8 @@ from certify.statement import attest
 from certify.statement.keys import generate_private_key, write_keypair
 from service.process import ServiceProcess
 from service.settings import is_loopback
-from service.store import Store, open_store
+from service.store import open_store
+from service.store.base import Store
 
 MAX_JOBS, MAX_CONCURRENCY = 500, 64
 
@@ -289,7 +290,7 @@ def killer(store: Store, victim: ServiceProcess, t0: float) -> Callable[[], Awai
 
 def run_replicas(args: argparse.Namespace) -> dict[str, Any]:
     """On one PostgreSQL: 1 replica, 2 replicas, 2 replicas with one SIGKILLed mid-run."""
-    from service.store_pglocal import LocalPostgres
+    from service.store.pglocal import LocalPostgres
 
     submit, admin = uuid.uuid4().hex, uuid.uuid4().hex
     out: dict[str, Any] = {}

@@ -683,7 +683,7 @@ def _by_reference(client: Any, spec: dict[str, Any], console: Console) -> dict[s
 
 def cmd_serve(args: argparse.Namespace, console: Console) -> int:
     from service.main import serve
-    from service.store import StoreRefusedError, StoreSchemaError
+    from service.store.base import StoreRefusedError, StoreSchemaError
 
     try:
         serve(host=args.host, port=args.port, no_auth=args.no_auth, workers=args.workers)

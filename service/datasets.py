@@ -27,7 +27,7 @@ from certify.base.canonical import canonical_json
 from certify.base.errors import FieldProblem, SpecError, UnsignableValueError
 from certify.statement.spec import DATASET_ID, DataShape, data_shape
 from service.errors import DatasetTooLargeError
-from service.store import DatasetRecord, Store
+from service.store.base import DatasetRecord, Store
 
 __all__ = ["Upload", "dataset_id", "prepare_upload", "resolve_dataset", "store_upload"]
 

@@ -14,7 +14,7 @@ from service.jobs import JobManager
 from service.metrics import ServiceMetrics
 from service.problems import MalformedBodyError, NotFoundError, UnsupportedMediaTypeError
 from service.settings import ServiceSettings
-from service.store import JobRecord, Store
+from service.store.base import JobRecord, Store
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from service.errors import ServiceError
-from service.store import Store, StoreUnavailableError
+from service.store.base import Store, StoreUnavailableError
 
 __all__ = ["HealthReport", "UnhealthyError", "check_health"]
 

@@ -39,13 +39,8 @@ from certify.daskrun import backend_for
 from service import leases
 from service.errors import WorkerLostError
 from service.problems import problem_for
-from service.store import (
-    JobRecord,
-    Store,
-    StoreRefusedError,
-    StoreUnavailableError,
-    open_store,
-)
+from service.store import open_store
+from service.store.base import JobRecord, Store, StoreRefusedError, StoreUnavailableError
 
 logger = logging.getLogger("service.jobs")
 

@@ -45,7 +45,8 @@ from service.routes import certificates, datasets, docs, jobs, meta, replays, re
 from service.routes import certify as certify_routes
 from service.schemas import EnvelopePublic
 from service.settings import InsecureSettingsError, ServiceSettings
-from service.store import JobRecord, open_service_store
+from service.store import open_service_store
+from service.store.base import JobRecord
 from service.workers import ProcessJobExecutor
 
 logger = logging.getLogger("service")

@@ -8,7 +8,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from certify.statement.spec import DataEncoding, DataForm
-from service.store import DatasetRecord, JobRecord
+from service.store.base import DatasetRecord, JobRecord
 
 #: Largest ``offset`` of a listing: 2^53 − 1, exact in every JSON reader and inside SQL's
 #: 64-bit integer (SQLite and PostgreSQL refuse more, which surfaced as a 500).

@@ -182,7 +182,7 @@ class ServiceSettings(Settings):
     def store_url(self) -> str:
         """The job store: ``CERTIFY_DATABASE_URL`` (``sqlite:///PATH`` or
         ``postgresql://...``), or a SQLite file in the data dir when unset."""
-        from service.store import StoreConfigError, sqlite_url, store_kind
+        from service.store.base import StoreConfigError, sqlite_url, store_kind
 
         url = self.database_url or sqlite_url(self.sqlite_path)
         try:

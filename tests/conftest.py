@@ -169,11 +169,11 @@ def pytest_runtest_makereport(item, call):
 
 @pytest.fixture(scope="session")
 def postgres():
-    """A real PostgreSQL server on 127.0.0.1 for the whole session (service.store_pglocal).
+    """A real PostgreSQL server on 127.0.0.1 for the whole session (service.store.pglocal).
     Missing binaries skip the test on a developer's machine and fail it in CI (system_deps)."""
     from system_deps import require_postgres
 
-    from service.store_pglocal import LocalPostgres
+    from service.store.pglocal import LocalPostgres
 
     require_postgres()
     with LocalPostgres() as server:

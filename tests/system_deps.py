@@ -23,7 +23,7 @@ def _chromium() -> bool:
 
 
 def _postgres() -> bool:
-    from service.store_pglocal import PostgresNotInstalledError, find_bindir
+    from service.store.pglocal import PostgresNotInstalledError, find_bindir
 
     try:
         find_bindir()

@@ -91,7 +91,17 @@ def test_imports_go_down_only(module: str) -> None:
 
 
 def test_no_import_cycles() -> None:
-    assert [c for c in layers.cycles(GRAPH) if c[0].startswith("certify")] == []
+    assert layers.cycles(GRAPH) == []
+
+
+def test_the_store_backends_sit_below_the_factory() -> None:
+    """``service.store.base`` never imports a backend; a backend imports the base, never
+    another backend; only the factory (``service.store``) knows every backend."""
+    backends = {"service.store.sqlite", "service.store.postgres", "service.store.pglocal"}
+    assert not GRAPH["service.store.base"] & (backends | {"service.store"})
+    for backend in backends:
+        assert not GRAPH[backend] & (backends | {"service.store"}), backend
+    assert {"service.store.sqlite", "service.store.postgres"} <= GRAPH["service.store"]
 
 
 def test_the_graph_sees_every_module() -> None:
@@ -104,12 +114,15 @@ def test_the_graph_sees_every_module() -> None:
     assert len(MODULES) == len(list((ROOT / "certify").rglob("*.py"))) - 1 - len(SUBPACKAGES)
 
 
-@pytest.mark.parametrize("module", ["store", "errors", "settings", "jobs"])
+STORE = ["store/__init__", "store/base", "store/sqlite", "store/postgres", "store/pglocal"]
+
+
+@pytest.mark.parametrize("module", [*STORE, "errors", "settings", "jobs"])
 def test_service_core_is_free_of_http_types(module: str) -> None:
     names = imports_of(ROOT / "service" / f"{module}.py")
     http = {n for n in names if n.split(".")[0] in ("fastapi", "starlette")}
     assert not http, f"service.{module} imports {sorted(http)}"
-    if module in ("store", "errors"):
+    if module in (*STORE, "errors"):
         assert "service.problems" not in names
 
 

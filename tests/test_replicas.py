@@ -23,7 +23,8 @@ from certify.pipeline import RunOptions, certify
 from certify.statement import attest
 from certify.statement.keys import generate_private_key, jwks_to_public_keys, write_keypair
 from service.process import ServiceProcess
-from service.store import Store, open_store
+from service.store import open_store
+from service.store.base import Store
 
 pytestmark = pytest.mark.slow
 
@@ -216,7 +217,7 @@ def test_cancel_keys_tenants_and_queue_bound_hold_across_replicas(
 def test_a_store_outage_longer_than_the_lease_ends_in_a_rerun(tmp_path, signing_key) -> None:
     from system_deps import require_postgres
 
-    from service.store_pglocal import LocalPostgres
+    from service.store.pglocal import LocalPostgres
 
     require_postgres()
     spec = small_spec(150_000, seed=7)

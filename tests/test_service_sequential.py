@@ -133,7 +133,7 @@ def test_watch_writes_the_running_interval_with_the_progress(tmp_path, store_url
 def test_an_interval_not_written_during_an_outage_goes_with_the_next_progress(tmp_path):
     import sqlite3
 
-    from service.store_sqlite import SqliteStore
+    from service.store.sqlite import SqliteStore
 
     store = SqliteStore(tmp_path / "jobs.db", busy_timeout_s=0.2)
     job = _claimed_job(store)

@@ -13,13 +13,13 @@ import pytest
 
 from service import leases
 from service.problems import DatasetQuotaError, IdempotencyConflictError, QueueFullError
-from service.store import (
+from service.store import open_store
+from service.store.base import (
     SCHEMA_VERSION,
     Store,
     StoreConfigError,
     StoreSchemaError,
     StoreUnavailableError,
-    open_store,
     redact_url,
     store_kind,
 )
@@ -336,8 +336,8 @@ def test_schema_is_versioned_and_migrated(store_url: str, version: int) -> None:
     """A store written by an earlier schema (1: no warnings, 2: no leases, 3: no progress
     detail, 4: no datasets, 5: no specs) is migrated on open, jobs intact; a store from a newer
     version is refused."""
-    from service.store_postgres import POSTGRESQL
-    from service.store_sqlite import SQLITE
+    from service.store.postgres import POSTGRESQL
+    from service.store.sqlite import SQLITE
 
     dialect = SQLITE if store_kind(store_url) == "sqlite" else POSTGRESQL
     statements = [stmt for step in dialect.migrations[:version] for stmt in step]
@@ -403,7 +403,7 @@ def test_a_store_of_issue_13s_own_numbering_is_adopted(
     """Builds of issue 13 made before the leases added progress_detail as their version 2 or
     3 (SQLite only): such a store opens with every column of the current schema, its jobs and
     their progress detail intact."""
-    from service.store_sqlite import SQLITE
+    from service.store.sqlite import SQLITE
 
     path = tmp_path / "issue13.db"
     with sqlite3.connect(path) as db:
@@ -570,7 +570,7 @@ def test_passwords_never_appear_in_messages() -> None:
 
 
 def test_a_locked_sqlite_store_is_unavailable_not_broken(tmp_path) -> None:
-    from service.store_sqlite import SqliteStore
+    from service.store.sqlite import SqliteStore
 
     store = SqliteStore(tmp_path / "s.db", busy_timeout_s=0.2)
     job, _ = _create(store)
@@ -593,8 +593,8 @@ def test_a_lease_that_expires_during_a_postgres_outage_ends_in_a_rerun() -> None
     StoreUnavailableError; afterwards the old run must stop and the job is re-claimed."""
     from system_deps import require_postgres
 
-    from service.store_pglocal import LocalPostgres
-    from service.store_postgres import PostgresStore
+    from service.store.pglocal import LocalPostgres
+    from service.store.postgres import PostgresStore
 
     require_postgres()
     with LocalPostgres() as pg:
@@ -647,7 +647,7 @@ def test_a_replica_that_starts_before_its_database_waits_for_it() -> None:
     """As in a compose stack: the store opens once the server is up, within the timeout."""
     from system_deps import require_postgres
 
-    from service.store_pglocal import LocalPostgres
+    from service.store.pglocal import LocalPostgres
 
     require_postgres()
     with LocalPostgres() as pg:

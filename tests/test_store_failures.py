@@ -25,13 +25,8 @@ from certify.statement.keys import generate_private_key, write_keypair
 from service.main import create_app
 from service.process import ServiceProcess
 from service.settings import ServiceSettings
-from service.store import (
-    MARKER,
-    StoreForeignError,
-    StoreMissingError,
-    open_service_store,
-    open_store,
-)
+from service.store import MARKER, open_service_store, open_store
+from service.store.base import StoreForeignError, StoreMissingError
 
 TOKEN = "store-failure-token-0000000"
 H = {"Authorization": f"Bearer {TOKEN}"}

@@ -143,8 +143,9 @@ def report(root: Path, packages: list[str]) -> int:
     g = graph(root, packages)
     fl = floors(g)
     by_pkg: dict[str, list[str]] = defaultdict(list)
-    for m in g:
-        by_pkg[package_of(m)].append(m)
+    for m in g:  # a package's own __init__ (service.store: the factory) belongs to it
+        own = (root / m.replace(".", "/") / "__init__.py").is_file()
+        by_pkg[m if own else package_of(m)].append(m)
     print(f"{'package':24s} {'modules':>7s} {'floors':>7s}  (global floors its modules sit on)")
     for pkg in sorted(by_pkg):
         ms = by_pkg[pkg]

@@ -21,7 +21,7 @@ from service.datasets import resolve_dataset
 from service.deps import AppState, Caller, State, json_body
 from service.problems import PROBLEM_JSON, QueueFullError
 from service.schemas import EnvelopePublic, JobPublic, ProblemPublic, job_public
-from service.store import JobRecord
+from service.store.base import JobRecord
 
 logger = logging.getLogger("service.routes.certify")
 router = APIRouter(tags=["certification"])

@@ -29,7 +29,7 @@ from service.deps import AppState, Caller, State, json_body
 from service.errors import ReplayBusyError
 from service.problems import PROBLEM_JSON, InvalidBodyError, NotFoundError
 from service.schemas import ProblemPublic, ReplayPublic
-from service.store import CertificateRecord
+from service.store.base import CertificateRecord
 
 router = APIRouter(prefix="/certificates", tags=["certificates"])
 _PROBLEM = {"model": ProblemPublic, "content": {PROBLEM_JSON: {}}}

@@ -23,7 +23,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from service.store import (
+from service.store.base import (
     Connection,
     Dialect,
     Store,
@@ -33,72 +33,6 @@ from service.store import (
     sqlite_url,
 )
 
-_V1 = (
-    """CREATE TABLE IF NOT EXISTS jobs (
-    id TEXT PRIMARY KEY,
-    owner TEXT NOT NULL,
-    status TEXT NOT NULL CHECK (status IN ('queued','running','succeeded','failed','canceled')),
-    spec TEXT NOT NULL,
-    body_digest TEXT NOT NULL,
-    realizations INTEGER NOT NULL,
-    idempotency_key TEXT,
-    created REAL NOT NULL,
-    started REAL,
-    finished REAL,
-    attempt INTEGER NOT NULL DEFAULT 0,
-    stage TEXT,
-    done INTEGER NOT NULL DEFAULT 0,
-    total INTEGER NOT NULL DEFAULT 0,
-    cancel_requested INTEGER NOT NULL DEFAULT 0,
-    error TEXT,
-    timings TEXT
-)""",
-    "CREATE UNIQUE INDEX IF NOT EXISTS jobs_idempotency "
-    "ON jobs(owner, idempotency_key) WHERE idempotency_key IS NOT NULL",
-    "CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status, created)",
-    """CREATE TABLE IF NOT EXISTS certificates (
-    id TEXT PRIMARY KEY,
-    job_id TEXT NOT NULL,
-    owner TEXT NOT NULL,
-    keyid TEXT NOT NULL,
-    envelope TEXT NOT NULL,
-    created REAL NOT NULL
-)""",
-    "CREATE INDEX IF NOT EXISTS certificates_job ON certificates(job_id)",
-)
-_V2 = ("ALTER TABLE jobs ADD COLUMN warnings TEXT",)
-_V3 = (
-    "ALTER TABLE jobs ADD COLUMN lease_owner TEXT",
-    "ALTER TABLE jobs ADD COLUMN lease_expires REAL",
-)
-_V4 = ("ALTER TABLE jobs ADD COLUMN progress_detail TEXT",)
-_V5 = (
-    """CREATE TABLE IF NOT EXISTS datasets (
-    owner TEXT NOT NULL,
-    id TEXT NOT NULL,
-    form TEXT NOT NULL,
-    encoding TEXT NOT NULL,
-    row_count INTEGER NOT NULL,
-    n INTEGER NOT NULL,
-    m INTEGER NOT NULL,
-    size_bytes INTEGER NOT NULL,
-    created REAL NOT NULL,
-    data TEXT NOT NULL,
-    PRIMARY KEY (owner, id)
-)""",
-    "CREATE INDEX IF NOT EXISTS datasets_owner_created ON datasets(owner, created)",
-)
-_V6 = (
-    # the specs certificates were computed from, by digest (replay); shared by certificates
-    """CREATE TABLE IF NOT EXISTS specs (
-    digest TEXT PRIMARY KEY,
-    spec TEXT NOT NULL,
-    created REAL NOT NULL
-)""",
-    "ALTER TABLE certificates ADD COLUMN spec_digest TEXT",
-    "CREATE INDEX IF NOT EXISTS certificates_spec ON certificates(spec_digest)",
-)
-
 SQLITE = Dialect(
     name="sqlite",
     # julianday('now') has millisecond resolution; 2440587.5 is the Julian day of 1970-01-01
@@ -106,7 +40,9 @@ SQLITE = Dialect(
     greatest="MAX",
     seq="rowid",
     claim_lock="",  # BEGIN IMMEDIATE already excludes every other writer
-    migrations=(_V1, _V2, _V3, _V4, _V5, _V6),
+    real="REAL",
+    bigint="INTEGER",
+    seq_column="",
 )
 
 # Primary result codes that mean "not now" rather than "wrong SQL" (sqlite.org/rescode.html):
@@ -234,7 +170,8 @@ class SqliteStore(Store):
         columns = {row[1] for row in db.execute("PRAGMA table_info(jobs)").fetchall()}
         if "progress_detail" not in columns or "lease_owner" in columns:
             return version
-        for statement in (() if "warnings" in columns else _V2) + _V3:
+        v2, v3 = self.dialect.migrations[1], self.dialect.migrations[2]
+        for statement in (() if "warnings" in columns else v2) + v3:
             db.execute(statement)
         return 4
 

@@ -18,7 +18,7 @@ from contextlib import AbstractContextManager, contextmanager
 from functools import cache
 from typing import Any
 
-from service.store import (
+from service.store.base import (
     Connection,
     Cursor,
     Dialect,
@@ -39,74 +39,6 @@ else:
 # pg_advisory_xact_lock key of the serialized transactions (ASCII "funnelce")
 ADVISORY_LOCK_KEY = 0x66756E6E656C6365
 
-_V1 = (
-    """CREATE TABLE IF NOT EXISTS jobs (
-    seq BIGINT GENERATED ALWAYS AS IDENTITY,
-    id TEXT PRIMARY KEY,
-    owner TEXT NOT NULL,
-    status TEXT NOT NULL CHECK (status IN ('queued','running','succeeded','failed','canceled')),
-    spec TEXT NOT NULL,
-    body_digest TEXT NOT NULL,
-    realizations BIGINT NOT NULL,
-    idempotency_key TEXT,
-    created DOUBLE PRECISION NOT NULL,
-    started DOUBLE PRECISION,
-    finished DOUBLE PRECISION,
-    attempt INTEGER NOT NULL DEFAULT 0,
-    stage TEXT,
-    done BIGINT NOT NULL DEFAULT 0,
-    total BIGINT NOT NULL DEFAULT 0,
-    cancel_requested INTEGER NOT NULL DEFAULT 0,
-    error TEXT,
-    timings TEXT
-)""",
-    "CREATE UNIQUE INDEX IF NOT EXISTS jobs_idempotency "
-    "ON jobs(owner, idempotency_key) WHERE idempotency_key IS NOT NULL",
-    "CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status, created)",
-    """CREATE TABLE IF NOT EXISTS certificates (
-    id TEXT PRIMARY KEY,
-    job_id TEXT NOT NULL,
-    owner TEXT NOT NULL,
-    keyid TEXT NOT NULL,
-    envelope TEXT NOT NULL,
-    created DOUBLE PRECISION NOT NULL
-)""",
-    "CREATE INDEX IF NOT EXISTS certificates_job ON certificates(job_id)",
-)
-_V2 = ("ALTER TABLE jobs ADD COLUMN warnings TEXT",)
-_V3 = (
-    "ALTER TABLE jobs ADD COLUMN lease_owner TEXT",
-    "ALTER TABLE jobs ADD COLUMN lease_expires DOUBLE PRECISION",
-)
-_V4 = ("ALTER TABLE jobs ADD COLUMN progress_detail TEXT",)
-_V5 = (
-    """CREATE TABLE IF NOT EXISTS datasets (
-    seq BIGINT GENERATED ALWAYS AS IDENTITY,
-    owner TEXT NOT NULL,
-    id TEXT NOT NULL,
-    form TEXT NOT NULL,
-    encoding TEXT NOT NULL,
-    row_count BIGINT NOT NULL,
-    n INTEGER NOT NULL,
-    m INTEGER NOT NULL,
-    size_bytes BIGINT NOT NULL,
-    created DOUBLE PRECISION NOT NULL,
-    data TEXT NOT NULL,
-    PRIMARY KEY (owner, id)
-)""",
-    "CREATE INDEX IF NOT EXISTS datasets_owner_created ON datasets(owner, created)",
-)
-_V6 = (
-    # the specs certificates were computed from, by digest (replay); shared by certificates
-    """CREATE TABLE IF NOT EXISTS specs (
-    digest TEXT PRIMARY KEY,
-    spec TEXT NOT NULL,
-    created DOUBLE PRECISION NOT NULL
-)""",
-    "ALTER TABLE certificates ADD COLUMN spec_digest TEXT",
-    "CREATE INDEX IF NOT EXISTS certificates_spec ON certificates(spec_digest)",
-)
-
 POSTGRESQL = Dialect(
     name="postgresql",
     # clock_timestamp(), not now(): the time of the statement, not of the transaction's start
@@ -114,7 +46,9 @@ POSTGRESQL = Dialect(
     greatest="GREATEST",
     seq="seq",
     claim_lock=" FOR UPDATE SKIP LOCKED",
-    migrations=(_V1, _V2, _V3, _V4, _V5, _V6),
+    real="DOUBLE PRECISION",
+    bigint="BIGINT",
+    seq_column="    seq BIGINT GENERATED ALWAYS AS IDENTITY,\n",
 )
 
 

@@ -11,7 +11,7 @@ Debian package) through ``runuser``. ::
         ...
         pg.stop_server(); pg.start_server()     # an outage; same port, same data
 
-``python -m service.store_pglocal`` starts one and prints its URL until interrupted.
+``python -m service.store.pglocal`` starts one and prints its URL until interrupted.
 """
 
 from __future__ import annotations

@@ -1,10 +1,13 @@
 """The job and certificate store: one interface, written once in portable SQL, two backends.
 
-``open_store(url)`` gives a :class:`SqliteStore` (``sqlite:///PATH``, the embedded default: one
-file in WAL mode, one machine) or a :class:`PostgresStore` (``postgresql://...``: shared by
-any number of API replicas and workers). Everything that decides what happens to a job —
-idempotency, the queue bound, claiming, leases, attempt fencing, cancel — is in this module;
-a backend supplies connections, transactions and a :class:`Dialect` (a few SQL fragments).
+The factory :func:`service.store.open_store` gives a ``SqliteStore`` (``sqlite:///PATH``,
+the embedded default: one file in WAL mode, one machine) or a ``PostgresStore``
+(``postgresql://...``: shared by any number of API replicas and workers). Everything that
+decides what happens to a job — idempotency, the queue bound, claiming, leases, attempt
+fencing, cancel — is in this module, and so is the schema (:data:`MIGRATIONS`, written once);
+a backend (``service.store.sqlite``, ``service.store.postgres``, which import this module and
+nothing of each other) supplies connections, transactions and a :class:`Dialect` (a few SQL
+fragments and the column types the migrations leave open). This module imports no backend.
 
 Guarantees, on both backends:
 
@@ -39,15 +42,12 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import time
 import uuid
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from functools import cache
-from pathlib import Path
 from typing import Any, Literal, Protocol
 from urllib.parse import urlsplit, urlunsplit
 
@@ -245,6 +245,76 @@ class Connection(Protocol):
     def execute(self, sql: str, params: Sequence[Any] = ()) -> Cursor: ...
 
 
+_V1 = (
+    """CREATE TABLE IF NOT EXISTS jobs (
+{seq_column}    id TEXT PRIMARY KEY,
+    owner TEXT NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('queued','running','succeeded','failed','canceled')),
+    spec TEXT NOT NULL,
+    body_digest TEXT NOT NULL,
+    realizations {bigint} NOT NULL,
+    idempotency_key TEXT,
+    created {real} NOT NULL,
+    started {real},
+    finished {real},
+    attempt INTEGER NOT NULL DEFAULT 0,
+    stage TEXT,
+    done {bigint} NOT NULL DEFAULT 0,
+    total {bigint} NOT NULL DEFAULT 0,
+    cancel_requested INTEGER NOT NULL DEFAULT 0,
+    error TEXT,
+    timings TEXT
+)""",
+    "CREATE UNIQUE INDEX IF NOT EXISTS jobs_idempotency "
+    "ON jobs(owner, idempotency_key) WHERE idempotency_key IS NOT NULL",
+    "CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status, created)",
+    """CREATE TABLE IF NOT EXISTS certificates (
+    id TEXT PRIMARY KEY,
+    job_id TEXT NOT NULL,
+    owner TEXT NOT NULL,
+    keyid TEXT NOT NULL,
+    envelope TEXT NOT NULL,
+    created {real} NOT NULL
+)""",
+    "CREATE INDEX IF NOT EXISTS certificates_job ON certificates(job_id)",
+)
+_V2 = ("ALTER TABLE jobs ADD COLUMN warnings TEXT",)
+_V3 = (
+    "ALTER TABLE jobs ADD COLUMN lease_owner TEXT",
+    "ALTER TABLE jobs ADD COLUMN lease_expires {real}",
+)
+_V4 = ("ALTER TABLE jobs ADD COLUMN progress_detail TEXT",)
+_V5 = (
+    """CREATE TABLE IF NOT EXISTS datasets (
+{seq_column}    owner TEXT NOT NULL,
+    id TEXT NOT NULL,
+    form TEXT NOT NULL,
+    encoding TEXT NOT NULL,
+    row_count {bigint} NOT NULL,
+    n INTEGER NOT NULL,
+    m INTEGER NOT NULL,
+    size_bytes {bigint} NOT NULL,
+    created {real} NOT NULL,
+    data TEXT NOT NULL,
+    PRIMARY KEY (owner, id)
+)""",
+    "CREATE INDEX IF NOT EXISTS datasets_owner_created ON datasets(owner, created)",
+)
+_V6 = (
+    # the specs certificates were computed from, by digest (replay); shared by certificates
+    """CREATE TABLE IF NOT EXISTS specs (
+    digest TEXT PRIMARY KEY,
+    spec TEXT NOT NULL,
+    created {real} NOT NULL
+)""",
+    "ALTER TABLE certificates ADD COLUMN spec_digest TEXT",
+    "CREATE INDEX IF NOT EXISTS certificates_spec ON certificates(spec_digest)",
+)
+
+#: migrations[v]: the statements from schema version v to v + 1, with a dialect's type slots.
+MIGRATIONS: tuple[tuple[str, ...], ...] = (_V1, _V2, _V3, _V4, _V5, _V6)
+
+
 @dataclass(frozen=True)
 class Dialect:
     """The SQL fragments that differ between backends (substituted into ``{name}`` slots)."""
@@ -254,12 +324,27 @@ class Dialect:
     greatest: str  # two-argument maximum
     seq: str  # insertion order, the tie-break of ``created``
     claim_lock: str  # appended to the claim's SELECT
-    migrations: tuple[tuple[str, ...], ...]  # migrations[v]: statements from version v to v+1
+    # the schema's column types that differ (MIGRATIONS): a float64, a 64-bit integer, and the
+    # insertion-order column of jobs and datasets ("" where the database has one: SQLite's rowid)
+    real: str
+    bigint: str
+    seq_column: str
 
     def sql(self, template: str) -> str:
         return template.format(
             now=self.now, greatest=self.greatest, seq=self.seq, claim_lock=self.claim_lock
         )
+
+    @property
+    def migrations(self) -> tuple[tuple[str, ...], ...]:
+        """migrations[v]: statements from version v to v+1 (MIGRATIONS in this dialect)."""
+        return _migrations(self.real, self.bigint, self.seq_column)
+
+
+@cache
+def _migrations(real: str, bigint: str, seq_column: str) -> tuple[tuple[str, ...], ...]:
+    slots = {"real": real, "bigint": bigint, "seq_column": seq_column}
+    return tuple(tuple(s.format(**slots) for s in step) for step in MIGRATIONS)
 
 
 class Store(ABC):
@@ -881,6 +966,11 @@ StoreKind = Literal["sqlite", "postgresql"]
 _SQLITE_PREFIX = "sqlite:///"
 
 
+#: The file in CERTIFY_DATA_DIR that records the store this service created (JSON; written by
+#: :func:`service.store.open_service_store`, named in the refusal of a missing store).
+MARKER = "store.json"
+
+
 def store_kind(url: str) -> StoreKind:
     """Which backend ``url`` names. Raises StoreConfigError naming the accepted forms."""
     if url.startswith(_SQLITE_PREFIX) and len(url) > len(_SQLITE_PREFIX):
@@ -908,44 +998,3 @@ def redact_url(url: str) -> str:
         return url
     host = parts.netloc.rpartition("@")[2]
     return urlunsplit(parts._replace(netloc=f"{parts.username}:***@{host}"))
-
-
-def open_store(
-    url: str, *, pool_size: int = 10, connect_timeout_s: float = 30.0, create: bool = True
-) -> Store:
-    """The store at ``url`` (``sqlite:///PATH`` or ``postgresql://...``), migrated to the
-    current schema. ``pool_size``: most connections a PostgreSQL store keeps open.
-    ``create=False``: an absent or empty store is refused (StoreMissingError), not created."""
-    if store_kind(url) == "sqlite":
-        from service.store_sqlite import SqliteStore
-
-        return SqliteStore(url[len(_SQLITE_PREFIX) :], create=create)
-    from service.store_postgres import PostgresStore
-
-    return PostgresStore(
-        url, pool_size=pool_size, connect_timeout_s=connect_timeout_s, create=create
-    )
-
-
-#: The file in CERTIFY_DATA_DIR that records the store this service created (JSON).
-MARKER = "store.json"
-
-
-def open_service_store(url: str, data_dir: Path, *, pool_size: int = 10) -> Store:
-    """The service's store: created on first use and recorded in ``data_dir/store.json``;
-    once recorded, an absent or empty store at the same URL is refused (StoreMissingError)
-    rather than silently created empty — jobs answered 202 were in it."""
-    marker = Path(data_dir) / MARKER
-    shown = redact_url(url)
-    try:
-        recorded = json.loads(marker.read_text(encoding="utf-8")).get("url")
-    except (OSError, ValueError, AttributeError):
-        recorded = None
-    store = open_store(url, pool_size=pool_size, create=recorded != shown)
-    if recorded != shown:
-        record = {"url": shown, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-        tmp = marker.with_suffix(".tmp")
-        tmp.write_text(json.dumps(record) + "\n", encoding="utf-8")
-        os.chmod(tmp, 0o600)
-        os.replace(tmp, marker)
-    return store

@@ -18,8 +18,8 @@ from typing import Any
 from fastapi import FastAPI
 
 from certify import __version__
-from certify.certificate import Statement
-from certify.spec import Spec
+from certify.statement.certificate import Statement
+from certify.statement.spec import Spec
 from service import problems
 from service.auth import Authenticator
 from service.deps import AppState
@@ -45,7 +45,8 @@ from service.routes import certificates, datasets, docs, jobs, meta, replays, re
 from service.routes import certify as certify_routes
 from service.schemas import EnvelopePublic
 from service.settings import InsecureSettingsError, ServiceSettings
-from service.store import JobRecord, open_service_store
+from service.store import open_service_store
+from service.store.base import JobRecord
 from service.workers import ProcessJobExecutor
 
 logger = logging.getLogger("service")
@@ -130,7 +131,7 @@ def create_app(
     settings = settings.model_copy(
         update={"api_tokens": "<redacted>" if settings.api_tokens else ""}
     )
-    from certify.keys import load_keyring
+    from certify.statement.keys import load_keyring
 
     private_dir(settings.data_dir)
     keyring = load_keyring(settings.signing_key, settings.data_dir)

@@ -17,8 +17,8 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
+from certify.base.errors import CertifyError
 from certify.config import Settings
-from certify.errors import CertifyError
 
 ROLES = ("submit", "admin")
 Role = Literal["submit", "admin"]
@@ -182,7 +182,7 @@ class ServiceSettings(Settings):
     def store_url(self) -> str:
         """The job store: ``CERTIFY_DATABASE_URL`` (``sqlite:///PATH`` or
         ``postgresql://...``), or a SQLite file in the data dir when unset."""
-        from service.store import StoreConfigError, sqlite_url, store_kind
+        from service.store.base import StoreConfigError, sqlite_url, store_kind
 
         url = self.database_url or sqlite_url(self.sqlite_path)
         try:
@@ -232,7 +232,7 @@ class ServiceSettings(Settings):
 
 def check_signing_key(signing_key: Path | None, data_dir: Path, where: str) -> None:
     """A configured signing key that is not the development key (``DATA_DIR/keys/dev-...``)."""
-    from certify.keys import DEV_KEY_RELPATH
+    from certify.statement.keys import DEV_KEY_RELPATH
 
     fix = "set CERTIFY_SIGNING_KEY to a PEM from `certify keygen --out key.pem`"
     if signing_key is None or str(signing_key) == "":

@@ -1,6 +1,6 @@
-"""The validation's μ and σ at large N (issue 26, certify/fastposterior.py).
+"""The validation's μ and σ at large N (issue 26, certify/bounds/fastposterior.py).
 
-Against a long-double reference of σ² (``certify.fieldlaw``'s extended law, an independent
+Against a long-double reference of σ² (``certify.bounds.fieldlaw``'s extended law, an independent
 dense computation) and against the exact float64 path; μ is the exact path's, bit for bit.
 """
 
@@ -12,9 +12,11 @@ import jsonschema
 import numpy as np
 import pytest
 
-from certify import certificate, fastposterior, fieldlaw, gp, weightspace
+from certify.bounds import fastposterior, fieldlaw, weightspace
+from certify.control.systems import get_system
+from certify.model import gp
 from certify.pipeline import certify
-from certify.systems import get_system
+from certify.statement import certificate
 
 
 def _model(N: int, noise: float = 0.01) -> tuple[gp.GPModel, np.ndarray]:

@@ -9,10 +9,10 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from certify.keys import generate_private_key, write_keypair
-from certify.sequential import SequentialState
-from certify.stats import ConfidenceInterval
-from certify.systems import get_system
+from certify.bounds.stats import ConfidenceInterval
+from certify.control.systems import get_system
+from certify.statement.keys import generate_private_key, write_keypair
+from certify.statement.sequential import SequentialState
 from service.jobs import JobTask, ThreadJobExecutor, _Watch
 from service.main import create_app
 from service.settings import ServiceSettings
@@ -133,7 +133,7 @@ def test_watch_writes_the_running_interval_with_the_progress(tmp_path, store_url
 def test_an_interval_not_written_during_an_outage_goes_with_the_next_progress(tmp_path):
     import sqlite3
 
-    from service.store_sqlite import SqliteStore
+    from service.store.sqlite import SqliteStore
 
     store = SqliteStore(tmp_path / "jobs.db", busy_timeout_s=0.2)
     job = _claimed_job(store)

@@ -1,6 +1,7 @@
-"""The box bound's low-rank law at large N (issue 26, certify/weightspace.py, docs/box_bound.md §8).
+"""The box bound's low-rank law at large N (issue 26, certify/bounds/weightspace.py, §8 of
+docs/box_bound.md).
 
-Against the exact long-double law of ``certify.fieldlaw`` (an independent dense computation):
+Against the exact long-double law of ``certify.bounds.fieldlaw`` (an independent dense computation):
 the sandwich S ≼ Cov(G̃) ≼ (1 + ε) S that the inflation rests on holds at every node,
 near data points included, with the rounding level η; the inflated bound covers the exact
 one and stays close to it; the choice of the path and the long-double products.
@@ -13,9 +14,10 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from certify import fieldlaw, gp, kacrice, weightspace
-from certify.errors import ArgumentError
-from certify.splitdot import ld_matmul
+from certify.base.errors import ArgumentError
+from certify.bounds import fieldlaw, kacrice, weightspace
+from certify.bounds.splitdot import ld_matmul
+from certify.model import gp
 
 LD = np.longdouble
 

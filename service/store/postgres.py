@@ -1,0 +1,188 @@
+"""The PostgreSQL backend of the store: shared by every API replica and worker (psycopg 3).
+
+Selected with ``CERTIFY_DATABASE_URL=postgresql://USER:PASSWORD@HOST:PORT/DB``; needs the
+``postgres`` extra (``pip install 'funnel-certify[postgres]'``). Each process keeps one
+connection pool (``CERTIFY_DATABASE_POOL_SIZE`` connections at most); a connection is checked
+before it is handed out, so the pool recovers by itself when the server comes back after an
+outage. Claims lock the row they take with ``FOR UPDATE SKIP LOCKED`` (replicas claiming at
+once take different jobs and never wait on each other); the transactions that check the
+queue bound and the Idempotency-Key take a transaction-level advisory lock, so both hold
+across replicas. Times (``created``, leases) come from the server's clock.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import AbstractContextManager, contextmanager
+from functools import cache
+from typing import Any
+
+from service.store.base import (
+    Connection,
+    Cursor,
+    Dialect,
+    Store,
+    StoreConfigError,
+    StoreUnavailableError,
+    redact_url,
+)
+
+try:
+    import psycopg
+    from psycopg_pool import ConnectionPool
+except ImportError as _e:  # pragma: no cover - depends on the installed extras
+    _IMPORT_ERROR: ImportError | None = _e
+else:
+    _IMPORT_ERROR = None
+
+# pg_advisory_xact_lock key of the serialized transactions (ASCII "funnelce")
+ADVISORY_LOCK_KEY = 0x66756E6E656C6365
+
+POSTGRESQL = Dialect(
+    name="postgresql",
+    # clock_timestamp(), not now(): the time of the statement, not of the transaction's start
+    now="CAST(EXTRACT(EPOCH FROM clock_timestamp()) AS DOUBLE PRECISION)",
+    greatest="GREATEST",
+    seq="seq",
+    claim_lock=" FOR UPDATE SKIP LOCKED",
+    real="DOUBLE PRECISION",
+    bigint="BIGINT",
+    seq_column="    seq BIGINT GENERATED ALWAYS AS IDENTITY,\n",
+)
+
+
+@cache
+def _pg_sql(sql: str) -> str:
+    return sql.replace("?", "%s")  # the store's SQL has no other '?' and no '%'
+
+
+class _PgConnection:
+    """The store's :class:`Connection` over a psycopg connection (``?`` → ``%s``)."""
+
+    def __init__(self, conn: Any) -> None:
+        self._conn = conn
+
+    def execute(self, sql: str, params: Sequence[Any] = ()) -> Cursor:
+        return self._conn.execute(_pg_sql(sql), tuple(params))
+
+
+def _transient_errors() -> tuple[type[BaseException], ...]:
+    """Errors that mean "the server cannot serve now": connection lost or refused, shutdown,
+    pool exhausted, deadlock or serialization failure, read-only (fail-over), disk full."""
+    e = psycopg.errors
+    return (
+        psycopg.OperationalError,  # includes PoolTimeout, AdminShutdown, CannotConnectNow
+        e.TransactionRollback,  # deadlock, serialization failure
+        e.ReadOnlySqlTransaction,
+        e.InsufficientResources,
+    )
+
+
+class PostgresStore(Store):
+    """The store in a PostgreSQL database (schema created or migrated on open)."""
+
+    dialect = POSTGRESQL
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        pool_size: int = 10,
+        timeout_s: float = 5.0,
+        connect_timeout_s: float = 30.0,
+        create: bool = True,
+    ) -> None:
+        if _IMPORT_ERROR is not None:
+            raise StoreConfigError(
+                "CERTIFY_DATABASE_URL names PostgreSQL but psycopg is not installed; "
+                "pip install 'funnel-certify[postgres]'"
+            ) from _IMPORT_ERROR
+        self.url = url
+        self._transient = _transient_errors()
+        # timeout_s: how long a request waits for a connection before it answers 503
+        self._pool = ConnectionPool(
+            url,
+            min_size=1,
+            max_size=max(1, pool_size),
+            timeout=timeout_s,
+            open=False,
+            check=ConnectionPool.check_connection,
+            # after an outage the pool's reconnection back-off grows without bound (1, 2, 4 ...
+            # s): giving a failing slot up after timeout_s lets the next request start afresh,
+            # so the store is usable within about a second of the server's return
+            reconnect_timeout=timeout_s,
+            name="certify-store",
+            kwargs={"application_name": "funnel-certify", "connect_timeout": 5},
+        )
+        self._pool.open(wait=False)
+        try:
+            self._wait_for_server(connect_timeout_s)
+            self._migrate(create)
+        except BaseException:
+            self._pool.close()
+            raise
+
+    def close(self) -> None:
+        self._pool.close()
+
+    def _wait_for_server(self, timeout_s: float) -> None:
+        """Wait until the server answers (it may still be starting, as in a compose stack)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                # short tries: each one lets the pool start a new connection attempt
+                with self._pool.connection(
+                    timeout=min(1.0, max(0.1, deadline - time.monotonic()))
+                ) as c:
+                    c.execute("SELECT 1")
+                return
+            except psycopg.OperationalError as e:  # refused, or PoolTimeout
+                if time.monotonic() >= deadline:
+                    raise StoreUnavailableError(
+                        f"cannot reach the PostgreSQL store at {redact_url(self.url)} within "
+                        f"{timeout_s:g} s ({type(e).__name__}); check CERTIFY_DATABASE_URL and "
+                        "that the server runs"
+                    ) from e
+                time.sleep(0.2)
+
+    @contextmanager
+    def _transaction(self, durable: bool, serialize: bool) -> Iterator[Connection]:
+        try:
+            # the block is one transaction: committed on exit, rolled back on an exception
+            with self._pool.connection() as conn:
+                db = _PgConnection(conn)
+                if not durable:
+                    db.execute("SET LOCAL synchronous_commit TO OFF")
+                if serialize:
+                    db.execute("SELECT pg_advisory_xact_lock(?)", (ADVISORY_LOCK_KEY,))
+                yield db
+        except self._transient as e:
+            raise StoreUnavailableError(
+                f"the PostgreSQL store is unavailable: {type(e).__name__}: "
+                f"{str(e).strip().splitlines()[0] if str(e).strip() else 'no detail'}"
+            ) from e
+
+    def _read(self) -> AbstractContextManager[Connection]:
+        return self._transaction(durable=True, serialize=False)
+
+    def _write(
+        self, *, durable: bool = True, serialize: bool = False
+    ) -> AbstractContextManager[Connection]:
+        return self._transaction(durable=durable, serialize=serialize)
+
+    def _tables(self, db: Connection) -> set[str]:
+        rows = db.execute(
+            "SELECT table_name FROM information_schema.tables WHERE table_schema = "
+            "current_schema() AND table_type = 'BASE TABLE'"
+        ).fetchall()
+        return {r[0] for r in rows}
+
+    def _schema_version(self, db: Connection) -> int:
+        db.execute("CREATE TABLE IF NOT EXISTS certify_schema (version INTEGER NOT NULL)")
+        row = db.execute("SELECT MAX(version) FROM certify_schema").fetchone()
+        return int(row[0]) if row and row[0] is not None else 0
+
+    def _set_schema_version(self, db: Connection, version: int) -> None:
+        db.execute("DELETE FROM certify_schema")
+        db.execute("INSERT INTO certify_schema (version) VALUES (?)", (int(version),))

@@ -72,6 +72,9 @@ SLOW = frozenset(
         "tests/test_report.py",  # certifies 2-d and 3-d systems to render them, browsers: ~4 min
         "tests/test_service_sequential.py",  # a service and `certify submit` subprocesses
         # single tests
+        "tests/test_weightspace.py::"
+        "test_the_inflated_low_rank_bound_covers_the_exact_bound_and_stays_close",
+        "tests/test_fastposterior.py::test_a_large_box_certificate_records_its_low_rank_law[420]",
         "tests/test_kacrice.py::test_box_lower_end_is_below_a_fine_grid_probability",
         "tests/test_kacrice.py::"
         "test_normalized_covariance_matches_finite_differences_of_the_correlation",

@@ -103,7 +103,7 @@ _RULE_TEXT: tuple[tuple[str, Rule], ...] = (
      "diagnostic"),
     (r"^gp\.dimensions\[\]\.sigma_bar_argmax\[\]$", "diagnostic"),
     (r"^probabilistic_bound\.lower_bound\.kac_rice\[\]\.(spatial_nodes|cells_per_axis\..*|"
-     r"nodes_per_cell|t_grid\.nodes)$", "diagnostic"),
+     r"nodes_per_cell|t_grid\.nodes|low_rank\..*|precision_nodes\..*)$", "diagnostic"),
     (r"^probabilistic_bound\.(successes|estimate|grid_interval\[\]|"
      r"per_dimension\[\]\.(successes|grid_interval\[\]))$", "montecarlo"),
     (r"^probabilistic_bound\.scenario_beta\[\]$", "float32-sample"),

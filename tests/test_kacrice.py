@@ -10,6 +10,7 @@ import scipy.stats
 from certify.base.errors import ArgumentError, BoxBoundError
 from certify.bounds import fieldlaw, kacrice, montecarlo, stats
 from certify.bounds import gaussian as gs
+from certify.model import kernel
 from certify.model.gp import GPModel, GPPosterior, Hyperparameters
 
 RNG = np.random.default_rng(20261215)
@@ -143,7 +144,7 @@ def test_normalized_covariance_matches_finite_differences_of_the_correlation(n: 
 
 def test_prior_covariance_of_derivatives_is_the_se_formula() -> None:
     s, l1, l2 = 1.7, 0.6, 2.5
-    P = fieldlaw.prior_covariance(s, (l1, l2))
+    P = kernel.prior_covariance(s, (l1, l2), fieldlaw.orders(2))
     i11, i12, i22 = (fieldlaw.hessian_index(2, *p) for p in ((0, 0), (0, 1), (1, 1)))
     assert float(P[1, 1]) == pytest.approx(s**2 / l1**2)
     assert float(P[i11, i11]) == pytest.approx(3 * s**2 / l1**4)

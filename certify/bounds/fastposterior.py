@@ -26,7 +26,8 @@ from numpy.typing import NDArray
 
 from certify.bounds import weightspace
 from certify.bounds.splitdot import ld_matmul
-from certify.model.gp import GPModel, GPPosterior, se_ard
+from certify.model.gp import GPModel, GPPosterior
+from certify.model.kernel import se_ard, se_of_differences
 
 Array = NDArray[np.float64]
 LD = np.longdouble
@@ -51,7 +52,7 @@ class FastOutput:
         l = np.asarray(post.hyper.lengthscales, dtype=LD)
         D = (np.asarray(X, dtype=LD)[:, None, :] - prior.pivots[None]) / l
         s2 = LD(post.hyper.signal_std) ** 2
-        k = s2 * np.exp(-0.5 * np.sum(D * D, axis=-1))  # (M, r)
+        k = se_of_differences(D, s2)  # (M, r)
         phi = ld_matmul(prior.Linv, np.ascontiguousarray(k.T))  # (r, M)
         y = scipy.linalg.solve_triangular(prior.La, np.asarray(phi, dtype=np.float64), lower=True)
         var = prior.nu * np.sum(y * y, axis=0)

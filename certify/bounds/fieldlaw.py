@@ -14,7 +14,8 @@ at y = x, which for the SE-ARD kernel k = s² ∏_j exp(−r_j²/(2 l_j²)), r =
     data:   ∂^a_x k(x, X_p) = k(x, X_p) ∏_j (−1)^{a_j} He_{a_j}(z_pj) / l_j^{a_j},
             z_pj = (x_j − X_pj)/l_j, He the probabilists' Hermite polynomials,
 
-so kernel derivatives up to fourth order enter (second order in each argument). The data term
+so kernel derivatives up to fourth order enter (second order in each argument; they are those of
+``certify.model.kernel``). The data term
 ``D_aᵀ K_y⁻¹ D_b`` cancels the prior term s² down to a posterior variance up to 10¹⁰ times
 smaller, so it is formed in 80-bit extended precision (like the Monte-Carlo factor, see
 ``certify.bounds.montecarlo``) with one step of iterative refinement of the solve, whose residual
@@ -32,7 +33,6 @@ Hence Var g = 1, Cov(g, ∇g) = 0 and Cov(g, ∂_jk g) = −Cov(∂_j g, ∂_k g
 from __future__ import annotations
 
 import itertools
-import math
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 
 from certify.bounds.splitdot import SplitMatrix, ld_matmul
 from certify.model.gp import GPPosterior
+from certify.model.kernel import kernel_derivatives, prior_covariance, se_scaled
 
 Array = NDArray[np.float64]
 LD = np.longdouble
@@ -81,57 +82,6 @@ def hessian_index(n: int, j: int, k: int) -> int:
     return 1 + n + pairs.index((j, k))
 
 
-def _even_derivative(m: int) -> int:
-    """e^{(m)}(0)·l^m for e(r) = exp(−r²/2): (−1)^{m/2}(m−1)!! for even m, 0 for odd m."""
-    if m % 2:
-        return 0
-    return (-1) ** (m // 2) * math.prod(range(m - 1, 0, -2))
-
-
-def prior_covariance(signal_std: float, lengthscales: tuple[float, ...]) -> NDArray[np.longdouble]:
-    """Cov(∂^a h, ∂^b h) of the prior at one point (stationary: the same everywhere)."""
-    n = len(lengthscales)
-    orde = orders(n)
-    l = np.asarray(lengthscales, dtype=LD)
-    out = np.empty((len(orde), len(orde)), dtype=LD)
-    for p, a in enumerate(orde):
-        for q, b in enumerate(orde):
-            v = LD(signal_std) ** 2
-            for j in range(n):
-                m = a[j] + b[j]
-                v *= LD((-1) ** b[j] * _even_derivative(m)) / l[j] ** m
-            out[p, q] = v
-    return out
-
-
-def _hermite(order: int, z: NDArray[np.longdouble]) -> NDArray[np.longdouble]:
-    if order == 0:
-        return np.ones_like(z)
-    if order == 1:
-        return z
-    if order == 2:
-        return z * z - 1
-    raise ValueError("derivatives up to order 2 per argument")
-
-
-def kernel_derivatives(
-    points: NDArray[np.longdouble], X: NDArray[np.longdouble], post: GPPosterior
-) -> NDArray[np.longdouble]:
-    """∂^a_x k(x, X_p) for every point, order a of :func:`orders` and data point: (P, m, N)."""
-    n = X.shape[1]
-    l = np.asarray(post.hyper.lengthscales, dtype=LD)
-    Z = (points[:, None, :] - X[None, :, :]) / l  # (P, N, n)
-    k = LD(post.hyper.signal_std) ** 2 * np.exp(-0.5 * np.sum(Z * Z, axis=-1))  # (P, N)
-    out = np.empty((len(points), len(orders(n)), len(X)), dtype=LD)
-    for p, a in enumerate(orders(n)):
-        f = k.copy()
-        for j in range(n):
-            if a[j]:
-                f *= (-1) ** a[j] * _hermite(a[j], Z[..., j]) / l[j] ** a[j]
-        out[:, p, :] = f
-    return out
-
-
 def _gram_rows(post: GPPosterior) -> Callable[[slice], NDArray[np.longdouble]]:
     """Rows of K_y = K + (σ_f² + jitter) I in long double, a block at a time."""
     l = np.asarray(post.hyper.lengthscales, dtype=LD)
@@ -140,8 +90,7 @@ def _gram_rows(post: GPPosterior) -> Callable[[slice], NDArray[np.longdouble]]:
     nugget = LD(post.noise_std**2 + post.jitter)
 
     def rows(sl: slice) -> NDArray[np.longdouble]:
-        D = Xl[sl, None, :] - Xl[None, :, :]
-        out = s2 * np.exp(-0.5 * np.sum(D * D, axis=-1))
+        out = se_scaled(Xl[sl], Xl, s2)
         idx = np.arange(len(Xl))[sl]
         out[np.arange(len(idx)), idx] += nugget
         return out
@@ -246,13 +195,13 @@ def posterior_law(
         precision == "auto" and HAS_EXTENDED and len(points) * m * N * N <= EXTENDED_WORK_LIMIT
     )
     solver = _Solver(post, extended)
-    prior = prior_covariance(post.hyper.signal_std, post.hyper.lengthscales)
+    prior = prior_covariance(post.hyper.signal_std, post.hyper.lengthscales, orders(n))
     out = np.empty((len(points), m, m), dtype=LD)
     rounding = np.zeros(len(points))
     block = max(1, min(BLOCK, BLOCK_VALUES // (m * N)))
     for a in range(0, len(points), block):
         P = np.asarray(points[a : a + block], dtype=LD)
-        D = kernel_derivatives(P, solver.X, post)  # (b, m, N)
+        D = kernel_derivatives(P, solver.X, post.hyper, orders(n))  # (b, m, N)
         b = len(P)
         V = solver.solve(D.reshape(b * m, N).T, check).T.reshape(b, m, N)  # K_y⁻¹ D_b
         out[a : a + b] = prior[None] - np.einsum("bin,bjn->bij", D, V)

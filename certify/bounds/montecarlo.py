@@ -73,8 +73,9 @@ from threadpoolctl import threadpool_info, threadpool_limits
 from certify.base.arrays import polled_dot
 from certify.base.deadline import Poll, relay
 from certify.base.errors import ArgumentError, CanceledError, ModelError
-from certify.model.gp import GPModel, GPPosterior, se_ard
+from certify.model.gp import GPModel, GPPosterior
 from certify.model.grid import grid_points
+from certify.model.kernel import AxisKernel, se_ard, se_column, se_scaled
 
 Array = NDArray[np.float64]
 
@@ -117,33 +118,6 @@ StopFn = Callable[[NDArray[np.float64]], bool]
 # posterior covariance columns
 
 
-def _kernel_ld(A: NDArray[np.longdouble], B: NDArray[np.longdouble], s2: np.longdouble):
-    """SE-ARD kernel in long double on inputs already divided by the lengthscales."""
-    D = A[:, None, :] - B[None, :, :]
-    return s2 * np.exp(-0.5 * np.sum(D * D, axis=-1))
-
-
-class _AxisKernel:
-    """``k(P, B)`` for a point set P with few distinct coordinates per axis (a grid), in long
-    double: the SE-ARD kernel is a product over axes (R&W eq. 5.1), so each axis needs the
-    exponential only at its distinct coordinates."""
-
-    def __init__(self, Pl: NDArray[np.longdouble], s2: np.longdouble):
-        self.s2 = s2
-        axes = [np.unique(Pl[:, d], return_inverse=True) for d in range(Pl.shape[1])]
-        self.u = [u for u, _ in axes]
-        self.idx = [inv.ravel() for _, inv in axes]
-
-    def __call__(self, Bl: NDArray[np.longdouble]) -> NDArray[np.longdouble]:
-        """(M, len B) kernel matrix against points ``Bl`` (scaled by the lengthscales)."""
-        out = None
-        for u, idx, b in zip(self.u, self.idx, Bl.T, strict=True):
-            E = np.exp(-0.5 * (u[:, None] - b[None, :]) ** 2)[idx]
-            out = E if out is None else out * E
-        assert out is not None
-        return self.s2 * out
-
-
 class _ExtendedCovariance:
     """Posterior variance and covariance columns on a point set, in long double.
 
@@ -162,11 +136,11 @@ class _ExtendedCovariance:
         Xl = np.asarray(post.X, dtype=LD) / l
         self.Pl = np.asarray(points, dtype=LD) / l
         N = len(Xl)
-        self.Ky = _kernel_ld(Xl, Xl, self.s2) + LD(post.noise_std**2 + post.jitter) * np.eye(
+        self.Ky = se_scaled(Xl, Xl, self.s2) + LD(post.noise_std**2 + post.jitter) * np.eye(
             N, dtype=LD
         )
         self.L = post.L
-        self.k = _AxisKernel(self.Pl, self.s2)
+        self.k = AxisKernel(self.Pl, self.s2)
         self.W = self.k(Xl)  # k(P, X), (M, N)
         self.VT = np.ascontiguousarray(self._solve(self.W.T).T)  # (K_y⁻¹ k(X, P))ᵀ, (M, N)
         self.var = self.s2 - np.einsum("mn,mn->m", self.W, self.VT)
@@ -252,8 +226,7 @@ def prior_factor_ld(
             return None
         if k == F.shape[1]:
             F = np.concatenate([F, np.empty((T, min(max_rank, 2 * k) - k), dtype=LD)], axis=1)
-        D = Ul - Ul[p]
-        col = s2 * np.exp(-0.5 * np.einsum("ij,ij->i", D, D))
+        col = se_column(Ul, p, s2)
         f = (col - np.dot(F[:, :k], F[p, :k])) / np.sqrt(d[p])
         F[:, k] = f
         d -= f * f

@@ -60,17 +60,11 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from certify.base.deadline import Poll
-from certify.bounds.fieldlaw import (
-    LD,
-    NormalizedLaw,
-    kernel_derivatives,
-    normalization,
-    orders,
-    prior_covariance,
-)
+from certify.bounds.fieldlaw import LD, NormalizedLaw, normalization, orders
 from certify.bounds.montecarlo import PRIOR_TOLERANCE, prior_factor_ld
 from certify.bounds.splitdot import SplitMatrix, ld_matmul
 from certify.model.gp import GPPosterior
+from certify.model.kernel import kernel_derivatives, prior_covariance
 
 Array = NDArray[np.float64]
 
@@ -158,7 +152,8 @@ def build(post: GPPosterior, box: Array, check: Poll | None = None) -> LowRankPr
     u_ld = float(np.finfo(LD).eps) / 2
     lam = float(np.sum(d[:N])) + N * (r + 2) * u_ld * 2 * float(s2)
     m = len(orders(len(box)))
-    prior = prior_covariance(post.hyper.signal_std, post.hyper.lengthscales)
+    n = len(post.hyper.lengthscales)
+    prior = prior_covariance(post.hyper.signal_std, post.hyper.lengthscales, orders(n))
     return LowRankPrior(
         pivots=np.asarray(cand[piv], dtype=LD),
         Linv=SplitMatrix.of(Linv),
@@ -196,7 +191,8 @@ class LowRankLaw:
 
 def features(prior: LowRankPrior, post: GPPosterior, points: Array) -> NDArray[np.longdouble]:
     """Φ_J(x) = L_PP⁻¹ ∂^a k(P, x) at every point, (P, m, r), to long-double accuracy."""
-    D = kernel_derivatives(np.asarray(points, dtype=LD), prior.pivots, post)  # (P, m, r)
+    n = prior.pivots.shape[1]
+    D = kernel_derivatives(points, prior.pivots, post.hyper, orders(n))  # (P, m, r)
     P, m, r = D.shape
     D2 = np.ascontiguousarray(D.reshape(P * m, r).T)  # (r, P m)
     Phi = ld_matmul(prior.Linv, D2)  # (r, P m)

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
 from certify.base.errors import ModelError
+from certify.model.kernel import se_ard, se_from_squared_distance
 
 Array = NDArray[np.float64]
 
@@ -69,15 +70,6 @@ class Hyperparameters:
     def from_theta(cls, theta: Array) -> Hyperparameters:
         e = np.exp(np.asarray(theta, dtype=float))
         return cls(float(e[0]), tuple(float(v) for v in e[1:]))
-
-
-def se_ard(A: Array, B: Array, hyper: Hyperparameters) -> Array:
-    """Kernel matrix ``k(A, B)`` of the SE-ARD kernel (R&W eq. 5.1), shape (len A, len B)."""
-    l = np.asarray(hyper.lengthscales)
-    As, Bs = np.asarray(A) / l, np.asarray(B) / l
-    d2 = np.sum(As**2, axis=1)[:, None] + np.sum(Bs**2, axis=1)[None, :] - 2.0 * As @ Bs.T
-    np.maximum(d2, 0.0, out=d2)
-    return hyper.signal_std**2 * np.exp(-0.5 * d2)
 
 
 def _blocks(M: int) -> Iterator[slice]:
@@ -155,7 +147,7 @@ def log_marginal_likelihood(
         poll()
         r2 = r2 + dsq(j) / l2[j]
     poll()
-    K = hyper.signal_std**2 * np.exp(-0.5 * r2)  # R&W eq. 5.1
+    K = se_from_squared_distance(r2, hyper.signal_std**2)  # R&W eq. 5.1
     poll()
     Ky = K + noise2 * np.eye(N)
     poll()

@@ -46,6 +46,7 @@ from certify.model.gp import (
     condition_outputs,
     fit_outputs,
 )
+from certify.model.kernel import se_of_differences
 
 Array = NDArray[np.float64]
 
@@ -155,7 +156,7 @@ def _order_exact(Z: Array, k: int, rho2: float, check: Check | None) -> tuple[li
     for t in range(k):
         _poll(check, t, "the data reduction")
         p = int(np.argmax(d))
-        col = np.exp(-0.5 * np.sum((Z - Z[p]) ** 2, axis=1))
+        col = se_of_differences(Z - Z[p], 1.0)
         col[p] += rho2
         f = (col - F[:t].T @ F[:t, p]) / math.sqrt(d[p])
         F[t] = f
@@ -184,7 +185,7 @@ def prior_factor(
             return None
         if k == G.shape[1]:
             G = np.concatenate([G, np.empty((N, min(max_rank, 2 * k) - k))], axis=1)
-        col = np.exp(-0.5 * np.sum((Z - Z[p]) ** 2, axis=1))
+        col = se_of_differences(Z - Z[p], 1.0)
         f = (col - G[:, :k] @ G[p, :k]) / math.sqrt(d[p])
         G[:, k] = f
         d -= f * f

@@ -24,7 +24,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from certify.bounds import kacrice, montecarlo, stats
+from certify.bounds import correlation, kacrice, montecarlo, stats
 from certify.control import systems
 from certify.model.gp import GPModel, GPPosterior, Hyperparameters, fit_model
 
@@ -58,7 +58,7 @@ def nested_maxima(
     rng = np.random.default_rng(seed)
     with threadpool_limits(limits=2, user_api="blas"):
         for post in model.outputs:
-            f = montecarlo.factor_correlation(post, P)
+            f = correlation.factor_correlation(post, P)
             Ft = f.F.T.astype(np.float32)
             sd = np.sqrt(f.residual).astype(np.float32)
             for a in range(0, S, 500):

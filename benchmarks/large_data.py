@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from certify.bounds import montecarlo as mc
+from certify.bounds import covariance
 from certify.control.systems import get_system
 from certify.model.gp import FitReport, GPModel, GPPosterior, Hyperparameters, condition_outputs
 from certify.model.grid import grid_points
@@ -152,8 +152,8 @@ def precision_check(model: GPModel, slice_points: int, flint_points: int) -> lis
     for i, post in enumerate(model.outputs):
         t0 = time.perf_counter()
         ref = refined_reference(post, Ps)
-        f64 = dense(mc._Float64Covariance(post, Ps), len(Ps))
-        low_cov = mc._LowRankExtendedCovariance.build(post, Ps)
+        f64 = dense(covariance.Float64Covariance(post, Ps), len(Ps))
+        low_cov = covariance.LowRankExtendedCovariance.build(post, Ps)
         low = None if low_cov is None else dense(low_cov, len(Ps))
         cells = [f"float64 {errors(f64, ref)[0]:.1e} / {errors(f64, ref)[1]:.1e}"]
         if low is not None and low_cov is not None:

@@ -25,6 +25,7 @@ import joblib
 import numpy as np
 from threadpoolctl import threadpool_info, threadpool_limits
 
+from certify.bounds import correlation
 from certify.bounds import montecarlo as mc
 from certify.model.gp import GPModel, Hyperparameters, fit_model
 
@@ -146,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--realizations", type=int, default=10**6)
     ap.add_argument("--jobs", type=int, default=None, help="joblib workers (default: all cores)")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
-    ap.add_argument("--tolerance", type=float, default=mc.DEFAULT_TOLERANCE)
+    ap.add_argument("--tolerance", type=float, default=correlation.DEFAULT_TOLERANCE)
     ap.add_argument("--gemm-seconds", type=float, default=5.0)
     ap.add_argument("--sklearn-grid", type=int, default=50)
     ap.add_argument("--sklearn-realizations", type=int, default=10**4)
@@ -178,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
 
     # --- the machine's GEMM rate: same dtype, shapes and worker layout, before and after ---
     factors = [
-        mc.factor_correlation(o, P, a.tolerance, output=i) for i, o in enumerate(model.outputs)
+        correlation.factor_correlation(o, P, a.tolerance, output=i)
+        for i, o in enumerate(model.outputs)
     ]
     pids = worker_pids(jobs)  # start the pool first: its start-up is not the engine's cost
     load_before = os.getloadavg()[0]

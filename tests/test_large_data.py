@@ -20,6 +20,7 @@ from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
 from certify.base.deadline import Checkpoint
 from certify.base.errors import CanceledError, InvalidStatementError, SpecError
+from certify.bounds import correlation, covariance
 from certify.bounds import montecarlo as mc
 from certify.control.systems import get_system, paper_f
 from certify.model import gp, subsets
@@ -267,16 +268,16 @@ def test_low_rank_extended_covariance_is_as_accurate_as_long_double():
     P = mc.grid_points(np.array([[-5.0, 5.0], [-5.0, 5.0]]), [9, 9])
     C = long_double_cov(post, P)
     var = np.diag(C)
-    low = mc._covariance(post, P, "extended_low_rank")
+    low = covariance.covariance_source(post, P, "extended_low_rank")
     assert low.precision == "extended_low_rank" and 0 < low.rank < 300
-    f64 = mc._Float64Covariance(post, P)
+    f64 = covariance.Float64Covariance(post, P)
     err_low = float(np.max(np.abs(low.var - var) / var))
     err_f64 = float(np.max(np.abs(f64.var - var.astype(float)) / var))
     assert err_low < 5e-8 and err_f64 > 100 * err_low
     scale = np.sqrt(np.outer(var, var))
     for p in (0, 40, 77):
         assert np.max(np.abs(low.column(p) - C[:, p]) / scale[:, p]) < 5e-8
-    f = mc.factor_correlation(post, P, 1e-8, precision="extended_low_rank")
+    f = correlation.factor_correlation(post, P, 1e-8, precision="extended_low_rank")
     assert f.info.prior_rank == low.rank and f.info.tolerance_reached
 
 

@@ -12,6 +12,7 @@ import pytest
 import scipy.stats
 
 from certify.base.errors import ArgumentError, CanceledError
+from certify.bounds import correlation, covariance
 from certify.bounds import montecarlo as mc
 from certify.bounds.stats import bound_for_beta
 from certify.model.gp import GPModel, Hyperparameters, fit_model
@@ -93,7 +94,7 @@ def test_extended_covariance_matches_long_double_reference(paper_model):
     for post in paper_model.outputs:
         C_ref = long_double_posterior_cov(post, P)
         var_ref = np.diag(C_ref)
-        cov = mc._ExtendedCovariance(post, P)
+        cov = covariance.ExtendedCovariance(post, P)
         scale = np.sqrt(np.outer(var_ref, var_ref))
         assert np.max(np.abs(cov.var - var_ref) / var_ref) < 2e-8
         for p in (0, 17, 77, 143):
@@ -101,7 +102,7 @@ def test_extended_covariance_matches_long_double_reference(paper_model):
             assert np.max(np.abs(col - C_ref[:, p]) / scale[:, p]) < 2e-8
         # float64 (the model's own formulas) agrees to its rounding level only
         assert np.max(np.abs(post.var(P) - var_ref.astype(float)) / var_ref) < 1e-4
-        f64 = mc._Float64Covariance(post, P)
+        f64 = covariance.Float64Covariance(post, P)
         np.testing.assert_allclose(f64.column(17), post.cov(P, P[17:18])[:, 0], rtol=0, atol=1e-9)
 
 
@@ -114,8 +115,8 @@ def test_factor_reproduces_dense_correlation(smooth_model):
     tol = 1e-6
     for precision in ("extended", "float64"):
         for post in smooth_model.outputs:
-            f = mc.factor_correlation(post, P, tol, precision=precision)
-            R = mc.dense_correlation(post, P)
+            f = correlation.factor_correlation(post, P, tol, precision=precision)
+            R = correlation.dense_correlation(post, P)
             S = f.correlation()
             np.testing.assert_allclose(np.diag(S), 1.0, rtol=0, atol=1e-12)
             E = R - f.F @ f.F.T  # the residual correlation the sampler replaces
@@ -135,7 +136,7 @@ def test_factor_of_paper_model_against_long_double_dense(paper_model):
         C = long_double_posterior_cov(post, P)
         s = np.sqrt(np.diag(C))
         R = (C / np.outer(s, s)).astype(float)
-        f = mc.factor_correlation(post, P, tol)
+        f = correlation.factor_correlation(post, P, tol)
         S = f.correlation()
         np.testing.assert_allclose(np.diag(S), 1.0, rtol=0, atol=1e-12)
         off = ~np.eye(len(P), dtype=bool)
@@ -149,7 +150,7 @@ def test_residual_correlations_have_both_signs(paper_model):
     so Slepian's lemma does not make the independent residual conservative."""
     P = mc.grid_points(BOX, [15, 15])
     post = paper_model.outputs[0]
-    f = mc.factor_correlation(post, P, 1e-3)
+    f = correlation.factor_correlation(post, P, 1e-3)
     C = long_double_posterior_cov(post, P)
     s = np.sqrt(np.diag(C))
     E = (C / np.outer(s, s)).astype(float) - f.F @ f.F.T
@@ -162,7 +163,7 @@ def test_sampled_marginals_are_standard_normal(paper_model):
     S = 20000
     rng = np.random.default_rng(5)
     for post in paper_model.outputs:
-        f = mc.factor_correlation(post, P)
+        f = correlation.factor_correlation(post, P)
         row = np.sum(f.F * f.F, axis=1) + f.residual
         np.testing.assert_allclose(row, 1.0, rtol=0, atol=1e-12)  # exact unit variance
         G = f.sample(rng, S)

@@ -7,26 +7,9 @@ E(β) holds for a realization iff ``T_i = max_x |g_i(x)| ≤ β_i`` for every ou
 engine stores ``T`` per realization and output; ``certify.bounds.stats`` turns T into certified
 statements for any β, for a target probability, and for the scenario β.
 
-Factor. ``R_i`` is numerically low-rank for SE kernels, except near data points. It is factored
-once per output by a pivoted (partial) Cholesky, one column of R at a time, never forming the
-M×M matrix: ``R ≈ F Fᵀ`` with residual variances ``d_j = 1 − Σ_k F_jk² ≤ τ``. The columns come
-from the posterior covariance ``k(x, x') − k̄ᵀ (K + σ_f² I)⁻¹ k̄'`` evaluated in 80-bit extended
-precision (the subtraction cancels s² against a posterior variance up to 10¹⁰ times smaller:
-in float64 the correlation is only good to ~10⁻⁵ for the paper's hyperparameters), or in
-float64 from the model's Cholesky factor when that is unavailable or too costly; the
-precision used is recorded (``FactorInfo.precision``, the certificate's sampler factors).
-
-Large N. The direct extended path costs M·N² long-double operations (the refinement residual
-of ``K_y⁻¹ k(X, P)``); beyond ``EXTENDED_WORK_LIMIT`` the ``extended_low_rank`` path is used:
-the prior kernel on data ∪ grid is numerically low-rank for the SE kernel, so a long-double
-pivoted Cholesky ``k ≈ Φ Φᵀ`` (rank r, every residual variance ≤ ``PRIOR_TOLERANCE``·s²)
-gives, by the weight-space form of the same posterior (R&W eq. 2.11 with Woodbury),
-``C = σ² W Wᵀ`` with ``W = Φ_P L_A⁻ᵀ``, ``L_A L_Aᵀ = σ² I_r + Φ_Xᵀ Φ_X`` (σ² = σ_f² + jitter):
-sums of squares, no cancellation, in (N + M)·r² long-double operations. The prior factor's
-residual variance at each grid point is added to that point's variance. Where r would exceed
-``PRIOR_MAX_RANK`` (very short lengthscales) the float64 path is used. The error of each path
-against a 128-bit ball-arithmetic (python-flint) and a refined long-double reference is
-printed by ``benchmarks/large_data.py``.
+The correlation of each g_i on the grid is factored once (``certify.bounds.correlation``,
+columns from ``certify.bounds.covariance``) as ``R ≈ F Fᵀ`` with residual variances
+``d_j = 1 − Σ_k F_jk² ≤ τ``; this module draws the realizations.
 
 Residual. Each realization is ``g = F z + sqrt(d) ∘ e`` with z, e standard normal: the residual
 field (covariance ``E = R − F Fᵀ``) is replaced by an independent per-point term of the same
@@ -65,38 +48,30 @@ from typing import Any
 
 import joblib
 import numpy as np
-import scipy.linalg
 import scipy.special
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from certify.base.arrays import polled_dot
 from certify.base.deadline import Poll, relay
 from certify.base.errors import ArgumentError, CanceledError, ModelError
-from certify.model.gp import GPModel, GPPosterior
+from certify.bounds.correlation import (
+    DEFAULT_TOLERANCE,
+    CorrelationFactor,
+    FactorInfo,
+    dense_correlation,
+    dense_factor,
+    factor_correlation,
+)
+from certify.model.gp import GPModel
 from certify.model.grid import grid_points
-from certify.model.kernel import AxisKernel, se_ard, se_column, se_scaled
 
 Array = NDArray[np.float64]
 
 #: Realizations per random stream and per GEMM. Part of the definition of the result: the same
 #: seed gives the same T only with the same CHUNK.
 CHUNK = 128
-#: Default bound on every residual variance of the truncated factor.
-DEFAULT_TOLERANCE = 1e-8
-#: Default cap on the rank of the factor (the residual is carried whatever the rank).
-DEFAULT_MAX_RANK = 2048
 #: |e_j| > TAIL_CUT happens with probability 2Φ(−6) ≈ 2·10⁻⁹ per point (exact rare path).
 TAIL_CUT = 6.0
-#: Iterative-refinement steps of the extended-precision solves (one step already reaches the
-#: long-double rounding level of the posterior covariance for the paper's case study).
-REFINEMENT_STEPS = 1
-#: Extended precision is used while M·N² (long-double multiply-adds) stays below this.
-EXTENDED_WORK_LIMIT = 2e9
-#: Residual variance (relative to s²) of the long-double prior factor of the low-rank path.
-PRIOR_TOLERANCE = 1e-18
-#: Largest rank of that prior factor (beyond it: the float64 path).
-PRIOR_MAX_RANK = 1500
 #: Points per (interleaved) tile whose maxima locate the candidates of the residual step.
 TILE = 16
 #: Below this many flops in the products, n_jobs=None runs in-process (starting workers would
@@ -105,375 +80,11 @@ SMALL_WORK_FLOPS = 3e10
 #: Chunks per task cap (granularity of progress and cancellation).
 MAX_CHUNKS_PER_TASK = 64
 
-LD = np.longdouble
-HAS_EXTENDED = bool(np.finfo(LD).eps < np.finfo(np.float64).eps)
 
 ProgressFn = Callable[[int, int], None]
 CancelFn = Callable[[], bool]
 #: stop(T_chunk): called with the rows of each chunk in order; True stops after that chunk.
 StopFn = Callable[[NDArray[np.float64]], bool]
-
-
-# --------------------------------------------------------------------------------------------
-# posterior covariance columns
-
-
-class _ExtendedCovariance:
-    """Posterior variance and covariance columns on a point set, in long double.
-
-    ``K_y = K + (σ_f² + jitter) I`` is formed in long double; ``V = K_y⁻¹ k(X, P)`` uses the
-    model's float64 Cholesky factor with ``REFINEMENT_STEPS`` steps of iterative refinement
-    whose residuals are computed in long double. Then ``C[:, p] = k(P, x_p) − k(P, X) V[:, p]``
-    (R&W eq. 2.24) and ``σ²(x_j) = s² − k(x_j, X) V[:, j]`` (R&W eq. 2.26).
-    """
-
-    precision = "extended"
-
-    def __init__(self, post: GPPosterior, points: Array, check: Poll | None = None):
-        self.check = check
-        l = np.asarray(post.hyper.lengthscales, dtype=LD)
-        self.s2 = LD(post.hyper.signal_std) ** 2
-        Xl = np.asarray(post.X, dtype=LD) / l
-        self.Pl = np.asarray(points, dtype=LD) / l
-        N = len(Xl)
-        self.Ky = se_scaled(Xl, Xl, self.s2) + LD(post.noise_std**2 + post.jitter) * np.eye(
-            N, dtype=LD
-        )
-        self.L = post.L
-        self.k = AxisKernel(self.Pl, self.s2)
-        self.W = self.k(Xl)  # k(P, X), (M, N)
-        self.VT = np.ascontiguousarray(self._solve(self.W.T).T)  # (K_y⁻¹ k(X, P))ᵀ, (M, N)
-        self.var = self.s2 - np.einsum("mn,mn->m", self.W, self.VT)
-
-    def _solve(self, B: NDArray[np.longdouble]) -> NDArray[np.longdouble]:
-        x = scipy.linalg.cho_solve((self.L, True), B.astype(np.float64)).astype(LD)
-        for _ in range(REFINEMENT_STEPS):
-            r = B - polled_dot(self.Ky, x, self.check)  # long double: seconds at N ~ 10²
-            x = x + scipy.linalg.cho_solve((self.L, True), r.astype(np.float64))
-        return x
-
-    def column(self, p: int) -> NDArray[np.longdouble]:
-        """Posterior covariance C[:, p] between every point and point p (R&W eq. 2.24)."""
-        return self.k(self.Pl[p : p + 1])[:, 0] - np.dot(self.W, self.VT[p])
-
-
-class _Float64Covariance:
-    """The same quantities in float64 from the model's Cholesky factor (``GPPosterior.cov``)."""
-
-    precision = "float64"
-
-    def __init__(self, post: GPPosterior, points: Array):
-        self.post, self.P = post, np.asarray(points, dtype=float)
-        self.V = np.empty((len(post.X), len(self.P)))
-        for a in range(0, len(self.P), 2048):  # one (N × 2048) kernel block at a time
-            Ks = se_ard(post.X, self.P[a : a + 2048], post.hyper)
-            # R&W Alg. 2.1, line 5
-            self.V[:, a : a + 2048] = scipy.linalg.solve_triangular(post.L, Ks, lower=True)
-        self.s2 = post.hyper.signal_std**2
-        self.var = self.s2 - np.sum(self.V * self.V, axis=0)
-
-    def column(self, p: int) -> Array:
-        """Equals ``post.cov(P, P[p])[:, 0]`` without recomputing the solve each time."""
-        return se_ard(self.P, self.P[p : p + 1], self.post.hyper)[:, 0] - self.V.T @ self.V[:, p]
-
-
-def _cholesky_ld(A: NDArray[np.longdouble]) -> NDArray[np.longdouble]:
-    """Lower Cholesky factor of a positive definite matrix, in long double (column by column)."""
-    r = len(A)
-    L = np.zeros_like(A)
-    for j in range(r):
-        d = A[j, j] - np.dot(L[j, :j], L[j, :j])
-        if not d > 0:
-            raise ModelError("the low-rank posterior system is not positive definite")
-        L[j, j] = np.sqrt(d)
-        L[j + 1 :, j] = (A[j + 1 :, j] - np.dot(L[j + 1 :, :j], L[j, :j])) / L[j, j]
-    return L
-
-
-def _solve_lower_transposed(H: NDArray[np.longdouble], L: NDArray[np.longdouble]):
-    """W with W Lᵀ = H (forward substitution over the columns), in long double."""
-    W = np.empty_like(H)
-    for j in range(L.shape[0]):
-        W[:, j] = (H[:, j] - np.dot(W[:, :j], L[j, :j])) / L[j, j]
-    return W
-
-
-def prior_factor_ld(
-    Ul: NDArray[np.longdouble],
-    s2: np.longdouble,
-    tolerance: float,
-    max_rank: int,
-    check: Poll | None = None,
-) -> tuple[NDArray[np.longdouble], NDArray[np.longdouble], list[int]] | None:
-    """Pivoted Cholesky ``k(U, U) ≈ Φ Φᵀ`` of the SE kernel on points ``Ul`` (already divided by
-    the lengthscales) in long double, until every residual variance is ≤ tolerance·s².
-
-    Returns (Φ, residual variances, pivots), or None when that needs more than ``max_rank``
-    columns. ``check`` (a stop poll) runs once per column.
-    """
-    T = len(Ul)
-    d = np.full(T, s2, dtype=LD)
-    F = np.empty((T, min(max_rank, 128)), dtype=LD)
-    k, stop = 0, LD(tolerance) * s2
-    pivots: list[int] = []
-    while True:
-        if check is not None:
-            check()
-        p = int(np.argmax(d))
-        if d[p] <= stop:
-            return F[:, :k], np.maximum(d, LD(0)), pivots
-        if k == max_rank:
-            return None
-        if k == F.shape[1]:
-            F = np.concatenate([F, np.empty((T, min(max_rank, 2 * k) - k), dtype=LD)], axis=1)
-        col = se_column(Ul, p, s2)
-        f = (col - np.dot(F[:, :k], F[p, :k])) / np.sqrt(d[p])
-        F[:, k] = f
-        d -= f * f
-        d[p] = 0
-        pivots.append(p)
-        k += 1
-
-
-class _LowRankExtendedCovariance:
-    """Posterior variance and covariance columns from a long-double low-rank prior factor.
-
-    ``C = σ² W Wᵀ + diag(e_P)``, ``W = Φ_P L_A⁻ᵀ``, ``L_A L_Aᵀ = σ² I + Φ_Xᵀ Φ_X``; e_P the
-    prior factor's residual variances at the points (module docstring, "Large N")."""
-
-    precision = "extended_low_rank"
-
-    def __init__(self, post: GPPosterior, points: Array, Phi, residual):
-        N = len(post.X)
-        self.s2 = LD(post.hyper.signal_std) ** 2
-        self.rank = Phi.shape[1]
-        sig2 = LD(post.noise_std**2 + post.jitter)
-        G, H = Phi[:N], Phi[N:]
-        A = sig2 * np.eye(self.rank, dtype=LD) + np.dot(G.T, G)
-        self.W = _solve_lower_transposed(H, _cholesky_ld(A))  # (M, r)
-        self.sig2 = sig2
-        self.e = residual[N:]
-        self.max_prior_residual = float(residual.max(initial=LD(0)) / self.s2)
-        self.var = sig2 * np.einsum("mr,mr->m", self.W, self.W) + self.e
-
-    @classmethod
-    def build(
-        cls, post: GPPosterior, points: Array, check: Poll | None = None
-    ) -> _LowRankExtendedCovariance | None:
-        l = np.asarray(post.hyper.lengthscales, dtype=LD)
-        U = np.concatenate([np.asarray(post.X, dtype=LD), np.asarray(points, dtype=LD)]) / l
-        s2 = LD(post.hyper.signal_std) ** 2
-        factor = prior_factor_ld(U, s2, PRIOR_TOLERANCE, PRIOR_MAX_RANK, check)
-        return None if factor is None else cls(post, points, factor[0], factor[1])
-
-    def column(self, p: int) -> NDArray[np.longdouble]:
-        c = self.sig2 * np.dot(self.W, self.W[p])
-        c[p] += self.e[p]
-        return c
-
-
-PRECISIONS = ("auto", "extended", "extended_low_rank", "float64")
-
-
-def _covariance(post: GPPosterior, points: Array, precision: str, check: Poll | None = None):
-    """The covariance source: ``extended`` while M·N² ≤ EXTENDED_WORK_LIMIT, then
-    ``extended_low_rank`` while its prior factor's rank ≤ PRIOR_MAX_RANK, then float64."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}")
-    work = len(points) * len(post.X) ** 2
-    if precision == "extended" or (
-        precision == "auto" and HAS_EXTENDED and work <= EXTENDED_WORK_LIMIT
-    ):
-        return _ExtendedCovariance(post, points, check)
-    if precision == "extended_low_rank" or (precision == "auto" and HAS_EXTENDED):
-        low = _LowRankExtendedCovariance.build(post, points, check)
-        if low is not None:
-            return low
-        if precision == "extended_low_rank":
-            raise ModelError(
-                f"the prior kernel needs more than {PRIOR_MAX_RANK} long-double factor columns"
-            )
-    return _Float64Covariance(post, points)
-
-
-def _rounding(cov: Any) -> float:
-    """Relative rounding level of the covariance entries of a source (units of s²)."""
-    if cov.precision == "extended":
-        return float(np.finfo(LD).eps)
-    if cov.precision == "extended_low_rank":
-        return float(np.finfo(LD).eps) + PRIOR_TOLERANCE
-    return float(np.finfo(float).eps)
-
-
-# --------------------------------------------------------------------------------------------
-# factor
-
-
-def pivoted_cholesky(
-    diag: Array,
-    column: Callable[[int], Array],
-    tolerance: float,
-    max_rank: int,
-    check: Poll | None = None,
-) -> tuple[Array, Array, list[int]]:
-    """Partial pivoted Cholesky ``A ≈ F Fᵀ`` from the diagonal and single columns of A.
-
-    Greedy pivot = largest residual diagonal (Harbrecht, Peters & Schneider 2012, Alg. 1);
-    stops when every residual diagonal is ≤ ``tolerance`` or at ``max_rank`` columns.
-    Returns (F (M, r), residual diagonal d (M,), pivots). ``check`` (a stop poll) runs before
-    every column.
-    """
-    M = len(diag)
-    d = np.array(diag, dtype=float)
-    F = np.empty((M, min(max_rank, 64)))
-    pivots: list[int] = []
-    k = 0
-    while k < max_rank:
-        p = int(np.argmax(d))
-        dp = d[p]
-        if dp <= tolerance:
-            break
-        if check is not None:
-            check()
-        if k == F.shape[1]:
-            F = np.concatenate([F, np.empty((M, min(max_rank, 2 * k) - k))], axis=1)
-        f = (column(p) - F[:, :k] @ F[p, :k]) / math.sqrt(dp)
-        F[:, k] = f
-        d -= f * f
-        d[p] = 0.0
-        pivots.append(p)
-        k += 1
-    return F[:, :k], d, pivots
-
-
-@dataclass(frozen=True)
-class FactorInfo:
-    """What was done to factor one output's correlation (goes into the certificate)."""
-
-    output: int
-    method: str
-    precision: str
-    rank: int
-    points: int
-    tolerance_requested: float
-    tolerance: float  # the one used: the requested one, raised to the rounding floor if needed
-    tolerance_reached: bool
-    max_residual_variance: float
-    max_diagonal_excess: float
-    noise_floor: float
-    sigma_rel_diff_vs_model: float
-    dtype: str
-    seconds: float
-    #: ``extended_low_rank``: rank of the long-double prior factor and its largest residual
-    #: variance relative to s² (None for the other precisions).
-    prior_rank: int | None = None
-    prior_residual: float | None = None
-
-
-@dataclass(frozen=True, eq=False)
-class CorrelationFactor:
-    """``R ≈ F Fᵀ + diag(residual)`` on the grid points, with exact unit diagonal."""
-
-    F: Array
-    residual: Array
-    sigma: Array
-    info: FactorInfo
-
-    @property
-    def rank(self) -> int:
-        return self.F.shape[1]
-
-    def correlation(self) -> Array:
-        """The sampled correlation matrix F Fᵀ + diag(residual) (dense; small grids only)."""
-        return self.F @ self.F.T + np.diag(self.residual)
-
-    def sample(self, rng: np.random.Generator, size: int) -> Array:
-        """``size`` realizations of g on the grid, (size, M), in float64 (for checks)."""
-        Z = rng.standard_normal((size, self.rank))
-        E = rng.standard_normal((size, len(self.residual)))
-        return Z @ self.F.T + E * np.sqrt(self.residual)
-
-
-def factor_correlation(
-    post: GPPosterior,
-    points: Array,
-    tolerance: float = DEFAULT_TOLERANCE,
-    max_rank: int | None = None,
-    *,
-    precision: str = "auto",
-    output: int = 0,
-    check: Poll | None = None,
-) -> CorrelationFactor:
-    """Pivoted Cholesky of the posterior correlation ``R = D^{-1/2} C D^{-1/2}`` on ``points``.
-
-    Never forms the M×M matrix. Rows whose norm exceeds 1 through rounding are scaled back so
-    that ``Σ_k F_jk² + residual_j = 1`` for every point (recorded as ``max_diagonal_excess``).
-    """
-    if not (tolerance > 0 and math.isfinite(tolerance)):
-        raise ValueError("tolerance must be a positive number")
-    t0 = time.perf_counter()
-    points = np.asarray(points, dtype=float)
-    M = len(points)
-    cov = _covariance(post, points, precision, check)
-    var = cov.var
-    if not np.all(var > 0):
-        j = int(np.argmin(var))
-        raise ModelError(
-            f"the posterior variance vanishes at grid point {points[j].tolist()}: the normalized "
-            "error (f − μ)/σ is undefined there. Raise noise_std to the real measurement noise."
-        )
-    sigma_ld = np.sqrt(var)
-    sigma = sigma_ld.astype(float)
-    eps = _rounding(cov)
-    # rounding level of a correlation entry: eps·s² over the smallest posterior variance
-    floor = 8.0 * eps * float(cov.s2) / float(var.min())
-    tol = max(float(tolerance), floor)
-
-    def column(p: int) -> Array:
-        c = np.asarray(cov.column(p) / (sigma_ld * sigma_ld[p]), dtype=float)
-        c[p] = 1.0
-        return c
-
-    cap = min(M, DEFAULT_MAX_RANK if max_rank is None else int(max_rank))
-    F, _, _ = pivoted_cholesky(np.ones(M), column, tol, cap, check)
-    row2 = np.sum(F * F, axis=1)
-    excess = float(max(0.0, row2.max(initial=0.0) - 1.0))
-    over = row2 > 1.0
-    F[over] /= np.sqrt(row2[over])[:, None]
-    residual = np.maximum(1.0 - np.minimum(np.sum(F * F, axis=1), 1.0), 0.0)
-    model_sigma = post.std(points)
-    rel = float(np.max(np.abs(model_sigma - sigma) / sigma))
-    info = FactorInfo(
-        output=output,
-        method=(
-            "pivoted Cholesky of the posterior correlation R = D^-1/2 C D^-1/2 on the grid, "
-            f"columns from the posterior covariance in {cov.precision} precision"
-            + (
-                " (C = sigma^2 W W^T from a long-double low-rank factor of the prior kernel on "
-                "data and grid, see prior_rank)"
-                if cov.precision == "extended_low_rank"
-                else ""
-            )
-            + ", stopped when "
-            "every residual variance is <= tolerance; the residual variances are carried as "
-            "independent N(0, d_j) terms so every marginal is exactly N(0, 1)"
-        ),
-        precision=cov.precision,
-        rank=F.shape[1],
-        points=M,
-        tolerance_requested=float(tolerance),
-        tolerance=tol,
-        tolerance_reached=bool(residual.max(initial=0.0) <= tol),
-        max_residual_variance=float(residual.max(initial=0.0)),
-        max_diagonal_excess=excess,
-        noise_floor=floor,
-        sigma_rel_diff_vs_model=rel,
-        dtype="float64",
-        seconds=time.perf_counter() - t0,
-        prior_rank=getattr(cov, "rank", None),
-        prior_residual=getattr(cov, "max_prior_residual", None),
-    )
-    return CorrelationFactor(F, residual, sigma, info)
 
 
 # --------------------------------------------------------------------------------------------
@@ -775,11 +386,49 @@ def sample_sup_statistics(
     t1 = time.perf_counter()
     payload = _payload(factors, dtype)
     infos = tuple(dataclasses.replace(f.info, dtype=dtype) for f in factors)
+    flops = float(sum(2.0 * len(P) * f.rank * S for f in factors))
+    plan = _plan(S, seed, flops, n_jobs, batch_size, sequential=stop is not None)
+    T, done = _draw(payload, plan, dtype, model.n, progress, stop, check)
+    t2 = time.perf_counter()
+    if stop is not None:
+        flops *= done / S
+    T.setflags(write=False)
+    return MonteCarloResult(
+        T=T,
+        grid=tuple(int(g) for g in grid),
+        realizations=done,
+        seed=int(seed),
+        dtype=dtype,
+        factors=infos,
+        elapsed=t2 - t0,
+        flops=flops,
+        factor_seconds=t1 - t0,
+        sampling_seconds=t2 - t1,
+        workers=plan.workers,
+        requested=None if stop is None else S,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class _Plan:
+    """The chunks of a run (their sizes and streams) and how they are cut into tasks."""
+
+    realizations: int
+    sizes: list[int]
+    seeds: list[np.random.SeedSequence]
+    bounds: list[tuple[int, int]]  # chunk ranges [a, b) of the tasks
+    jobs: int  # n_jobs for joblib
+    workers: int
+
+
+def _plan(
+    S: int, seed: int, flops: float, n_jobs: int | None, batch_size: int | None, sequential: bool
+) -> _Plan:
+    """Chunks of CHUNK realizations with one stream each, ``per_task`` chunks per task (a ramp
+    for a sequential run without a batch size)."""
     n_chunks = -(-S // CHUNK)
     sizes = [CHUNK] * (n_chunks - 1) + [S - CHUNK * (n_chunks - 1)]
     seeds = np.random.SeedSequence(int(seed)).spawn(n_chunks)
-    M = len(P)
-    flops = float(sum(2.0 * M * f.rank * S for f in factors))
     jobs, workers = _resolve_workers(n_jobs, flops)
     if batch_size is None:
         per_task = max(1, min(MAX_CHUNKS_PER_TASK, -(-n_chunks // (4 * workers))))
@@ -787,10 +436,25 @@ def sample_sup_statistics(
         if batch_size < 1:
             raise ValueError("batch_size must be positive")
         per_task = -(-int(batch_size) // CHUNK)
-    bounds = _task_bounds(n_chunks, per_task, ramp=stop is not None and batch_size is None)
+    bounds = _task_bounds(n_chunks, per_task, ramp=sequential and batch_size is None)
+    return _Plan(S, sizes, seeds, bounds, jobs, workers)
 
+
+def _draw(
+    payload: _Payload,
+    plan: _Plan,
+    dtype: str,
+    outputs: int,
+    progress: ProgressFn | None,
+    stop: StopFn | None,
+    check: Poll | None,
+) -> tuple[Array, int]:
+    """Run the tasks of ``plan`` (in order) and collect T, (S, outputs) or with ``stop`` the
+    prefix drawn until it said stop; and the number of realizations drawn."""
+    S = plan.realizations
+    poll = check or (lambda: None)
     # sequential runs usually stop long before S: their rows are kept per chunk, not preallocated
-    T = np.empty((S if stop is None else 0, model.n))
+    T = np.empty((S if stop is None else 0, outputs))
     drawn: list[Array] = []
     done, stopped = 0, False
     if progress is not None:
@@ -801,8 +465,9 @@ def sample_sup_statistics(
         relay(check, "montecarlo") as remote,
     ):
         # (BLAS limit: tasks may run in this process, too)
-        results = joblib.Parallel(n_jobs=jobs, return_as="generator")(
-            joblib.delayed(_task)(payload, sizes[a:b], seeds[a:b], dtype, remote) for a, b in bounds
+        results = joblib.Parallel(n_jobs=plan.jobs, return_as="generator")(
+            joblib.delayed(_task)(payload, plan.sizes[a:b], plan.seeds[a:b], dtype, remote)
+            for a, b in plan.bounds
         )
         try:
             for block in results:
@@ -821,25 +486,9 @@ def sample_sup_statistics(
             with warnings.catch_warnings():  # joblib warns that the aborted tasks were unused
                 warnings.simplefilter("ignore", UserWarning)
                 results.close()  # aborts outstanding tasks (loky: kills them; Dask: releases)
-    t2 = time.perf_counter()
     if stop is not None:
-        T = np.concatenate(drawn) if drawn else np.empty((0, model.n))
-        flops *= done / S
-    T.setflags(write=False)
-    return MonteCarloResult(
-        T=T,
-        grid=tuple(int(g) for g in grid),
-        realizations=done,
-        seed=int(seed),
-        dtype=dtype,
-        factors=infos,
-        elapsed=t2 - t0,
-        flops=flops,
-        factor_seconds=t1 - t0,
-        sampling_seconds=t2 - t1,
-        workers=workers,
-        requested=None if stop is None else S,
-    )
+        T = np.concatenate(drawn) if drawn else np.empty((0, outputs))
+    return T, done
 
 
 def _with_cancel(check: Poll | None, cancel: CancelFn | None) -> Poll | None:
@@ -886,26 +535,6 @@ def _feed_chunks(drawn: list[Array], done: int, block: Array, stop: StopFn) -> t
 
 # --------------------------------------------------------------------------------------------
 # dense exact reference (small grids, tests)
-
-
-def dense_correlation(post: GPPosterior, points: Array) -> Array:
-    """The full posterior correlation on ``points`` from ``GPPosterior.cov`` (float64)."""
-    C = post.cov(points, points)
-    s = np.sqrt(np.diag(C))
-    R = C / np.outer(s, s)
-    np.fill_diagonal(R, 1.0)
-    return 0.5 * (R + R.T)
-
-
-def dense_factor(R: Array) -> Array:
-    """Square root of a correlation matrix with exact unit row norms.
-
-    ``R = Q Λ Qᵀ``; rounding-level negative eigenvalues are set to 0 and the rows of
-    ``Q Λ^{1/2}`` are rescaled to norm 1 (a change of the order of that rounding).
-    """
-    lam, Q = np.linalg.eigh(R)
-    L = Q * np.sqrt(np.maximum(lam, 0.0))
-    return L / np.linalg.norm(L, axis=1, keepdims=True)
 
 
 def sample_sup_statistics_dense(

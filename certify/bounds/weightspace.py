@@ -60,8 +60,8 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from certify.base.deadline import Poll
+from certify.bounds.covariance import PRIOR_TOLERANCE, prior_factor_ld
 from certify.bounds.fieldlaw import LD, NormalizedLaw, normalization, orders
-from certify.bounds.montecarlo import PRIOR_TOLERANCE, prior_factor_ld
 from certify.bounds.splitdot import SplitMatrix, ld_matmul
 from certify.model.gp import GPPosterior
 from certify.model.kernel import kernel_derivatives, prior_covariance

@@ -27,8 +27,9 @@ from certify.base.errors import InvalidStatementError
 
 if TYPE_CHECKING:  # the builder reads these results; the schema itself needs none of them
     from certify.bounds.boxstatement import BoxStatement
+    from certify.bounds.correlation import FactorInfo
     from certify.bounds.kacrice import ExceedanceSummary
-    from certify.bounds.montecarlo import FactorInfo, MonteCarloResult
+    from certify.bounds.montecarlo import MonteCarloResult
     from certify.bounds.rkhs import DeterministicBound, SigmaBar
     from certify.bounds.stats import (
         BetaForProbability,

@@ -628,14 +628,14 @@ def truth(X: Array) -> Array:
 
 def quadrature_axis_nodes(box: Array) -> list[Array]:
     """Per axis, the 1-D positions of the Kac–Rice rule's interior nodes at its defaults
-    (certify.bounds.kacrice.face_rule on the interior stratum); if that API is not there any more, a
+    (certify.bounds.faces.face_rule on the interior stratum); if that API is not there any more, a
     composite 3-node Gauss–Legendre rule on 32 cells per axis (the defaults of today)."""
     n = len(box)
     try:
-        from certify.bounds import kacrice
+        from certify.bounds import faces, kacrice
 
-        st = next(s for s in kacrice.strata(n) if s.dimension == n)
-        x, _ = kacrice.face_rule(box, st, kacrice.CELLS[n][n], kacrice.NODES_PER_CELL[n])
+        st = next(s for s in faces.strata(n) if s.dimension == n)
+        x, _ = faces.face_rule(box, st, kacrice.CELLS[n][n], kacrice.NODES_PER_CELL[n])
         return [np.unique(x[:, j]) for j in range(n)]
     except (AttributeError, ImportError, KeyError, TypeError, ValueError, StopIteration):
         z, _ = np.polynomial.legendre.leggauss(3)

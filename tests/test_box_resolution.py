@@ -11,7 +11,7 @@ import pytest
 import scipy.stats
 
 from certify.base.errors import BoxBoundUnresolvedError
-from certify.bounds import fieldlaw, kacrice, xrule
+from certify.bounds import faceintegral, faces, fieldlaw, kacrice, xrule
 from certify.model import gp
 
 
@@ -21,7 +21,7 @@ def _post(X: np.ndarray, y: np.ndarray, s: float, l: tuple[float, ...], noise: f
 
 def _interior(eb: kacrice.ExceedanceBound, beta: float) -> float:
     h = next(v for kind, v in eb.by_stratum if kind == "interior")
-    return kacrice.chord_integral(eb.t, h, beta, np.zeros(1))
+    return faces.chord_integral(eb.t, h, beta, np.zeros(1))
 
 
 @pytest.mark.parametrize("n", [1, 2])
@@ -46,17 +46,17 @@ def test_the_uniform_rule_is_blind_where_the_graded_one_sees(monkeypatch) -> Non
     X = np.linspace(0.5, 9.5, 9)[:, None]
     post = _post(X, np.sin(X[:, 0]), 1.0, (1.0,), 1e-5)
     box = np.array([[0.0, 10.0]])
-    t = kacrice.t_grid(2.5)
-    omega = kacrice.chord_weights(t, float(t[0]))
+    t = faces.t_grid(2.5)
+    omega = faces.chord_weights(t, float(t[0]))
     none = xrule.Anchors(np.zeros((0, 1)), np.zeros((0, 1)))
-    st = kacrice.strata(1)[0]
-    monkeypatch.setattr(kacrice, "ADAPT_ROUNDS", 0)
-    monkeypatch.setattr(kacrice, "UNRESOLVED_FRACTION", np.inf)
-    blind = kacrice.face_integral(post, box, st, 128, 3, t, none, omega, budget=10**6)
+    st = faces.strata(1)[0]
+    monkeypatch.setattr(faceintegral, "ADAPT_ROUNDS", 0)
+    monkeypatch.setattr(faceintegral, "UNRESOLVED_FRACTION", np.inf)
+    blind = faceintegral.face_integral(post, box, st, 128, 3, t, none, omega, budget=10**6)
     monkeypatch.undo()
     seen = _interior(kacrice.exceedance_bound(post, box, 2.5), 3.5)
     zero = np.zeros(1)
-    blind_total = kacrice.chord_integral(t, blind.value + blind.allowance, 3.5, zero)
+    blind_total = faces.chord_integral(t, blind.value + blind.allowance, 3.5, zero)
     assert blind_total < 0.7 * seen
     # the peaks carry most of it: ≈ 9 × ½ P(χ²₂ > β²) of the whole
     assert seen > 9 * 0.5 * scipy.stats.chi2.sf(3.5**2, 2) * 0.9
@@ -121,15 +121,15 @@ def test_small_noise_1d_is_conservative_against_a_much_finer_rule(monkeypatch) -
         assert b == pytest.approx(ref, rel=2e-3)
 
 
-def _law(cov: np.ndarray, k: int, lam: np.ndarray) -> kacrice.StratumLaw:
+def _law(cov: np.ndarray, k: int, lam: np.ndarray) -> faces.StratumLaw:
     P, d = cov.shape[0], cov.shape[1]
     diag = cov[:, np.arange(k, d), np.arange(k, d)]
-    return kacrice.StratumLaw(
+    return faces.StratumLaw(
         density=np.ones(P),
         lam=lam,
         cov=cov,
         k=k,
-        drop=diag <= kacrice.VAR_FLOOR,
+        drop=diag <= faces.VAR_FLOOR,
     )
 
 
@@ -139,12 +139,12 @@ def test_a_degenerate_indicator_is_dropped_not_floored() -> None:
     cov = np.array([[[0.3, 0.0], [0.0, 0.0]]])
     law = _law(cov, 1, np.array([[2.0]]))
     t = np.array([1.0, 2.0, 3.0])
-    h = kacrice.h_values(law, t)
-    v = kacrice.gs.neg_part_mean(-t * 2.0, np.sqrt(0.3))
+    h = faces.h_values(law, t)
+    v = faces.gs.neg_part_mean(-t * 2.0, np.sqrt(0.3))
     np.testing.assert_allclose(h[0], v, rtol=1e-12)
     # a healthy indicator halves it (independent, P(Y ≥ 0) = ½)
     cov2 = np.array([[[0.3, 0.0], [0.0, 1.0]]])
-    np.testing.assert_allclose(kacrice.h_values(_law(cov2, 1, np.array([[2.0]])), t)[0], v / 2)
+    np.testing.assert_allclose(faces.h_values(_law(cov2, 1, np.array([[2.0]])), t)[0], v / 2)
 
 
 def test_the_floor_of_a_negative_part_only_raises_it() -> None:
@@ -153,11 +153,11 @@ def test_the_floor_of_a_negative_part_only_raises_it() -> None:
     t = np.array([3.0])
     lam = np.array([[1.5, 0.7]])
     base = np.array([[[0.2, 0.05], [0.05, 0.1]]])
-    before = kacrice.h_values(_law(base, 2, lam), t)
+    before = faces.h_values(_law(base, 2, lam), t)
     for eps in (1e-6, 0.01, 0.5):
         raised = base.copy()
         raised[0, 1, 1] += eps
-        assert kacrice.h_values(_law(raised, 2, lam), t)[0, 0] >= before[0, 0]
+        assert faces.h_values(_law(raised, 2, lam), t)[0, 0] >= before[0, 0]
 
 
 def test_float64_rounding_bound_covers_the_true_rounding_error() -> None:
@@ -186,7 +186,7 @@ def test_ill_conditioned_float64_nodes_are_recomputed_or_refused(monkeypatch) ->
     nodes = eb.precision_nodes()
     assert eb.precision == "mixed" and nodes["extended"] > 0 and nodes["float64"] > 0
     assert sum(nodes.values()) == eb.nodes
-    assert eb.summary(3.5).max_float64_rounding <= kacrice.FLOAT64_ROUNDING_MAX
+    assert eb.summary(3.5).max_float64_rounding <= faceintegral.FLOAT64_ROUNDING_MAX
     with pytest.raises(BoxBoundUnresolvedError, match="float64"):
         kacrice.exceedance_bound(post, box, 3.0, precision="float64")
 
@@ -250,6 +250,6 @@ def test_three_variable_stratum_at_a_data_point_keeps_its_mass() -> None:
     lam = np.array([[3e4, 5e4, 8e4]])
     cov = np.diag([0.02, 0.03, 0.05])[None] + 0.004
     t = np.array([3.0, 4.0])
-    h = kacrice.h_values(_law(cov, 3, lam), t)
+    h = faces.h_values(_law(cov, 3, lam), t)
     np.testing.assert_allclose(h[0], np.prod(t[:, None] * lam, axis=1), rtol=1e-3)
     assert np.all(h[0] >= np.prod(t[:, None] * lam, axis=1))  # Jensen: E[∏ X^-] ≥ ∏ E X^- here

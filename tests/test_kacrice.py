@@ -8,7 +8,7 @@ import scipy.integrate
 import scipy.stats
 
 from certify.base.errors import ArgumentError, BoxBoundError
-from certify.bounds import fieldlaw, kacrice, montecarlo, stats
+from certify.bounds import faces, fieldlaw, kacrice, montecarlo, stats
 from certify.bounds import gaussian as gs
 from certify.model import kernel
 from certify.model.gp import GPModel, GPPosterior, Hyperparameters
@@ -220,24 +220,24 @@ def test_h_is_convex_and_non_decreasing_in_t(paper_model: GPModel) -> None:
     """The chord bound of the t-integral rests on this (docs/box_bound.md §5)."""
     box = np.array([[-5.0, 5.0], [-5.0, 5.0]])
     t = np.linspace(0.0, 8.0, 81)
-    for st in kacrice.strata(2):
-        x, _ = kacrice.face_rule(box, st, 4, 2)
+    for st in faces.strata(2):
+        x, _ = faces.face_rule(box, st, 4, 2)
         SG, _ = fieldlaw.normalized_covariance(paper_model.outputs[1], x)
-        h = kacrice.h_values(kacrice.stratum_law(SG, st, 2), t)
+        h = faces.h_values(faces.stratum_law(SG, st, 2), t)
         scale = np.abs(h).max(axis=1, keepdims=True) + 1e-300
         assert np.all(np.diff(h, axis=1) >= -1e-12 * scale)
         assert np.all(np.diff(h, 2, axis=1) >= -1e-9 * scale)
 
 
 def test_chord_integral_is_an_upper_bound_and_tight() -> None:
-    t = kacrice.t_grid(1.0)
+    t = faces.t_grid(1.0)
     h = t**2 + 0.5 * t  # convex, non-decreasing for t ≥ 0
     tail = np.array([0.0, 0.5, 1.0])
     for u in (1.0, 1.37, 3.3, 7.9, 9.5):
         exact, _ = scipy.integrate.quad(
             lambda s: (s**2 + 0.5 * s) * gs.phi(s), u, np.inf, epsabs=0, epsrel=1e-13
         )
-        got = kacrice.chord_integral(t, h, u, tail)
+        got = faces.chord_integral(t, h, u, tail)
         assert exact * (1 - 1e-12) <= got <= exact * 1.01
 
 
@@ -245,17 +245,17 @@ def test_three_variable_strata_agree_with_more_inner_nodes() -> None:
     post = _small_posterior(3, seed=3)
     box = np.array([[-1.0, 1.0]] * 3)
     t = np.array([2.0, 3.0, 4.0])
-    for st in kacrice.strata(3):
+    for st in faces.strata(3):
         if st.dimension + len(st.fixed) < 3 or st.dimension == 0:
             continue
-        x, _ = kacrice.face_rule(box, st, 2, 1)
+        x, _ = faces.face_rule(box, st, 2, 1)
         SG, _ = fieldlaw.normalized_covariance(post, x)
-        law = kacrice.stratum_law(SG, st, 3)
+        law = faces.stratum_law(SG, st, 3)
         # the 96-node value without the allowance stands in for the exact one
-        exact = kacrice.h_values(law, t, inner_nodes=96) / (1 + kacrice.INNER_ALLOWANCE)
-        got = kacrice.h_values(law, t)
+        exact = faces.h_values(law, t, inner_nodes=96) / (1 + faces.INNER_ALLOWANCE)
+        got = faces.h_values(law, t)
         assert np.all(got >= exact)
-        assert np.all(got <= exact * (1 + 2 * kacrice.INNER_ALLOWANCE))
+        assert np.all(got <= exact * (1 + 2 * faces.INNER_ALLOWANCE))
 
 
 # --------------------------------------------------------------------------------------------
@@ -297,7 +297,7 @@ def test_degenerate_gradient_is_refused() -> None:
     SG = np.zeros((1, 6, 6))
     SG[0, 0, 0] = SG[0, 1, 1] = 1.0  # Var ∂₂g = 0
     with pytest.raises(BoxBoundError, match="domain = 'grid'"):
-        kacrice.stratum_law(SG, kacrice.strata(2)[0], 2)
+        faces.stratum_law(SG, faces.strata(2)[0], 2)
 
 
 def test_the_spec_refuses_exactly_what_the_bound_cannot_do() -> None:
@@ -309,10 +309,10 @@ def test_the_spec_refuses_exactly_what_the_bound_cannot_do() -> None:
 
 
 def test_strata_cover_every_face_once() -> None:
-    assert [s.describe() for s in kacrice.strata(2)].count("edge") == 4
-    assert [s.describe() for s in kacrice.strata(3)].count("face") == 6
+    assert [s.describe() for s in faces.strata(2)].count("edge") == 4
+    assert [s.describe() for s in faces.strata(3)].count("face") == 6
     for n in (1, 2, 3):
-        st = kacrice.strata(n)
+        st = faces.strata(n)
         assert len(st) == 3**n
         assert sum(s.dimension == n for s in st) == 1
         assert sum(s.dimension == 0 for s in st) == 2**n

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from certify.base.errors import ArgumentError
-from certify.bounds import fieldlaw, kacrice, weightspace
+from certify.bounds import faces, fieldlaw, kacrice, weightspace
 from certify.bounds.splitdot import ld_matmul
 from certify.model import gp
 
@@ -126,7 +126,7 @@ def test_kappa_of_an_exact_bound_is_one_and_its_value_unchanged() -> None:
     eb = kacrice.exceedance_bound(post, box, 3.0, precision="extended")
     assert eb.kappa() == 1.0
     h = eb.h + eb.allowance
-    assert eb.exceedance(3.7) == kacrice.chord_integral(eb.t, h, 3.7, eb.tail)
+    assert eb.exceedance(3.7) == faces.chord_integral(eb.t, h, 3.7, eb.tail)
 
 
 def test_long_double_right_operand_is_multiplied_to_long_double_accuracy() -> None:

@@ -280,5 +280,5 @@ def inflation_factor(eps: float) -> float:
 
 
 def as_normalized(lr: LowRankLaw) -> NormalizedLaw:
-    """The low-rank law in the shape ``certify.bounds.kacrice`` consumes."""
+    """The low-rank law in the shape ``certify.bounds.faceintegral`` consumes."""
     return NormalizedLaw(lr.SG, "low_rank", np.zeros(len(lr.SG)), lr.inflation)

@@ -1,6 +1,6 @@
 """Where the x-integral of the Kac–Rice bound puts its nodes (docs/box_bound.md §5).
 
-A face of the box (a :class:`certify.bounds.kacrice.Stratum`) is covered by cells, boxes in its free
+A face of the box (a :class:`certify.bounds.faces.Stratum`) is covered by cells, boxes in its free
 coordinates, each with a tensor Gauss–Legendre rule. The mesh starts uniform and is refined
 
 - *a priori* around every data point x_p in or near the box. There the posterior σ dips, and
@@ -12,9 +12,8 @@ coordinates, each with a tensor Gauss–Legendre rule. The mesh starts uniform a
   u_gap the cell's distance to x_p in those coordinates, for some anchor p: a geometric mesh
   with O(log(cell/w_p)) levels of a few cells around each data point, split only along the
   axes that need it (anisotropic widths do not refine the wide axes);
-- *a posteriori* (in certify.bounds.kacrice), where a cell's rule and the rule on its children
-  disagree
-  most (certify.bounds.kacrice decides which).
+- *a posteriori* (in certify.bounds.faceintegral), where a cell's rule and the rule on its
+  children disagree most (certify.bounds.faceintegral decides which).
 
 Pure geometry: nothing here evaluates the integrand.
 """

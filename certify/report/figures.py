@@ -43,7 +43,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from certify.bounds import kacrice
+from certify.bounds import faces, kacrice
 from certify.bounds.montecarlo import CHUNK, sample_sup_statistics
 from certify.bounds.stats import ConfidenceInterval, round_outward
 from certify.control.funnel import Controller
@@ -364,7 +364,7 @@ def box_lower_curve(model: GPModel, pb: Mapping[str, Any], state: Array) -> BoxC
     # as the pipeline: every output a task with one BLAS thread; half a step above the recorded
     # start, which t_grid() floors back onto the same node
     bound = kacrice.box_bound(
-        model, state, start + kacrice.T_STEP / 2, cells={int(k): int(v) for k, v in cells}
+        model, state, start + faces.T_STEP / 2, cells={int(k): int(v) for k, v in cells}
     )
     beta = tuple(float(b) for b in pb["beta"])
     certified = lb.get("candidates", {}).get("kac_rice")

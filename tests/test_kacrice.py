@@ -301,9 +301,7 @@ def test_degenerate_gradient_is_refused() -> None:
 
 
 def test_the_spec_refuses_exactly_what_the_bound_cannot_do() -> None:
-    from certify.statement.spec import BOX_MAX_DIMENSION
-
-    assert BOX_MAX_DIMENSION == kacrice.MAX_DIMENSION
+    # certify.statement.spec refuses "box" above kacrice.MAX_DIMENSION, the one constant
     with pytest.raises(ArgumentError, match="1 to 3 dimensions"):
         kacrice.exceedance_bound(_stationary(4, (1.0,) * 4), np.array([[0.0, 1.0]] * 4), 3.0)
 

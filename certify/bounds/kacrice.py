@@ -62,7 +62,8 @@ from certify.model.gp import GPModel, GPPosterior
 Array = NDArray[np.float64]
 
 
-#: Dimensions of the state supported by the box bound.
+#: Dimensions of the state supported by the box bound (the one constant: the spec refuses a
+#: "box" statement above it, certify.statement.spec).
 MAX_DIMENSION = 3
 #: Default spatial resolution for a box of dimension n: cells per axis for strata of
 #: dimension 1, 2, 3, and Gauss–Legendre nodes per cell and axis.

@@ -51,6 +51,7 @@ from certify.base.userfiles import (
     read_bounded_file,
     read_user_file,
 )
+from certify.bounds import kacrice
 from certify.model import derivatives
 from certify.model.derivatives import DerivativeRecord, DerivativeRule, Run, RunIssue
 from certify.model.gp import Hyperparameters
@@ -143,11 +144,6 @@ class Limits:
             least = 0 if f.name in ("max_restarts", "max_validation_starts") else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise ArgumentError(f"Limits.{f.name} must be an integer ≥ {least}, got {value!r}")
-
-
-#: Largest n for `montecarlo.domain: "box"`: the Kac–Rice bound (certify.bounds.kacrice, which is
-#: above this module) handles faces with up to three conditional variables.
-BOX_MAX_DIMENSION = 3
 
 
 def default_grid(n: int, max_points: int = 20_000) -> tuple[int, ...]:
@@ -1335,11 +1331,11 @@ def _montecarlo(mc: MonteCarloSpec, n: int, problems: list[FieldProblem]) -> Mon
     grid = tuple(mc.grid) if mc.grid is not None else default_grid(n)
     problem = _length("montecarlo.grid", len(grid), n, "counts (one per axis)")
     problems.extend([problem] if problem else [])
-    if mc.domain == "box" and n > BOX_MAX_DIMENSION:
+    if mc.domain == "box" and n > kacrice.MAX_DIMENSION:  # the Kac–Rice bound's largest n
         problems.append(
             FieldProblem(
                 "montecarlo.domain",
-                f"the box statement is supported for n ≤ {BOX_MAX_DIMENSION} states, this spec "
+                f"the box statement is supported for n ≤ {kacrice.MAX_DIMENSION} states, this spec "
                 f'has n = {n}; set "domain": "grid" for a statement on the grid points only',
             )
         )

@@ -201,6 +201,70 @@ def _check_steps(t_final: float, step: float, reach_time: float) -> None:
         )
 
 
+def _fixed_step_options(controller: Controller) -> dict[str, Any]:
+    """solve_ivp options of RK45 at the fixed step of :func:`fixed_step` (no error control)."""
+    h = fixed_step(controller)
+    return {"method": "RK45", "rtol": 1e10, "atol": 1e10, "max_step": h, "first_step": h}
+
+
+def _mark_exits(
+    controller: Controller,
+    X: Array,
+    t: float,
+    active: NDArray[np.bool_],
+    exit_time: list[float | None],
+) -> None:
+    """At a wall event at time t: the active runs at the smallest margin left the funnel."""
+    m = controller.margin(X, t)
+    hit = np.flatnonzero(active & (m <= np.min(m[active]) + 1e-9))
+    for j in hit.tolist():
+        active[j] = False
+        exit_time[j] = t
+
+
+def _trajectories(
+    controller: Controller,
+    X0: Array,
+    t_all: Array,
+    Y: Array,
+    exit_time: list[float | None],
+    name: str,
+    t_final: float,
+    integrator: str,
+) -> tuple[Trajectory, ...]:
+    """One Trajectory per run from the joint solution Y (T, M, n), each cut at its exit."""
+    p = controller.params
+    T = p.reach_time
+    M = len(X0)
+    out = []
+    for j in range(M):
+        end = exit_time[j]
+        keep = t_all <= (np.inf if end is None else end)
+        tj, xj = t_all[keep], Y[keep, j, :]
+        uj = controller._u(xj, tj, saturate=True)
+        stayed = exit_time[j] is None
+        after = tj >= T - 1e-12
+        in_after = (
+            bool(np.all(box_excess(xj[after], p.target) <= 0)) if stayed and t_final >= T else None
+        )
+        out.append(
+            Trajectory(
+                plant=name,
+                x0=X0[j].copy(),
+                t=tj,
+                x=xj,
+                u=uj,
+                stayed_in_funnel=stayed,
+                exit_time=exit_time[j],
+                entry_time=_entry_time(tj, xj, p.target),
+                in_target_after_reach_time=in_after,
+                max_abs_u=float(np.max(np.abs(uj))) if uj.size else 0.0,
+                integrator=integrator,
+            )
+        )
+    return tuple(out)
+
+
 def _integrate(
     controller: Controller,
     plant: Plant,
@@ -262,14 +326,8 @@ def _integrate(
             try:
                 sol = scipy.integrate.solve_ivp(rhs, (t0, stop), y0, events=wall, **opts)
             except _CrawlingError:
-                h = fixed_step(controller)
-                opts = {
-                    "method": "RK45",
-                    "rtol": 1e10,
-                    "atol": 1e10,
-                    "max_step": h,
-                    "first_step": h,
-                }
+                opts = _fixed_step_options(controller)
+                h = opts["max_step"]
                 used[0] = f"{used[0]}; switched to RK45 at a fixed step {h:g} at t = {t0:g}"
                 continue
             if sol.status == -1:
@@ -278,44 +336,14 @@ def _integrate(
             ys.append(sol.y[:, 1:])
             t0, y0 = float(sol.t[-1]), sol.y[:, -1].copy()
             if sol.status == 1 and len(sol.t_events[0]):
-                te, ye = t0, y0  # solve_ivp ends a terminal run at the event point
-                m = controller.margin(ye.reshape(M, n), te)
-                hit = np.flatnonzero(active & (m <= np.min(m[active]) + 1e-9))
-                for j in hit.tolist():
-                    active[j] = False
-                    exit_time[j] = te
+                # solve_ivp ends a terminal run at the event point
+                _mark_exits(controller, y0.reshape(M, n), t0, active, exit_time)
         if not active.any():
             break
     t_all = np.concatenate(ts)
     Y = np.concatenate(ys, axis=1).T.reshape(len(t_all), M, n)
 
-    out = []
-    for j in range(M):
-        end = exit_time[j]
-        keep = t_all <= (np.inf if end is None else end)
-        tj, xj = t_all[keep], Y[keep, j, :]
-        uj = controller._u(xj, tj, saturate=True)
-        stayed = exit_time[j] is None
-        after = tj >= T - 1e-12
-        in_after = (
-            bool(np.all(box_excess(xj[after], p.target) <= 0)) if stayed and t_final >= T else None
-        )
-        out.append(
-            Trajectory(
-                plant=name,
-                x0=X0[j].copy(),
-                t=tj,
-                x=xj,
-                u=uj,
-                stayed_in_funnel=stayed,
-                exit_time=exit_time[j],
-                entry_time=_entry_time(tj, xj, p.target),
-                in_target_after_reach_time=in_after,
-                max_abs_u=float(np.max(np.abs(uj))) if uj.size else 0.0,
-                integrator=used[0],
-            )
-        )
-    return tuple(out)
+    return _trajectories(controller, X0, t_all, Y, exit_time, name, t_final, used[0])
 
 
 def simulate(

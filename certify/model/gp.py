@@ -383,6 +383,72 @@ def _laplace_log_noise_sd(
     return math.sqrt(var) if var > 0 and math.isfinite(var) else None
 
 
+@dataclass(frozen=True, eq=False)
+class _Starts:
+    """Where the optimiser starts and within which bounds (log space)."""
+
+    starts: list[Array]
+    lo: Array
+    hi: Array
+    movable: NDArray[np.bool_]  # False: a ``fixed`` coordinate
+    bounds: list[tuple[float, float]]
+
+
+def _fit_starts(
+    X: Array,
+    y: Array,
+    fit_noise: bool,
+    restarts: int,
+    seed: int,
+    box_width: Array | None,
+    fixed: Hyperparameters | None,
+) -> _Starts:
+    """The data-driven start (clipped to the bounds) and ``restarts`` log-uniform ones."""
+    bounds = theta_bounds(X, y, box_width, fit_noise=fit_noise)
+    lo, hi = np.array(bounds).T
+    rng = np.random.default_rng(seed)
+    start = initial_hyperparameters(X, y).theta
+    if fit_noise:
+        start = np.append(start, np.log(NOISE_RATIO_START))
+    movable = np.ones(len(lo), dtype=bool)
+    if fixed is not None:
+        if not fit_noise:
+            raise ValueError("fixed hyperparameters leave nothing to fit with a given noise_std")
+        lo[:-1] = hi[:-1] = start[:-1] = fixed.theta
+        movable[:-1] = False
+        bounds = list(zip(lo.tolist(), hi.tolist(), strict=True))
+    theta0 = np.clip(start, lo, hi)
+    # size= makes the draw an array to the type checker too (the same values as without it)
+    starts = [theta0] + [rng.uniform(lo, hi, size=lo.shape) for _ in range(restarts)]
+    return _Starts(starts, lo, hi, movable, bounds)
+
+
+def _best_of_starts(
+    st: _Starts,
+    value_grad: Callable[[Array], tuple[float, Array]],
+    objective: Callable[[Array, float], tuple[float, Array]],
+) -> tuple[float, Array, bool, str]:
+    """L-BFGS-B from every start; the best (−LML, θ, success, message)."""
+    best: tuple[float, Array, bool, str] | None = None
+    for t0 in st.starts:
+        # L-BFGS-B's first step is the whole (projected) gradient: with |∂LML/∂θ| in the
+        # hundreds it jumps to a corner of the bounds and may stay in a bad local optimum
+        # there. Dividing the objective by its initial gradient size makes that first step
+        # at most 1 in log space; the optimum is unchanged.
+        _, g0 = value_grad(t0)
+        g0 = g0[st.movable]
+        scale = max(1.0, float(np.max(np.abs(g0)))) if np.all(np.isfinite(g0)) else 1.0
+        res = scipy.optimize.minimize(
+            objective, t0, args=(scale,), jac=True, method="L-BFGS-B", bounds=st.bounds
+        )
+        value, _ = value_grad(res.x)
+        fun = -value if np.isfinite(value) else 1e300
+        if best is None or fun < best[0]:
+            best = (fun, res.x, bool(res.success), str(res.message))
+    assert best is not None
+    return best
+
+
 def fit_hyperparameters(
     X: Array,
     y: Array,
@@ -402,22 +468,8 @@ def fit_hyperparameters(
     :func:`log_marginal_likelihood`): raising there ends the fit at once.
     """
     fit_noise = noise_std is None
-    bounds = theta_bounds(X, y, box_width, fit_noise=fit_noise)
-    lo, hi = np.array(bounds).T
-    rng = np.random.default_rng(seed)
-    start = initial_hyperparameters(X, y).theta
-    if fit_noise:
-        start = np.append(start, np.log(NOISE_RATIO_START))
-    movable = np.ones(len(lo), dtype=bool)
-    if fixed is not None:
-        if not fit_noise:
-            raise ValueError("fixed hyperparameters leave nothing to fit with a given noise_std")
-        lo[:-1] = hi[:-1] = start[:-1] = fixed.theta
-        movable[:-1] = False
-        bounds = list(zip(lo.tolist(), hi.tolist(), strict=True))
-    theta0 = np.clip(start, lo, hi)
-    # size= makes the draw an array to the type checker too (the same values as without it)
-    starts = [theta0] + [rng.uniform(lo, hi, size=lo.shape) for _ in range(restarts)]
+    st = _fit_starts(X, y, fit_noise, restarts, seed, box_width, fixed)
+    starts, lo, hi, movable = st.starts, st.lo, st.hi, st.movable
 
     # pair differences reused by every evaluation, unless they would take > 256 MB
     Dsq = squared_differences(X) if X.shape[1] * len(X) ** 2 <= 32e6 else None
@@ -431,26 +483,10 @@ def fit_hyperparameters(
             return 1e300, np.zeros_like(theta)
         return -value / scale, -grad / scale
 
-    best: tuple[float, Array, bool, str] | None = None
     # One BLAS thread: the optimiser's path (hence θ, hence every later number) must not depend
     # on how many threads the process happens to have (a service worker vs the CLI).
     with threadpool_limits(limits=1, user_api="blas"):
-        for t0 in starts:
-            # L-BFGS-B's first step is the whole (projected) gradient: with |∂LML/∂θ| in the
-            # hundreds it jumps to a corner of the bounds and may stay in a bad local optimum
-            # there. Dividing the objective by its initial gradient size makes that first step
-            # at most 1 in log space; the optimum is unchanged.
-            _, g0 = value_grad(t0)
-            g0 = g0[movable]
-            scale = max(1.0, float(np.max(np.abs(g0)))) if np.all(np.isfinite(g0)) else 1.0
-            res = scipy.optimize.minimize(
-                objective, t0, args=(scale,), jac=True, method="L-BFGS-B", bounds=bounds
-            )
-            value, _ = value_grad(res.x)
-            fun = -value if np.isfinite(value) else 1e300
-            if best is None or fun < best[0]:
-                best = (fun, res.x, bool(res.success), str(res.message))
-        assert best is not None
+        best = _best_of_starts(st, value_grad, objective)
         theta = best[1]
         at_bound = tuple(
             bool(m and (np.isclose(t, a) or np.isclose(t, b)))

@@ -26,7 +26,8 @@ import numpy as np
 from certify.base import jsonio
 from certify.base.errors import CertifyError
 from certify.statement import spec_ranges
-from certify.statement.spec import Spec, parse_spec
+from certify.statement.spec import parse_spec
+from certify.statement.spec_schema import Spec
 
 
 def median_s(fn: Callable[[], Any], repeat: int) -> float:

@@ -26,7 +26,8 @@ from certify.pipeline import CertificationResult, Progress, RunOptions, certify
 from certify.statement import attest
 from certify.statement.certificate import controller_from_predicate
 from certify.statement.keys import public_pem
-from certify.statement.spec import load_spec_file, trajectory_csv
+from certify.statement.spec import load_spec_file
+from certify.statement.spec_tables import trajectory_csv
 
 #: The paper's reported σ̄ and band (docs/method.md §3, §5), printed beside ours.
 PAPER_SIGMA_BAR = (0.022, 0.0616)

@@ -22,7 +22,8 @@ from certify.model.gp import FitReport, GPModel
 from certify.model.subsets import ModelBuild, build_model
 from certify.statement import attest
 from certify.statement.certificate import build_predicate
-from certify.statement.spec import BandBound, Limits, ProbabilityBound, Problem, parse_spec
+from certify.statement.spec import Limits, Problem, parse_spec
+from certify.statement.spec_problem import BandBound, ProbabilityBound
 
 if TYPE_CHECKING:
     from certify.bounds.boxstatement import BoxStatement

@@ -25,7 +25,9 @@ from typing import Any
 
 from certify.base.canonical import canonical_json
 from certify.base.errors import FieldProblem, SpecError, UnsignableValueError
-from certify.statement.spec import DATASET_ID, DataShape, data_shape
+from certify.statement.spec_data import data_shape
+from certify.statement.spec_problem import DataShape
+from certify.statement.spec_schema import DATASET_ID
 from service.errors import DatasetTooLargeError
 from service.store.base import DatasetRecord, Store
 
@@ -59,7 +61,7 @@ def prepare_upload(data: Any, max_bytes: int) -> Upload:
                 "itself (x and y; x, xdot and u; or csv)",
             )
         )
-    shape = data_shape(data)  # every accepted data form, in one place (certify.statement.spec)
+    shape = data_shape(data)  # every accepted data form, in one place (certify.statement.spec_data)
     canonical = _canonical(data)
     if len(canonical) > max_bytes:
         raise DatasetTooLargeError(len(canonical), max_bytes)

@@ -19,7 +19,7 @@ from fastapi import FastAPI
 
 from certify import __version__
 from certify.statement.certificate import Statement
-from certify.statement.spec import Spec
+from certify.statement.spec_schema import Spec
 from service import problems
 from service.auth import Authenticator
 from service.deps import AppState

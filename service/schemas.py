@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from certify.statement.spec import DataEncoding, DataForm
+from certify.statement.spec_problem import DataEncoding, DataForm
 from service.store.base import DatasetRecord, JobRecord
 
 #: Largest ``offset`` of a listing: 2^53 − 1, exact in every JSON reader and inside SQL's

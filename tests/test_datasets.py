@@ -28,7 +28,8 @@ from test_service_api import (  # noqa: F401 (fixtures)
 
 from certify.base.errors import SpecError
 from certify.statement import attest
-from certify.statement.spec import data_shape, parse_spec
+from certify.statement.spec import parse_spec
+from certify.statement.spec_data import data_shape
 
 DATA = spec()["data"]
 

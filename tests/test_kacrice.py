@@ -300,7 +300,7 @@ def test_degenerate_gradient_is_refused() -> None:
 
 
 def test_the_spec_refuses_exactly_what_the_bound_cannot_do() -> None:
-    from certify.statement.spec import BOX_MAX_DIMENSION
+    from certify.statement.spec_problem import BOX_MAX_DIMENSION
 
     assert BOX_MAX_DIMENSION == kacrice.MAX_DIMENSION
     with pytest.raises(ArgumentError, match="1 to 3 dimensions"):

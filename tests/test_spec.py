@@ -10,14 +10,8 @@ import pytest
 
 from certify.base.errors import ArgumentError, SpecError
 from certify.config import Settings
-from certify.statement.spec import (
-    BandBound,
-    BetaBound,
-    Limits,
-    ProbabilityBound,
-    load_spec_file,
-    parse_spec,
-)
+from certify.statement.spec import Limits, load_spec_file, parse_spec
+from certify.statement.spec_problem import BandBound, BetaBound, ProbabilityBound
 
 
 def base() -> dict:

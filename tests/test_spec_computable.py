@@ -22,7 +22,8 @@ from certify.control.funnel import synthesize
 from certify.control.simulate import validate
 from certify.pipeline import certify
 from certify.statement import spec_ranges
-from certify.statement.spec import Spec, parse_spec
+from certify.statement.spec import parse_spec
+from certify.statement.spec_schema import Spec
 
 
 def documented_range(path: str) -> spec_ranges.NumberRange | None:

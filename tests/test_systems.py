@@ -15,7 +15,8 @@ from certify.control.simulate import validate
 from certify.control.systems import SYSTEMS, get_system
 from certify.model.gp import fit_model
 from certify.statement.certificate import validation_section
-from certify.statement.spec import BandBound, parse_spec
+from certify.statement.spec import parse_spec
+from certify.statement.spec_problem import BandBound
 
 
 def test_paper_system_is_section_v_exactly() -> None:

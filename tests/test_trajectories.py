@@ -18,13 +18,10 @@ from certify.control.systems import SYSTEMS, get_system
 from certify.pipeline import certify
 from certify.statement import attest
 from certify.statement.keys import generate_private_key
-from certify.statement.spec import (
-    DataShape,
-    data_shape,
-    parse_spec,
-    parse_trajectory_csv,
-    trajectory_csv,
-)
+from certify.statement.spec import parse_spec
+from certify.statement.spec_data import data_shape
+from certify.statement.spec_problem import DataShape
+from certify.statement.spec_tables import parse_trajectory_csv, trajectory_csv
 
 
 def runs_json(k: int = 3, L: int = 80, dt: float = 0.01) -> list[dict]:

@@ -361,6 +361,7 @@ _FIXES = {
 
 
 def problems_from(err: ValidationError, prefix: tuple[str, ...] = ()) -> list[FieldProblem]:
+    """pydantic's findings, each with its dotted field (after ``prefix``) and the fix."""
     problems = []
     for e in err.errors():
         loc = [*prefix, *(p for p in e["loc"] if not (isinstance(p, str) and "[" in p))]

@@ -88,77 +88,6 @@ def _length(field: str, got: int, n: int, noun: str = "values") -> FieldProblem 
     return FieldProblem(field, f"give n = {n} {noun}, got {got}")
 
 
-@dataclass(frozen=True)
-class LimitRule:
-    """One size limit: ``field`` of the spec, the size it has, and the Limits attribute."""
-
-    field: str
-    what: str
-    value: int
-    limit: str
-    fix: str
-
-    def check(self, limits: Limits) -> FieldProblem | None:
-        bound = getattr(limits, self.limit)
-        if self.value <= bound:
-            return None
-        return FieldProblem(
-            self.field,
-            f"{self.what} = {self.value} exceeds the limit {bound}; {self.fix} "
-            f"(or raise CERTIFY_{self.limit.upper()})",
-        )
-
-
-def limit_rules(
-    spec: Spec, n: int, N: int, m: int, grid: tuple[int, ...], data_field: str = "data.x"
-) -> list[LimitRule]:
-    """Every size limit of a spec, as data: (field, size, limit, fix)."""
-    fewer = "subsample the data" + (
-        " (or raise data.derivative.stride)" if data_field != "data.x" else ""
-    )
-    return [
-        LimitRule(data_field, "dimension n", n, "max_dimension", "reduce the state dimension"),
-        LimitRule(data_field, "N (data rows)", N, "max_points", fewer),
-        LimitRule(
-            "data.max_points",
-            "rows the posterior is conditioned on, min(N, data.max_points)",
-            min(N, spec.data.max_points),
-            "max_model_points",
-            "set a smaller data.max_points",
-        ),
-        LimitRule(
-            "gp.fit_points",
-            "rows the fit uses, min(N, gp.fit_points)",
-            min(N, spec.gp.fit_points),
-            "max_model_points",
-            "set a smaller gp.fit_points",
-        ),
-        LimitRule("system.g", "m (inputs)", m, "max_inputs", "use fewer inputs"),
-        LimitRule("gp.restarts", "restarts", spec.gp.restarts, "max_restarts", "use fewer"),
-        LimitRule(
-            "montecarlo.grid",
-            "grid points (product over axes)",
-            math.prod(grid),
-            "max_grid_points",
-            "use fewer points per axis",
-        ),
-        LimitRule(
-            "montecarlo.realizations",
-            "realizations",
-            spec.montecarlo.realizations,
-            "max_realizations",
-            "use fewer",
-        ),
-        LimitRule(
-            "validation.starts",
-            "starts",
-            spec.validation.starts,
-            "max_validation_starts",
-            "use fewer",
-        ),
-    ]
-
-
 def parse_system(system: SystemSpec, n: int, problems: list[FieldProblem]) -> SystemSection:
     """g: default identity; must be n×m with g gᵀ positive definite (docs/method.md §1)."""
     if system.g is None:
@@ -287,6 +216,77 @@ def parse_funnel(f: FunnelSpec, target: Array, problems: list[FieldProblem]) -> 
     return FunnelSection(decay, f.rho_inf_fraction, eta, layer)
 
 
+@dataclass(frozen=True)
+class LimitRule:
+    """One size limit: ``field`` of the spec, the size it has, and the Limits attribute."""
+
+    field: str
+    what: str
+    value: int
+    limit: str
+    fix: str
+
+    def check(self, limits: Limits) -> FieldProblem | None:
+        bound = getattr(limits, self.limit)
+        if self.value <= bound:
+            return None
+        return FieldProblem(
+            self.field,
+            f"{self.what} = {self.value} exceeds the limit {bound}; {self.fix} "
+            f"(or raise CERTIFY_{self.limit.upper()})",
+        )
+
+
+def limit_rules(
+    spec: Spec, n: int, N: int, m: int, grid: tuple[int, ...], data_field: str = "data.x"
+) -> list[LimitRule]:
+    """Every size limit of a spec, as data: (field, size, limit, fix)."""
+    fewer = "subsample the data" + (
+        " (or raise data.derivative.stride)" if data_field != "data.x" else ""
+    )
+    return [
+        LimitRule(data_field, "dimension n", n, "max_dimension", "reduce the state dimension"),
+        LimitRule(data_field, "N (data rows)", N, "max_points", fewer),
+        LimitRule(
+            "data.max_points",
+            "rows the posterior is conditioned on, min(N, data.max_points)",
+            min(N, spec.data.max_points),
+            "max_model_points",
+            "set a smaller data.max_points",
+        ),
+        LimitRule(
+            "gp.fit_points",
+            "rows the fit uses, min(N, gp.fit_points)",
+            min(N, spec.gp.fit_points),
+            "max_model_points",
+            "set a smaller gp.fit_points",
+        ),
+        LimitRule("system.g", "m (inputs)", m, "max_inputs", "use fewer inputs"),
+        LimitRule("gp.restarts", "restarts", spec.gp.restarts, "max_restarts", "use fewer"),
+        LimitRule(
+            "montecarlo.grid",
+            "grid points (product over axes)",
+            math.prod(grid),
+            "max_grid_points",
+            "use fewer points per axis",
+        ),
+        LimitRule(
+            "montecarlo.realizations",
+            "realizations",
+            spec.montecarlo.realizations,
+            "max_realizations",
+            "use fewer",
+        ),
+        LimitRule(
+            "validation.starts",
+            "starts",
+            spec.validation.starts,
+            "max_validation_starts",
+            "use fewer",
+        ),
+    ]
+
+
 def computable_problems(
     spec: Spec,
     y: Array,
@@ -297,8 +297,7 @@ def computable_problems(
     system: SystemSection,
 ) -> list[FieldProblem]:
     """The relations of certify.statement.spec_ranges: box widths, given lengthscales against the
-    box
-    and its grid, enough realizations, a finite and bounded closed-loop validation."""
+    box and its grid, enough realizations, a finite and bounded closed-loop validation."""
     from certify.base.errors import CertifyError
     from certify.control.funnel import synthesize
 

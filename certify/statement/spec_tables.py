@@ -281,8 +281,7 @@ _TRAJECTORY_ENTRY = re.compile(r"data\.trajectories\[(\d+)\]\.(t|x|u)\[(\d+)\]")
 
 def check_trajectory_ranges(table: TrajectoryTable) -> None:
     """Every logged number in its computable range (certify.statement.spec_ranges) before any
-    arithmetic
-    on it; NaN/inf are left to the run checks, which name them as such."""
+    arithmetic on it; NaN/inf are left to the run checks, which name them as such."""
 
     def finite(rows: Any) -> Any:
         try:

@@ -7,7 +7,7 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from certify.statement.spec import Limits
+from certify.statement.spec_problem import Limits
 
 
 class Settings(BaseSettings):

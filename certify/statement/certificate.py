@@ -41,7 +41,7 @@ if TYPE_CHECKING:  # the builder reads these results; the schema itself needs no
     from certify.model.gp import FitReport, GPModel
     from certify.model.subsets import ModelBuild, RowChoice
     from certify.statement.sequential import SequentialBound
-    from certify.statement.spec import Problem
+    from certify.statement.spec_problem import Problem
 
 __all__ = [
     "PREDICATE_TYPE",

@@ -43,7 +43,7 @@ from certify.bounds.stats import (
 )
 
 if TYPE_CHECKING:
-    from certify.statement.spec import Problem
+    from certify.statement.spec_problem import Problem
 
 Outcome = Literal["pass", "fail", "undecided"]
 #: (grid CS at n) → the lower end to decide with; default: the CS's own lower end.

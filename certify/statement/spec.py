@@ -19,7 +19,10 @@ This is the entry module; the spec's parts are modules of their own, lowest firs
 - :mod:`~certify.statement.spec_tables`: the CSV and trajectory forms of the data;
 - :mod:`~certify.statement.spec_data`: the ``data`` section in every form, and ``data_shape``;
 - :mod:`~certify.statement.spec_sections`: the other sections, the size limits and the
-  relations between sections.
+  relations between sections (beside the data, not above it).
+
+Modules that need only the results import them from ``spec_problem``, so they sit below the
+parser.
 """
 
 from __future__ import annotations

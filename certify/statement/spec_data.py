@@ -21,7 +21,7 @@ from certify.model import derivatives
 from certify.model.derivatives import DerivativeRecord, DerivativeRule, Run
 from certify.statement import spec_ranges
 from certify.statement.spec_problem import Array, DataEncoding, DataForm, DataSection, DataShape
-from certify.statement.spec_schema import DataSpec, check_signable, problems_from
+from certify.statement.spec_schema import DataSpec, check_signable, matrix, problems_from
 from certify.statement.spec_tables import (
     TrajectoryTable,
     check_trajectory_ranges,
@@ -35,28 +35,11 @@ __all__ = [
     "DATASET_NEEDS_SERVICE",
     "Parsed",
     "data_shape",
-    "matrix",
     "parse_data",
     "parse_data_section",
     "parse_inputs",
     "plain_arrays",
 ]
-
-
-def matrix(rows: Any, name: str, cols: int | None) -> tuple[Array, str | None]:
-    """Rows (lists, or an already rectangular array) as an array; a message if they are not."""
-    if isinstance(rows, np.ndarray) and rows.ndim == 2 and len(rows):
-        a = np.asarray(rows, dtype=float)
-    else:
-        if not len(rows):
-            return np.zeros((0, cols or 0)), f"{name} is empty; give at least one row"
-        widths = {len(r) for r in rows}
-        if len(widths) != 1:
-            return np.zeros((0, 0)), f"{name} rows have different lengths {sorted(widths)}"
-        a = np.asarray(rows, dtype=float)
-    if cols is not None and a.shape[1] != cols:
-        return a, f"{name} has {a.shape[1]} columns, expected {cols}"
-    return a, None
 
 
 def _checked_runs(data: DataSpec, table: TrajectoryTable) -> tuple[list[Run], DerivativeRule]:

@@ -3,7 +3,8 @@
 Structural rules (types, finite numbers, signs) are pydantic's, in strict mode: no JSON type is
 coerced. :class:`Spec` is the whole spec (its JSON schema is the service's request body);
 :func:`problems_from` says each of pydantic's findings with its dotted field and the fix, and
-:func:`check_signable` that the spec can be digested as canonical JSON in the certificate. The
+:func:`check_signable` that the spec can be digested as canonical JSON in the certificate;
+:func:`matrix` reads a list of rows as a rectangular array (the data's and ``system.g``). The
 rules that relate fields are :mod:`certify.statement.spec_sections`'.
 """
 
@@ -13,6 +14,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import (
     BaseModel,
     BeforeValidator,
@@ -36,6 +38,7 @@ from certify.statement.spec_problem import (
     DEFAULT_RESTARTS,
     DEFAULT_RHO_INF_FRACTION,
     DEFAULT_VALIDATION_STARTS,
+    Array,
     Domain,
 )
 
@@ -56,6 +59,7 @@ __all__ = [
     "TrajectorySpec",
     "ValidationSpec",
     "check_signable",
+    "matrix",
     "problems_from",
 ]
 
@@ -369,6 +373,22 @@ def problems_from(err: ValidationError, prefix: tuple[str, ...] = ()) -> list[Fi
         fix = _FIXES.get(e["type"])
         problems.append(FieldProblem(_loc(loc), f"{msg}; fix: {fix}" if fix else msg))
     return problems
+
+
+def matrix(rows: Any, name: str, cols: int | None) -> tuple[Array, str | None]:
+    """Rows (lists, or an already rectangular array) as an array; a message if they are not."""
+    if isinstance(rows, np.ndarray) and rows.ndim == 2 and len(rows):
+        a = np.asarray(rows, dtype=float)
+    else:
+        if not len(rows):
+            return np.zeros((0, cols or 0)), f"{name} is empty; give at least one row"
+        widths = {len(r) for r in rows}
+        if len(widths) != 1:
+            return np.zeros((0, 0)), f"{name} rows have different lengths {sorted(widths)}"
+        a = np.asarray(rows, dtype=float)
+    if cols is not None and a.shape[1] != cols:
+        return a, f"{name} has {a.shape[1]} columns, expected {cols}"
+    return a, None
 
 
 def check_signable(obj: Mapping[str, Any], field: str = "spec") -> None:

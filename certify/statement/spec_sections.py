@@ -18,7 +18,6 @@ import numpy as np
 from certify.base.errors import FieldProblem
 from certify.model.gp import Hyperparameters
 from certify.statement import spec_ranges
-from certify.statement.spec_data import matrix
 from certify.statement.spec_problem import (
     DEFAULT_DECAY,
     Array,
@@ -45,6 +44,7 @@ from certify.statement.spec_schema import (
     SetsSpec,
     Spec,
     SystemSpec,
+    matrix,
 )
 
 __all__ = [

@@ -301,7 +301,9 @@ def test_degenerate_gradient_is_refused() -> None:
 
 
 def test_the_spec_refuses_exactly_what_the_bound_cannot_do() -> None:
-    # certify.statement.spec refuses "box" above kacrice.MAX_DIMENSION, the one constant
+    from certify.statement.spec_problem import BOX_MAX_DIMENSION
+
+    assert BOX_MAX_DIMENSION == kacrice.MAX_DIMENSION
     with pytest.raises(ArgumentError, match="1 to 3 dimensions"):
         kacrice.exceedance_bound(_stationary(4, (1.0,) * 4), np.array([[0.0, 1.0]] * 4), 3.0)
 

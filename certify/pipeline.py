@@ -6,29 +6,30 @@ The CLI, the SDK's server and the service all call :func:`certify`; nothing else
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from certify.base.deadline import Checkpoint
-from certify.base.errors import CertifyError, InfeasibleError, ModelError, StageError
+from certify.base.deadline import Checkpoint, Poll
+from certify.base.errors import CertifyError, InfeasibleError, SpecError, StageError
 from certify.base.runstats import StageRun, blas_threads
 from certify.bounds.fastposterior import fast_model
 from certify.bounds.rkhs import DeterministicBound, SigmaBar, deterministic_bound, sigma_bars
 from certify.diagnostics import convergence_warnings, warn_all
 from certify.model.gp import FitReport, GPModel
 from certify.model.subsets import ModelBuild, build_model
-from certify.statement import attest
+from certify.statement import attest, lower
 from certify.statement.certificate import build_predicate
-from certify.statement.spec import BandBound, Limits, ProbabilityBound, Problem, parse_spec
+from certify.statement.lowerbase import LowerBound, LowerResult, Prepared, fixed_beta
+from certify.statement.spec import Limits, Problem, parse_spec
 
 if TYPE_CHECKING:
-    from certify.bounds.boxstatement import BoxStatement
     from certify.bounds.kacrice import BoxBound
     from certify.bounds.montecarlo import MonteCarloResult
-    from certify.bounds.stats import BetaForProbability, ProbabilisticBound
+    from certify.bounds.stats import ProbabilisticBound
     from certify.control.funnel import Controller, FunnelParameters
     from certify.control.simulate import ValidationResult
     from certify.statement.sequential import SequentialBound, SequentialMonitor, SequentialState
@@ -37,6 +38,8 @@ __all__ = [
     "STAGES",
     "CertificationResult",
     "RunOptions",
+    "Stage",
+    "StageRunner",
     "certify",
     "check_invariant_box",
     "stage_reason",
@@ -93,133 +96,31 @@ class CertificationResult:
     build: ModelBuild | None = None
     #: Per stage: wall and CPU seconds, processes and BLAS threads (the run summary, not signed).
     stages: tuple[StageRun, ...] = ()
+    #: What the lower-bound method of montecarlo.domain computed (certify.statement.lower).
+    lower_bound: LowerResult | None = None
 
     @property
     def predicate(self) -> dict[str, Any]:
         return self.statement["predicate"]
 
 
-def _bound(
-    problem: Problem, sb: tuple[SigmaBar, ...], T: np.ndarray
-) -> tuple[ProbabilisticBound, BetaForProbability | None]:
-    """The certified bound for the spec's bound, and for `probability` how β was found."""
-    from certify.bounds import stats
-
-    bound = problem.bound
-    confidence = problem.montecarlo.confidence
-    if isinstance(bound, ProbabilityBound):
-        found = stats.beta_for_probability(T, bound.probability, confidence)
-        if found.bound is None:
-            raise InfeasibleError(f"bound.probability: {found.message}")
-        return found.bound, found
-    return stats.bound_for_beta(T, _fixed_beta(problem, sb), confidence), None
-
-
-def _fixed_beta(problem: Problem, sb: tuple[SigmaBar, ...]) -> tuple[float, ...]:
-    """β of the `beta` and `band` modes, known before sampling (σ̄ is computed first)."""
-    bound = problem.bound
-    if isinstance(bound, BandBound):
-        # The paper states the band β_i σ̄_i; β_i = band_i / σ̄_i (docs/method.md §3).
-        for i, s in enumerate(sb):
-            if not s.value > 0:
-                raise ModelError(
-                    f"bound.band[{i}]: σ̄_{i} = max_x σ_{i}(x) is 0 to float64 precision, so "
-                    f"β = band/σ̄ does not exist; the data pin output {i} down completely (raise "
-                    "noise_std to the real noise), or give bound.beta"
-                )
-        return tuple(float(b / s.value) for b, s in zip(bound.band, sb, strict=True))
-    if isinstance(bound, ProbabilityBound):  # spec.py refuses it with montecarlo.stop
-        raise ValueError("bound.probability chooses β from the sample: no β before sampling")
-    return tuple(float(b) for b in bound.beta)
-
-
-def _box(
-    problem: Problem,
-    model: GPModel,
-    sb: tuple[SigmaBar, ...],
-    T: np.ndarray,
-    checkpoint: Checkpoint,
-    n_jobs: int | None,
-) -> tuple[ProbabilisticBound, BetaForProbability | None, BoxStatement, BoxBound]:
-    """The box statement (docs/box_bound.md): β from the spec or, in probability mode, the
-    smallest common β whose Kac–Rice box lower end reaches p; the upper end from the grid."""
-    from certify.bounds import boxstatement, kacrice, stats
-
-    bound, confidence = problem.bound, problem.montecarlo.confidence
-    box_x = problem.sets.state
-    check = checkpoint.poll("box_bound")
-    search: BetaForProbability | None
-    if isinstance(bound, ProbabilityBound):
-        grid_found = stats.beta_for_probability(T, bound.probability, confidence)
-        start = max(0.5, (grid_found.beta or 3.0) - 1.0)  # the box β is rarely much smaller
-        kr = kacrice.box_bound(model, box_x, start, n_jobs=n_jobs, check=check)
-        beta = kr.smallest_common_beta(bound.probability)
-        if beta is None:
-            top = float(min(b.t[-1] for b in kr.outputs))
-            raise InfeasibleError(
-                f"bound.probability: {bound.probability} is out of reach on the box: even at "
-                f"β = {top:.3g} the Kac–Rice lower end is {kr.lower([top] * problem.n):.6g}"
-            )
-        prob, search = stats.bound_for_beta(T, beta, confidence), grid_found
-    else:
-        prob, search = _bound(problem, sb, T)
-        kr = kacrice.box_bound(
-            model, box_x, boxstatement.box_t_min(prob.beta), n_jobs=n_jobs, check=check
-        )
-    return prob, search, boxstatement.box_statement(prob, kr), kr
-
-
 @dataclass(frozen=True, eq=False)
 class _Gate:
-    """montecarlo.stop before sampling: β, the monitor, and in the box domain the Kac–Rice
-    bound at β (its lower end decides the pass side; it needs no sample)."""
+    """montecarlo.stop before sampling: β, the monitor, and what the lower-bound method knew at
+    β (the box: the Kac–Rice bound, whose lower end decides the pass side; it needs no sample)."""
 
     beta: tuple[float, ...]
     monitor: SequentialMonitor
-    box: BoxBound | None
+    prepared: Prepared
 
 
-def _gate(
-    problem: Problem,
-    model: GPModel,
-    sb: tuple[SigmaBar, ...],
-    on_update: Callable[[SequentialState], None] | None,
-    checkpoint: Checkpoint,
-    n_jobs: int | None,
-) -> _Gate | None:
-    from certify.bounds import boxstatement, kacrice
+def _stopped(member: LowerBound, gate: _Gate, T: np.ndarray) -> tuple[LowerResult, SequentialBound]:
+    """The stopped run's grid statement (grid CS), its decision, and the method's statement."""
     from certify.statement import sequential
 
-    rule = sequential.rule_for(problem)
-    if rule is None:
-        return None
-    beta = _fixed_beta(problem, sb)
-    kr, lower = None, None
-    if problem.montecarlo.domain == "box":
-        kr = kacrice.box_bound(
-            model,
-            problem.sets.state,
-            boxstatement.box_t_min(beta),
-            n_jobs=n_jobs,
-            check=checkpoint.poll("box_bound"),
-        )
-        lower = sequential.FixedLower(kr.lower(beta))  # min(box lower, CS upper end)
-    monitor = sequential.SequentialMonitor(rule, beta, lower=lower, on_update=on_update)
-    return _Gate(beta, monitor, kr)
-
-
-def _stopped(
-    gate: _Gate, T: np.ndarray
-) -> tuple[ProbabilisticBound, SequentialBound, BoxStatement | None]:
-    """The stopped run's grid statement (grid CS), its decision, and the box statement."""
-    from certify.bounds import boxstatement
-    from certify.statement import sequential
-
-    rule, lower = gate.monitor.rule, gate.monitor.lower
-    seq = sequential.sequential_bound(T, gate.beta, rule, lower)
-    prob = seq.grid_bound()
-    box = None if gate.box is None else boxstatement.box_statement(prob, gate.box)
-    return prob, seq, box
+    rule, lower_end = gate.monitor.rule, gate.monitor.lower
+    seq = sequential.sequential_bound(T, gate.beta, rule, lower_end)
+    return member.stopped(seq.grid_bound(), gate.prepared), seq
 
 
 def _synthesize(problem: Problem, beta: np.ndarray) -> FunnelParameters:
@@ -268,42 +169,69 @@ def certify(
     the stage (the last one reported to ``progress``). Exceptions raised by the callbacks
     themselves pass through unchanged.
     """
-    stage = _StageTracker(progress)
-    try:
-        return _certify(
-            spec,
-            signer=signer,
-            report=stage.report,
-            cancel=cancel,
-            options=options,
-            limits=limits,
-            truth=truth,
-            on_sequential=on_sequential,
-            checkpoint=checkpoint,
-        )
-    except CertifyError:
-        raise
-    except Exception as exc:
-        if exc is stage.raised:
-            raise
-        raise StageError(stage.current, stage_reason(exc)) from exc
+    run = StageRunner(progress, _checkpoint(checkpoint, cancel))
+    return _certify(spec, run, options or RunOptions(), limits, truth, on_sequential, signer)
 
 
-class _StageTracker:
-    """The stage last reported, and what the caller's progress callback raised (if anything)."""
+class Stage:
+    """The stage being run: its poll for the work, and what it computed in (the run summary)."""
 
-    def __init__(self, progress: Progress | None) -> None:
-        self.progress, self.current = progress, STAGES[0]
-        self.raised: BaseException | None = None
+    def __init__(self, name: str, check: Poll | None) -> None:
+        self.name, self.check = name, check
+        self.processes: int = 1
+        self.threads: int | None = None  # None: the BLAS threads at the end of the stage
+
+    def used(self, processes: int, threads: int | None = 1) -> None:
+        self.processes, self.threads = processes, threads
+
+
+class StageRunner:
+    """Runs the stages of one certification; each stage is ``with run.stage(name, total) as st``.
+
+    Once for every stage: the progress report at its start (``progress(name, 0, total)``), the
+    cancellation / time-limit check, the wall and CPU seconds (``timings``, ``stages``: the
+    run summary), and the error mapping — the library's named errors pass as raised, anything
+    else becomes :class:`~certify.base.errors.StageError` naming the stage; what the caller's
+    progress callback raised passes through unchanged.
+    """
+
+    def __init__(self, progress: Progress | None, checkpoint: Checkpoint) -> None:
+        self.progress, self.checkpoint = progress, checkpoint
+        self.timings: dict[str, float] = {}
+        self.stages: list[StageRun] = []
+        self._raised: BaseException | None = None
 
     def report(self, stage: str, done: int, total: int) -> None:
-        self.current = stage
         if self.progress is not None:
             try:
                 self.progress(stage, done, total)
             except BaseException as exc:
-                self.raised = exc
+                self._raised = exc
                 raise
+
+    def check(self, stage: str) -> None:
+        self.checkpoint.check(stage)
+
+    @contextmanager
+    def stage(self, name: str, total: int | None = 1) -> Iterator[Stage]:
+        """``total`` None: the stage reports its own progress from the start."""
+        if total is not None:
+            self.report(name, 0, total)
+        t0, c0 = time.perf_counter(), time.process_time()
+        st = Stage(name, self.checkpoint.poll(name))
+        try:
+            self.check(name)
+            yield st
+        except CertifyError:
+            raise
+        except Exception as exc:
+            if exc is self._raised:
+                raise
+            raise StageError(name, stage_reason(exc)) from exc
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        threads = blas_threads() if st.threads is None else st.threads
+        self.timings[name] = wall
+        self.stages.append(StageRun(name, wall, cpu, st.processes, threads))
 
 
 def stage_reason(exc: BaseException) -> str:
@@ -321,156 +249,229 @@ def stage_reason(exc: BaseException) -> str:
 
 def _certify(
     spec: Mapping[str, Any] | Problem,
-    *,
-    signer: Any,
-    report: Progress,
-    cancel: Cancel | None,
-    options: RunOptions | None,
+    run: StageRunner,
+    options: RunOptions,
     limits: Limits | None,
     truth: Callable[[np.ndarray], np.ndarray] | None,
     on_sequential: Callable[[SequentialState], None] | None,
-    checkpoint: Checkpoint | None,
+    signer: Any,
 ) -> CertificationResult:
-    from certify.bounds import montecarlo
-    from certify.control.funnel import Controller
-    from certify.control.simulate import validate
-
-    options = options or RunOptions()
-    cp = _checkpoint(checkpoint, cancel)
-    timings: dict[str, float] = {}
-    stages: list[StageRun] = []
-    t0, c0 = time.perf_counter(), time.process_time()
-
-    def lap(stage: str, processes: int = 1, threads: int | None = None) -> None:
-        nonlocal t0, c0
-        now, cpu = time.perf_counter(), time.process_time()
-        timings[stage] = now - t0
-        used = blas_threads() if threads is None else threads
-        stages.append(StageRun(stage, now - t0, cpu - c0, processes, used))
-        t0, c0 = now, cpu
-
-    report("validate", 0, 1)
-    problem = spec if isinstance(spec, Problem) else parse_spec(spec, limits)
-    sets = problem.sets
-    # The funnel's geometry does not depend on β: refuse an infeasible task before any work.
-    check_invariant_box(_synthesize(problem, np.ones(problem.n)).invariant_box, sets.state)
-    cp.check("validate")
-    lap("validate")
-
-    report("fit", 0, problem.n)
-    built = build_model(
-        problem.data.x,
-        problem.data.y,
-        None if problem.noise_std == "fit" else problem.noise_std,
-        problem.gp.hyperparameters,
-        restarts=problem.gp.restarts,
-        seed=problem.gp.seed,
-        box_width=sets.state[:, 1] - sets.state[:, 0],
-        fit_points=problem.gp.fit_points,
-        max_points=problem.data.max_points,
-        check=cp.poll("fit"),
-    )
-    model, fit = built.model, built.reports
-    lap("fit")
-    report("sigma_bar", 0, problem.n)
-    sb = sigma_bars(model, sets.state, check=cp.poll("sigma_bar"))
-    lipschitz = None if problem.rkhs is None else problem.rkhs.lipschitz
-    det = deterministic_bound(model, tuple(s.value for s in sb), lipschitz)
-    lap("sigma_bar")
-    notes = convergence_warnings(fit, sb)
+    """The stages in order (STAGES); each is one small function run by ``run``."""
+    problem = _validate(spec, limits, run)
+    built = _fit(problem, run)
+    model = built.model
+    sb, det = _sigma_bar(problem, model, run)
+    notes = convergence_warnings(built.reports, sb)
     warn_all(notes, stacklevel=4)  # the caller of certify(), above _certify
-
-    mc_spec = problem.montecarlo
-    if mc_spec.stop_min_probability is not None and mc_spec.domain == "box":
-        report("box_bound", 0, problem.n)
-    gate = _gate(problem, model, sb, on_sequential, cp, options.n_jobs)
-    if gate is not None and gate.box is not None:
-        lap("box_bound", gate.box.workers, 1)
-    mc = montecarlo.sample_sup_statistics(
-        model,
-        sets.state,
-        mc_spec.grid,
-        mc_spec.realizations,
-        mc_spec.seed,
-        n_jobs=options.n_jobs,
-        batch_size=options.batch_size,
-        dtype=options.dtype,
-        progress=lambda done, total: report("montecarlo", done, total),
-        stop=None if gate is None else gate.monitor,
-        check=cp.poll("montecarlo"),
-    )
-    lap("montecarlo", mc.workers, 1)
-    box: BoxStatement | None = None
-    kr: BoxBound | None = None
-    seq: SequentialBound | None = None
-    if gate is not None:
-        prob, seq, box = _stopped(gate, mc.T)
-        search, kr = None, gate.box
-    elif problem.montecarlo.domain == "box":
-        report("box_bound", 0, problem.n)
-        prob, search, box, kr = _box(problem, model, sb, mc.T, cp, options.n_jobs)
-        lap("box_bound", kr.workers, 1)
-    else:
-        prob, search = _bound(problem, sb, mc.T)
-
-    report("controller", 0, 1)
-    cp.check("controller")
-    controller = Controller(_synthesize(problem, np.asarray(prob.beta)), model)
-    lap("controller")
-    report("simulate", 0, 1)
-    validation = validate(
-        controller,
-        fast_model(model, np.asarray(sets.state, dtype=float)),
-        initial=sets.initial,
-        target=sets.target,
-        truth=truth,
-        k=problem.validation.starts,
-        seed=problem.validation.seed,
-        check=cp.poll("simulate"),
-    )
-    lap("simulate", 1, 1)
-
-    report("sign", 0, 1)
-    cp.check("sign")
-    predicate = build_predicate(
-        problem,
-        fit=fit,
-        sigma_bar=sb,
-        deterministic=det,
-        montecarlo=mc,
-        probabilistic=prob,
-        search=search,
-        box=box,
-        controller=controller,
-        validation=validation,
-        sequential=seq,
-        build=built,
-    )
-    statement = attest.build_statement(
-        data=problem.data.source, spec=problem.spec, predicate=predicate.to_json()
-    )
-    cp.check("sign")
-    envelope = attest.sign_statement(statement, signer) if signer is not None else None
-    lap("sign")
+    member = _lower_bound_method(problem)
+    gate = _gate(problem, model, sb, member, on_sequential, run, options)
+    mc = _montecarlo(problem, model, gate, run, options)
+    lower_result, seq = _lower_bound(problem, model, sb, mc, member, gate, run, options)
+    controller = _controller(problem, model, lower_result.probabilistic, run)
+    validation = _simulate(problem, controller, model, truth, run)
+    with run.stage("sign") as st:
+        predicate = build_predicate(
+            problem,
+            fit=built.reports,
+            sigma_bar=sb,
+            deterministic=det,
+            montecarlo=mc,
+            probabilistic=lower_result.probabilistic,
+            search=lower_result.search,
+            controller=controller,
+            validation=validation,
+            sequential=seq,
+            build=built,
+            lower_bound=lower_result,
+        )
+        statement, envelope = _sign(problem, predicate.to_json(), signer, run, st)
     return CertificationResult(
         problem=problem,
         model=model,
-        fit=fit,
+        fit=built.reports,
         sigma_bar=sb,
         deterministic=det,
         montecarlo=mc,
-        probabilistic=prob,
+        probabilistic=lower_result.probabilistic,
         controller=controller,
         validation=validation,
         statement=statement,
         envelope=envelope,
-        timings=timings,
+        timings=dict(run.timings),
         warnings=notes,
-        box=kr,
+        box=lower_result.detail if lower_result.method == "box" else None,
         sequential=seq,
         build=built,
-        stages=tuple(stages),
+        stages=tuple(run.stages),
+        lower_bound=lower_result,
     )
+
+
+def _validate(
+    spec: Mapping[str, Any] | Problem, limits: Limits | None, run: StageRunner
+) -> Problem:
+    with run.stage("validate"):
+        problem = spec if isinstance(spec, Problem) else parse_spec(spec, limits)
+        # The funnel's geometry does not depend on β: refuse an infeasible task before any work.
+        check_invariant_box(
+            _synthesize(problem, np.ones(problem.n)).invariant_box, problem.sets.state
+        )
+        run.check("validate")
+    return problem
+
+
+def _fit(problem: Problem, run: StageRunner) -> ModelBuild:
+    with run.stage("fit", problem.n) as st:
+        return build_model(
+            problem.data.x,
+            problem.data.y,
+            None if problem.noise_std == "fit" else problem.noise_std,
+            problem.gp.hyperparameters,
+            restarts=problem.gp.restarts,
+            seed=problem.gp.seed,
+            box_width=problem.sets.state[:, 1] - problem.sets.state[:, 0],
+            fit_points=problem.gp.fit_points,
+            max_points=problem.data.max_points,
+            check=st.check,
+        )
+
+
+def _sigma_bar(
+    problem: Problem, model: GPModel, run: StageRunner
+) -> tuple[tuple[SigmaBar, ...], DeterministicBound]:
+    with run.stage("sigma_bar", problem.n) as st:
+        sb = sigma_bars(model, problem.sets.state, check=st.check)
+        lipschitz = None if problem.rkhs is None else problem.rkhs.lipschitz
+        return sb, deterministic_bound(model, tuple(s.value for s in sb), lipschitz)
+
+
+def _lower_bound_method(problem: Problem) -> LowerBound:
+    """The registered lower-bound method of ``montecarlo.domain``, if it supports the problem."""
+    member = lower.member(problem.montecarlo.domain)
+    why = member.supports(problem.n)
+    if why is not None:
+        raise SpecError(why, "montecarlo.domain")
+    return member
+
+
+def _gate(
+    problem: Problem,
+    model: GPModel,
+    sb: tuple[SigmaBar, ...],
+    member: LowerBound,
+    on_update: Callable[[SequentialState], None] | None,
+    run: StageRunner,
+    options: RunOptions,
+) -> _Gate | None:
+    """montecarlo.stop: the method's fixed lower end at β (in its own stage), and the monitor."""
+    from certify.statement import sequential
+
+    rule = sequential.rule_for(problem)
+    if rule is None:
+        return None
+    beta = fixed_beta(problem, sb)
+    if member.stage is None:
+        prepared = member.prepare(problem, model, beta, run.checkpoint.poll("montecarlo"), None)
+    else:
+        with run.stage(member.stage, problem.n) as st:
+            prepared = member.prepare(problem, model, beta, st.check, options.n_jobs)
+            st.used(prepared.workers)
+    # min(the method's lower end, CS upper end); without one, the CS's own lower end
+    fixed = None if prepared.lower is None else sequential.FixedLower(prepared.lower)
+    monitor = sequential.SequentialMonitor(rule, beta, lower=fixed, on_update=on_update)
+    return _Gate(beta, monitor, prepared)
+
+
+def _montecarlo(
+    problem: Problem, model: GPModel, gate: _Gate | None, run: StageRunner, options: RunOptions
+) -> MonteCarloResult:
+    from certify.bounds import montecarlo
+
+    mc = problem.montecarlo
+    with run.stage("montecarlo", None) as st:  # the engine reports (done, total)
+        result = montecarlo.sample_sup_statistics(
+            model,
+            problem.sets.state,
+            mc.grid,
+            mc.realizations,
+            mc.seed,
+            n_jobs=options.n_jobs,
+            batch_size=options.batch_size,
+            dtype=options.dtype,
+            progress=lambda done, total: run.report("montecarlo", done, total),
+            stop=None if gate is None else gate.monitor,
+            check=st.check,
+        )
+        st.used(result.workers)
+    return result
+
+
+def _lower_bound(
+    problem: Problem,
+    model: GPModel,
+    sb: tuple[SigmaBar, ...],
+    mc: MonteCarloResult,
+    member: LowerBound,
+    gate: _Gate | None,
+    run: StageRunner,
+    options: RunOptions,
+) -> tuple[LowerResult, SequentialBound | None]:
+    """The certified interval: the method's bound on the sample (in its own stage, if it has
+    one), or with montecarlo.stop its statement at the stopping time."""
+    if gate is not None:
+        return _stopped(member, gate, mc.T)
+    if member.stage is None:
+        check = run.checkpoint.poll("montecarlo")
+        return member.compute(problem, model, sb, mc.T, check, options.n_jobs), None
+    with run.stage(member.stage, problem.n) as st:
+        result = member.compute(problem, model, sb, mc.T, st.check, options.n_jobs)
+        st.used(result.workers)
+    return result, None
+
+
+def _controller(
+    problem: Problem, model: GPModel, prob: ProbabilisticBound, run: StageRunner
+) -> Controller:
+    from certify.control.funnel import Controller
+
+    with run.stage("controller"):
+        return Controller(_synthesize(problem, np.asarray(prob.beta)), model)
+
+
+def _simulate(
+    problem: Problem,
+    controller: Controller,
+    model: GPModel,
+    truth: Callable[[np.ndarray], np.ndarray] | None,
+    run: StageRunner,
+) -> ValidationResult:
+    from certify.control.simulate import validate
+
+    sets = problem.sets
+    with run.stage("simulate") as st:
+        st.used(1)
+        return validate(
+            controller,
+            fast_model(model, np.asarray(sets.state, dtype=float)),
+            initial=sets.initial,
+            target=sets.target,
+            truth=truth,
+            k=problem.validation.starts,
+            seed=problem.validation.seed,
+            check=st.check,
+        )
+
+
+def _sign(
+    problem: Problem, predicate: dict[str, Any], signer: Any, run: StageRunner, st: Stage
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """The in-toto statement of the predicate, and its DSSE envelope when there is a signer."""
+    statement = attest.build_statement(
+        data=problem.data.source, spec=problem.spec, predicate=predicate
+    )
+    run.check(st.name)
+    envelope = attest.sign_statement(statement, signer) if signer is not None else None
+    return statement, envelope
 
 
 def _checkpoint(checkpoint: Checkpoint | None, cancel: Cancel | None) -> Checkpoint:

@@ -14,20 +14,29 @@ a certificate alone.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ConfigDict, Field, ValidationError
+from pydantic.fields import FieldInfo
 
 from certify.base.errors import InvalidStatementError
+from certify.statement import lower
+from certify.statement.lowerbase import LowerResult
+from certify.statement.section import (
+    OMIT_IF_NONE,
+    Interval,
+    Matrix,
+    Section,
+    Vector,
+    absent_if_none,
+)
 
 if TYPE_CHECKING:  # the builder reads these results; the schema itself needs none of them
     from certify.bounds.boxstatement import BoxStatement
-    from certify.bounds.kacrice import ExceedanceSummary
     from certify.bounds.montecarlo import FactorInfo, MonteCarloResult
     from certify.bounds.rkhs import DeterministicBound, SigmaBar
     from certify.bounds.stats import (
@@ -64,27 +73,7 @@ PREDICATE_TYPE = "https://funnel-certify.dev/reachability/v1"
 #: a test keeps it equal to :func:`json_schema`).
 SCHEMA_PATH = Path(__file__).resolve().parent.parent.parent / "docs" / "certificate.schema.json"
 
-Vector = list[float]
-Matrix = list[list[float]]
-Interval = Annotated[list[float], Field(min_length=2, max_length=2)]
-
-
-def _absent_if_none(value: object) -> bool:
-    return value is None
-
-
-#: An optional field that is left out of the certificate (not written as null) when absent.
-OMIT_IF_NONE: Any = Field(None, exclude_if=_absent_if_none)
-
-
-class Section(BaseModel):
-    """A part of the certificate: frozen, and no field beyond those declared."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    def to_json(self) -> dict[str, Any]:
-        """Plain JSON values, absent optional fields left out."""
-        return self.model_dump(mode="json", by_alias=True)
+_absent_if_none = absent_if_none
 
 
 # --------------------------------------------------------------------------------------------
@@ -235,81 +224,6 @@ class DimensionBoundSection(Section):
     grid_interval: Interval | None = OMIT_IF_NONE
 
 
-class KacRiceSection(Section):
-    """B_i(β_i) ≥ E[# local maxima of g_i above β_i on the faces of X] for one output."""
-
-    output: int
-    beta: float
-    expected_maxima_above_beta: float
-    quadrature_allowance: float = Field(
-        description="part of the value that is the x-quadrature allowance"
-    )
-    sup_abs_exceedance_bound: float = Field(description="min(1, 2 B_i(β_i)) ≥ P(sup_X |g_i| > β_i)")
-    by_stratum: dict[str, float]
-    spatial_nodes: int
-    cells_per_axis: dict[str, int]
-    nodes_per_cell: int
-    t_grid: dict[str, float]
-    precision: str = Field(
-        description="precision of the posterior law: extended, float64 or mixed (see "
-        "precision_nodes)"
-    )
-    precision_nodes: dict[str, int] | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="integrand evaluations per precision of the posterior law (extended: long "
-        "double with a refined solve; float64: first-order rounding bound of σ² within "
-        "max_float64_rounding)",
-    )
-    max_float64_rounding: float | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="largest first-order rounding bound of σ² (relative) at a float64 node",
-    )
-    mesh: dict[str, dict[str, float]] | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="per kind of face: leaf cells, integrand evaluations and the smallest cell "
-        "half-width of the x-quadrature (graded around the data points' σ-dips)",
-    )
-    anchors: int | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="data points in or near X whose σ-dip graded the mesh",
-    )
-    narrowest_width: float | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="the narrowest σ-dip width 1/sd(∂_j g(x_p)) over those data points",
-    )
-    low_rank: dict[str, float] | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="the posterior law from a low-rank prior (docs/box_bound.md §8): its rank, "
-        "the factor's largest residual variance (prior_residual, relative to s²), the data "
-        "residual against the noise (data_residual_over_noise), the float64 rounding level η "
-        "(rounding, an estimate), the largest node inflation ε (epsilon) and κ = (1 + η + ε)/"
-        "(1 − η); the bound is κ^{m/2} B(β/√κ)",
-    )
-
-
-class BoxLowerBoundSection(Section):
-    """How the lower end valid on the continuous box was found (docs/box_bound.md)."""
-
-    method: str
-    winner: str
-    candidates: dict[str, float]
-    lowered_to_grid_upper_end: bool
-    kac_rice: list[KacRiceSection]
-    rigour: dict[str, str] | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="each part of the lower end: 'bound' (proved to go the right way, "
-        "docs/box_bound.md) or 'estimate' (an a-posteriori error estimate, shown conservative "
-        "by benchmarks/box_reference.py); 'overall' is 'estimate' if any part is",
-    )
-
-
 class FactorSection(Section):
     """How one output's correlation on the grid was factored (montecarlo.FactorInfo)."""
 
@@ -393,6 +307,9 @@ class ProbabilitySearchSection(Section):
     grid_beta: float | None = OMIT_IF_NONE
 
 
+_DOMAIN_WORDS = "'box': interval[0] holds on the continuous box X; 'grid': on grid points"
+
+
 class ProbabilisticBoundSection(Section):
     """Proposition 1 estimated by Monte-Carlo: P(E(β)) with a Clopper–Pearson interval."""
 
@@ -413,11 +330,12 @@ class ProbabilisticBoundSection(Section):
     seed: int
     bound_mode: Literal["beta", "band", "probability"]
     sampler: SamplerSection
-    domain: Literal["box", "grid"] = Field(
-        description="'box': interval[0] holds on the continuous box X; 'grid': on grid points"
-    )
+    # The two fields of the lower-bound method: their types follow certify.statement.lower
+    # (_follow_registry below): ``domain`` names a member, ``lower_bound`` is its section (a
+    # union discriminated by ``method``).
+    domain: str = Field(description=_DOMAIN_WORDS)
     grid_interval: Interval = Field(description="the grid-only Clopper–Pearson interval")
-    lower_bound: BoxLowerBoundSection | None = OMIT_IF_NONE
+    lower_bound: Section | None = OMIT_IF_NONE
     probability_search: ProbabilitySearchSection | None = OMIT_IF_NONE
     # With montecarlo.stop (sequential sampling; `realizations` then counts the rows drawn):
     sequential: bool | None = OMIT_IF_NONE
@@ -622,6 +540,31 @@ class Statement(Section):
     predicate: Predicate
 
 
+def _follow_registry() -> None:
+    """Type ``domain`` and ``lower_bound`` from the registry of lower-bound methods and rebuild
+    the models that contain them: ``domain`` is one of its names, ``lower_bound`` the section of
+    one of its members, discriminated by the section's ``Literal`` ``method``."""
+    names = tuple(lower.REGISTRY)
+    sections = tuple(m.section for m in lower.REGISTRY.values() if m.section is not None)
+    fields = ProbabilisticBoundSection.model_fields
+    fields["domain"] = FieldInfo.from_annotated_attribute(
+        Literal[names],  # type: ignore[arg-type]
+        Field(description=_DOMAIN_WORDS),
+    )
+    union: Any = (
+        sections[0]
+        if len(sections) == 1
+        else Annotated[Union[sections], Field(discriminator="method")]  # noqa: UP007
+    )
+    fields["lower_bound"] = FieldInfo.from_annotated_attribute(union | None, OMIT_IF_NONE)
+    for model in (ProbabilisticBoundSection, Predicate, Statement):
+        model.model_rebuild(force=True)
+
+
+_follow_registry()
+lower.on_register(_follow_registry)
+
+
 def json_schema() -> dict[str, Any]:
     """The JSON Schema (2020-12) of a certificate's statement, as published."""
     schema = Statement.model_json_schema(by_alias=True)
@@ -812,10 +755,10 @@ def sampler_section(mc: MonteCarloResult) -> SamplerSection:
 
 
 def _search(
-    found: BetaForProbability | None, box: BoxStatement | None
+    found: BetaForProbability | None, result: LowerResult
 ) -> ProbabilitySearchSection | None:
-    """How β was found; in the box domain it is read off the box lower end (the grid's own
-    search is kept beside it as ``grid_beta`` and in the message)."""
+    """How β was found; a lower-bound method may read it off its own lower end (the box keeps
+    the grid's own search beside it as ``grid_beta`` and in the message)."""
     if found is None:
         return None
     grid = ProbabilitySearchSection(
@@ -828,83 +771,35 @@ def _search(
         realizations_needed=found.realizations_needed,
         message=found.message,
     )
-    if box is None:
-        return grid
-    beta = box.kac_rice[0].beta
-    return grid.model_copy(
-        update={
-            "reachable": True,
-            "beta": beta,
-            "message": (
-                f"common β = {beta:.6g} is the smallest whose Kac–Rice box lower end is ≥ "
-                f"{found.probability} (the box lower end needs no sample; on the grid alone: "
-                f"{found.message})"
-            ),
-            "domain": "box",
-            "grid_beta": found.beta,
-        }
-    )
-
-
-def _kac_rice(k: ExceedanceSummary) -> KacRiceSection:
-    first, last, nodes = k.t_grid
-    return KacRiceSection(
-        output=k.output,
-        beta=k.beta,
-        expected_maxima_above_beta=k.expected_maxima_above_beta,
-        quadrature_allowance=k.quadrature_allowance,
-        sup_abs_exceedance_bound=k.sup_abs_exceedance_bound,
-        by_stratum=dict(k.by_stratum),
-        spatial_nodes=k.spatial_nodes,
-        cells_per_axis=dict(k.cells_per_axis),
-        nodes_per_cell=k.nodes_per_cell,
-        t_grid={"from": first, "to": last, "nodes": nodes},
-        precision=k.precision,
-        precision_nodes=dict(k.precision_nodes) or None,
-        max_float64_rounding=k.max_float64_rounding,
-        mesh={kind: dict(v) for kind, v in k.mesh.items()} or None,
-        anchors=k.anchors,
-        narrowest_width=k.narrowest_width,
-        low_rank=None if k.low_rank is None else dataclasses.asdict(k.low_rank),
-    )
+    update = lower.member(result.method).search_update(result, found)
+    return grid.model_copy(update=update) if update else grid
 
 
 def _probabilistic(
     problem: Problem,
-    prob: ProbabilisticBound,
     sigma_bar: Sequence[float],
     mc: MonteCarloResult,
-    search: BetaForProbability | None,
-    box: BoxStatement | None,
+    result: LowerResult,
     seq: SequentialBound | None = None,
 ) -> ProbabilisticBoundSection:
-    """The grid statement, and in the box domain its lower ends replaced (docs/box_bound.md);
-    with montecarlo.stop, the stopping rule and its decision (certify.statement.sequential)."""
-    from certify.bounds.boxstatement import LOWER_METHOD
-
+    """The grid statement, its lower ends replaced by the method's own statement where it has
+    one (the box: docs/box_bound.md); with montecarlo.stop, the stopping rule and its decision
+    (certify.statement.sequential)."""
+    prob, member = result.probabilistic, lower.member(result.method)
     per = [_dimension(d) for d in prob.per_dimension]
-    interval, method, lower = prob.interval.to_list(), prob.method, None
-    if box is not None:
-        interval = box.interval.to_list()
-        method = f"{box.method} Grid statement: {prob.method}"
-        if seq is not None:
-            from certify.statement.sequential import BOX_NOTE
-
-            method = f"{method} {BOX_NOTE}"
+    interval, method = prob.interval.to_list(), prob.method
+    own = result.statement
+    if own is not None:
+        interval = own.interval.to_list()
+        method = f"{own.method} Grid statement: {prob.method}"
+        if seq is not None and member.gate_note is not None:
+            method = f"{method} {member.gate_note}"
         per = [
             DimensionBoundSection(
                 successes=d.successes, interval=ci.to_list(), grid_interval=d.interval
             )
-            for d, ci in zip(per, box.per_dimension, strict=True)
+            for d, ci in zip(per, own.per_dimension, strict=True)
         ]
-        lower = BoxLowerBoundSection(
-            method=LOWER_METHOD,
-            winner=box.lower_winner,
-            candidates=dict(box.lower_candidates),
-            lowered_to_grid_upper_end=box.clamped,
-            kac_rice=[_kac_rice(k) for k in box.kac_rice],
-            rigour=dict(box.kac_rice[0].rigour) if box.kac_rice else None,
-        )
     return ProbabilisticBoundSection(
         beta=list(prob.beta),
         band=[float(b * s) for b, s in zip(prob.beta, sigma_bar, strict=True)],
@@ -923,19 +818,19 @@ def _probabilistic(
         seed=problem.montecarlo.seed,
         bound_mode=problem.bound.mode,
         sampler=sampler_section(mc),
-        domain="box" if box is not None else "grid",
+        domain=member.name,
         grid_interval=prob.interval.to_list(),
-        lower_bound=lower,
-        probability_search=_search(search, box),
-        **({} if seq is None else _sequential_fields(seq, box is not None)),
+        lower_bound=member.certificate_section(result),
+        probability_search=_search(result.search, result),
+        **({} if seq is None else _sequential_fields(seq, result)),
     )
 
 
-def _sequential_fields(seq: SequentialBound, box: bool) -> dict[str, Any]:
+def _sequential_fields(seq: SequentialBound, result: LowerResult) -> dict[str, Any]:
     from certify.statement.sequential import SCENARIO_METHOD
 
-    rule = seq.rule
-    lower = "the box's Kac–Rice lower end at β" if box else None
+    rule, member = seq.rule, lower.member(result.method)
+    words = member.gate_words
     return {
         "sequential": True,
         "decision": seq.decision,
@@ -946,8 +841,8 @@ def _sequential_fields(seq: SequentialBound, box: bool) -> dict[str, Any]:
             confidence=rule.confidence,
             max_realizations=rule.max_realizations,
             check_every=rule.check_every,
-            lower_end="kac_rice" if box else "confidence_sequence",
-            rule=rule.description() if lower is None else rule.description(lower),
+            lower_end=member.gate_lower_end or "confidence_sequence",  # type: ignore[arg-type]
+            rule=rule.description() if words is None else rule.description(words),
         ),
         "scenario_method": SCENARIO_METHOD,
     }
@@ -1053,62 +948,48 @@ def guarantee_text(
     reach_time: float,
     box: BoxStatement | None = None,
     seq: SequentialBound | None = None,
+    *,
+    result: LowerResult | None = None,
 ) -> str:
     """The guarantee in words a control engineer can check by hand. Intervals are rounded
-    outward to 6 decimals, so the text never claims more than the numbers."""
+    outward to 6 decimals, so the text never claims more than the numbers. ``result``: the
+    lower-bound method's (default: the box statement ``box`` if given, else the grid's)."""
     from certify.bounds.stats import round_outward
 
     def shown(ci: ConfidenceInterval) -> str:
         r = round_outward(ci, 6)
         return f"[{r.lo:.6f}, {r.hi:.6f}]"
 
-    mc = problem.montecarlo
-    grid = "x".join(map(str, mc.grid))
+    result = result or _lower_result(prob, box)
+    member = lower.member(result.method)
     reach = (
         "On E(beta), the funnel controller with the parameters below keeps every trajectory "
         f"from X_a inside the funnel and inside X_b from t = {reach_time:.6g} on (Theorem 1)."
     )
-    if seq is not None:
-        return (
-            _sequential_guarantee(problem, prob, seq, box, shown)
-            + " "
-            + reach
-            + ("" if box is not None else _GRID_CAVEAT)
-        )
-    if box is not None:
-        return (
-            f"With confidence {mc.confidence:.12g}, the posterior probability of the event "
-            "E(beta) = {|f_i(x) - mu_i(x)| <= beta_i sigma_i(x) for all x in the continuous box "
-            f"X and all i}} lies in {shown(box.interval)}. The lower end is a deterministic "
-            "Kac-Rice bound on the expected number of local maxima of the normalized error above "
-            "beta (valid for the whole box, see lower_bound); the upper end is the Clopper-"
-            f"Pearson end of {prob.successes} of {mc.realizations} posterior realizations on "
-            f"the {grid} grid (grid-only interval {shown(prob.interval)}). " + reach
-        )
-    return (
-        f"With confidence {mc.confidence:.12g}, the posterior probability of the event "
-        "E(beta) = {|f_i(x) - mu_i(x)| <= beta_i sigma_i(x) for all grid points x and all i} "
-        f"lies in {shown(prob.interval)} (Clopper-Pearson, {prob.successes} of "
-        f"{mc.realizations} posterior realizations on the {grid} grid over X). "
-        + reach
-        + _GRID_CAVEAT
-    )
+    if seq is None:
+        interval = member.guarantee(problem, result, shown)
+    else:
+        interval = _sequential_guarantee(problem, prob, seq, result, shown)
+    return f"{interval} {reach}{member.caveat}"
 
 
-_GRID_CAVEAT = (
-    " A sup over a grid is below the sup over the box, so the lower end is optimistic for the "
-    "continuous box; the upper end stays valid."
-)
+def _lower_result(
+    prob: ProbabilisticBound,
+    box: BoxStatement | None,
+    search: BetaForProbability | None = None,
+) -> LowerResult:
+    """The older call form (a box statement or none) as a lower-bound result."""
+    return LowerResult("grid" if box is None else "box", prob, search, box)
 
 
 def _sequential_guarantee(
     problem: Problem,
     prob: ProbabilisticBound,
     seq: SequentialBound,
-    box: BoxStatement | None,
+    result: LowerResult,
     shown: Any,
 ) -> str:
-    """The statement of a sequential run (montecarlo.stop), grid or box, with its decision."""
+    """The statement of a sequential run (montecarlo.stop), with its decision."""
     rule = seq.rule
     p = f"{rule.min_probability:g}"
     grid = "x".join(map(str, problem.montecarlo.grid))
@@ -1124,22 +1005,8 @@ def _sequential_guarantee(
         f"posterior realizations on the {grid} grid over X, valid at the data-dependent "
         "stopping time of the sequential rule"
     )
-    if box is None:
-        return (
-            f"With confidence {rule.confidence:.12g}, the posterior probability of the event "
-            "E(beta) = {|f_i(x) - mu_i(x)| <= beta_i sigma_i(x) for all grid points x and all "
-            f"i}} lies in {shown(prob.interval)}: {sample}; {verdict}."
-        )
-    return (
-        f"With confidence {rule.confidence:.12g}, the posterior probability of the event "
-        "E(beta) = {|f_i(x) - mu_i(x)| <= beta_i sigma_i(x) for all x in the continuous box "
-        f"X and all i}} lies in {shown(box.interval)}. The lower end holds for the continuous "
-        "box: a deterministic Kac-Rice bound on the expected number of local maxima of the "
-        "normalized error above beta (see lower_bound), computed before sampling; it uses none "
-        "of the confidence budget, so no split of delta is needed. The upper end is that of "
-        f"{sample} (grid-only interval {shown(prob.interval)}); so the interval is valid at "
-        f"that data-dependent stopping time. {verdict[0].upper()}{verdict[1:]}."
-    )
+    member = lower.member(result.method)
+    return member.sequential_guarantee(problem, result, seq, sample, verdict, shown)
 
 
 def build_predicate(
@@ -1156,24 +1023,22 @@ def build_predicate(
     box: BoxStatement | None = None,
     sequential: SequentialBound | None = None,
     build: ModelBuild | None = None,
+    lower_bound: LowerResult | None = None,
 ) -> Predicate:
     """The certificate's predicate from the pipeline's results: the one place it is written.
 
     ``sequential`` (montecarlo.stop): the stopped run; ``probabilistic`` is then its grid
     statement (:meth:`certify.statement.sequential.SequentialBound.grid_bound`). ``build``: how the
-    model's rows were chosen (fit subset, reduction; certify.model.subsets)."""
+    model's rows were chosen (fit subset, reduction; certify.model.subsets). ``lower_bound``:
+    the lower-bound method's result (certify.statement.lower); without it, ``box`` (a box
+    statement) or the grid statement."""
     params = controller.params
     learned = any(r.noise_fitted for r in fit)
+    result = lower_bound or _lower_result(probabilistic, box, search)
     return Predicate(
         gp=_gp(problem, fit, sigma_bar, build),
         probabilistic_bound=_probabilistic(
-            problem,
-            probabilistic,
-            [s.value for s in sigma_bar],
-            montecarlo,
-            search,
-            box,
-            sequential,
+            problem, [s.value for s in sigma_bar], montecarlo, result, sequential
         ),
         deterministic_bound=deterministic_section(deterministic),
         controller=controller_section(params),
@@ -1184,7 +1049,9 @@ def build_predicate(
             initial=problem.sets.initial.tolist(),
             target=problem.sets.target.tolist(),
         ),
-        guarantee=guarantee_text(problem, probabilistic, params.reach_time, box, sequential),
+        guarantee=guarantee_text(
+            problem, probabilistic, params.reach_time, seq=sequential, result=result
+        ),
         data=data_record_section(problem),
     )
 

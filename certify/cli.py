@@ -146,7 +146,10 @@ def summary_lines(statement: Mapping[str, Any], keyid: str | None = None) -> lis
     lines = []
     if keyid:
         lines.append(f"signature   valid (keyid {keyid[:16]}…)")
-    where = "in the box X" if pb.get("domain") == "box" else "on the grid"
+    from certify.statement import lower
+
+    method = lower.REGISTRY.get(str(pb.get("domain", "grid")))  # the lower-bound method
+    where = "on the grid" if method is None else method.where
     lines += [
         f"event       |f_i(x) - mu_i(x)| <= beta_i sigma_i(x) for all x {where}, all i",
         f"beta        {', '.join(f'{b:.6g}' for b in pb['beta'])}"
@@ -154,12 +157,7 @@ def summary_lines(statement: Mapping[str, Any], keyid: str | None = None) -> lis
         f"probability [{lo:.6f}, {hi:.6f}]  ({pb['successes']}/{pb['realizations']} realizations)",
         f"confidence  {pb['confidence']:.12g}",
     ]
-    if pb.get("domain") == "box":
-        g = round_outward(ConfidenceInterval(*pb["grid_interval"]), 6)
-        lines.append(
-            f"grid only   [{g.lo:.6f}, {g.hi:.6f}]  (lower end on the box: "
-            f"{pb['lower_bound']['winner']})"
-        )
+    lines += [] if method is None else method.summary_lines(pb)
     lines += [
         f"grid        {'x'.join(map(str, pb['grid']))} over X, seed {pb['seed']}",
         f"reach time  T = {ctrl['reach_time']:.6g} s  (every start in X_a is in X_b by T)",

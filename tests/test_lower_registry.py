@@ -18,6 +18,7 @@ from specs import small_paper_spec
 
 from certify.base.errors import ArgumentError, SpecError
 from certify.bounds.stats import ConfidenceInterval, ProbabilisticBound
+from certify.cli import summary_lines
 from certify.pipeline import certify
 from certify.statement import certificate, lower
 from certify.statement.lowerbase import LowerResult, Prepared, Shown, grid_bound
@@ -47,6 +48,7 @@ class ZeroBound:
     gate_words: str | None = None
     gate_note: str | None = None
     caveat = ""
+    where = "anywhere"
 
     def __init__(self, max_n: int = 10) -> None:
         self.max_n = max_n
@@ -94,6 +96,9 @@ class ZeroBound:
     ) -> str:
         return f"{self.guarantee(problem, result, shown)} Upper end: {sample}; {verdict}."
 
+    def summary_lines(self, pb: Any) -> list[str]:
+        return [f"lower end   {pb['lower_bound']['value']} (the zero bound)"]
+
 
 # --- the tests -------------------------------------------------------------------------------
 
@@ -136,6 +141,9 @@ def test_a_new_member_runs_end_to_end(zero: ZeroBound) -> None:
     assert "(lower end: zero)" in r.predicate["guarantee"]
     assert r.lower_bound is not None and r.lower_bound.method == "zero" and r.box is None
     assert "box_bound" not in {s.stage for s in r.stages}
+    lines = summary_lines(r.statement)
+    assert "lower end   0 (the zero bound)" in lines  # the JSON number 0.0 reads back as 0
+    assert any("for all x anywhere" in line for line in lines)
     # The schema follows the registry: the statement validates, and lower_bound is a union
     # discriminated by method.
     parsed = certificate.parse_statement(r.statement)

@@ -7,6 +7,7 @@ certificate's ``lower_bound`` section.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import Field
@@ -140,6 +141,7 @@ class KacRiceBox:
     gate_words: str | None = "the box's Kac–Rice lower end at β"
     gate_note: str | None = BOX_NOTE
     caveat = ""
+    where = "in the box X"
 
     def supports(self, n: int) -> str | None:
         if n <= BOX_MAX_DIMENSION:
@@ -264,3 +266,12 @@ class KacRiceBox:
             f"{shown(result.probabilistic.interval)}); so the interval is valid at that "
             f"data-dependent stopping time. {verdict[0].upper()}{verdict[1:]}."
         )
+
+    def summary_lines(self, pb: Mapping[str, Any]) -> list[str]:
+        from certify.bounds.stats import ConfidenceInterval, round_outward
+
+        g = round_outward(ConfidenceInterval(*pb["grid_interval"]), 6)
+        return [
+            f"grid only   [{g.lo:.6f}, {g.hi:.6f}]  (lower end on the box: "
+            f"{pb['lower_bound']['winner']})"
+        ]

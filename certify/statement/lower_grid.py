@@ -6,6 +6,7 @@ is optimistic for the box; the upper end stays valid. No section of its own in t
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from certify.statement.lowerbase import LowerResult, Prepared, Shown, grid_bound
@@ -37,6 +38,7 @@ class GridBound:
     gate_words: str | None = None
     gate_note: str | None = None
     caveat = GRID_CAVEAT
+    where = "on the grid"
 
     def supports(self, n: int) -> str | None:
         return None
@@ -96,3 +98,6 @@ class GridBound:
             "E(beta) = {|f_i(x) - mu_i(x)| <= beta_i sigma_i(x) for all grid points x and all "
             f"i}} lies in {shown(result.probabilistic.interval)}: {sample}; {verdict}."
         )
+
+    def summary_lines(self, pb: Mapping[str, Any]) -> list[str]:
+        return []

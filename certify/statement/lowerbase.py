@@ -12,7 +12,7 @@ and its words in the guarantee.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -94,6 +94,8 @@ class LowerBound(Protocol):
     gate_note: str | None
     #: What the guarantee adds after Theorem 1's sentence ("" : nothing).
     caveat: str
+    #: Where the event holds, in the words of a summary ("in the box X", "on the grid").
+    where: str
 
     def supports(self, n: int) -> str | None:
         """None if a problem with n states is supported, else why not (the spec's message)."""
@@ -148,6 +150,11 @@ class LowerBound(Protocol):
         shown: Shown,
     ) -> str:
         """The same for a sequential run: ``sample`` describes the CS, ``verdict`` the decision."""
+        ...
+
+    def summary_lines(self, pb: Mapping[str, Any]) -> list[str]:
+        """The lines a text summary of a certificate adds for this method, read from its
+        ``probabilistic_bound`` (``certify run`` / ``verify``: ``certify.cli.summary_lines``)."""
         ...
 
 

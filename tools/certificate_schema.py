@@ -1,10 +1,10 @@
 """Write (or check) the published JSON Schema of a certificate, docs/certificate.schema.json.
 
-    python tools/certificate_schema.py           # after changing certify/statement/certificate.py
+    python tools/certificate_schema.py           # after changing certify/statement/schema.py
     python tools/certificate_schema.py --check   # exit 1 if the file is not current
 
 ``tests/test_certificate.py`` fails while the file differs from what
-:func:`certify.statement.certificate.json_schema` generates.
+:func:`certify.statement.schema.json_schema` generates.
 """
 
 from __future__ import annotations

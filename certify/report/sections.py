@@ -198,24 +198,8 @@ def box_paragraph(box: BoxReading) -> Markup:
     )
 
 
-def verdict_block(
-    pred: Mapping[str, Any],
-    sig: Signature,
-    v: Verdict,
-    min_probability: float | None,
-    schema_problem: str | None = None,
-) -> Markup:
-    pb = pred["probabilistic_bound"]
-    ci = certified_interval(pred)
-    conf = confidence_of(pred)
-    T = number_at(pred, "controller.reach_time")
-    beta = numbers_at(pred, "probabilistic_bound.beta")
-    band = numbers_at(pred, "probabilistic_bound.band", len(beta))
-    box = box_reading(pred)
-    where, caveat = _domain_words(pb, box)
-    lower = lower_text(ci)
-    T_text = bound_text(T, "up")
-    claim = join(
+def _claim(T_text: str, lower: str, conf: float) -> Markup:
+    return join(
         "Every trajectory that starts in X",
         tag("sub", "a"),
         " reaches X",
@@ -226,7 +210,10 @@ def verdict_block(
         confidence_markup(conf),
         ".",
     )
-    event = join(
+
+
+def _event(where: str, ci: Any) -> Markup:
+    return join(
         "That probability is the probability of the error band |f",
         tag("sub", "i"),
         "(x) − μ",
@@ -239,33 +226,48 @@ def verdict_block(
         tag("strong", interval_text(ci), class_="prob", id="interval"),
         ".",
     )
+
+
+def _outcome(v: Verdict, lower: str) -> Markup:
+    """The verdict against the threshold, or that none was given."""
     if v.status == "certified":
-        outcome = join(
+        return join(
             tag("strong", "No threshold was given"),
             ": the bound is stated, not judged. ",
             "Pass ",
             code("--min-probability P"),
             " to judge it.",
         )
-    else:
-        rel = {"pass": "≥", "fail": "<"}.get(v.status, "vs")
-        thr = "" if v.threshold is None else f"{v.threshold:g}"
-        words = {
-            "pass": "meets",
-            "fail": "does not meet",
-            "undecided": "could not yet be decided against",
-        }[v.status]
-        outcome = join(
-            _mark(v.status == "pass")
-            if v.status != "undecided"
-            else tag("span", "? ", class_="sym", aria_hidden="true"),
-            tag("strong", v.label),
-            f": the certified lower bound {lower} {words} the required probability ",
-            tag("strong", thr or "—"),
-            f" ({lower} {rel} {thr})" if thr and v.status != "undecided" else "",
-            f"; {v.source}." if v.source else ".",
-        )
-    cards = [
+    rel = {"pass": "≥", "fail": "<"}.get(v.status, "vs")
+    thr = "" if v.threshold is None else f"{v.threshold:g}"
+    words = {
+        "pass": "meets",
+        "fail": "does not meet",
+        "undecided": "could not yet be decided against",
+    }[v.status]
+    return join(
+        _mark(v.status == "pass")
+        if v.status != "undecided"
+        else tag("span", "? ", class_="sym", aria_hidden="true"),
+        tag("strong", v.label),
+        f": the certified lower bound {lower} {words} the required probability ",
+        tag("strong", thr or "—"),
+        f" ({lower} {rel} {thr})" if thr and v.status != "undecided" else "",
+        f"; {v.source}." if v.source else ".",
+    )
+
+
+Card = tuple[str, Any, Any]
+
+
+def _verdict_cards(
+    pred: Mapping[str, Any], v: Verdict, ci: Any, conf: float, T_text: str, box: Any
+) -> list[Card]:
+    """The key numbers of the verdict: (label, value, note) per card."""
+    pb = pred["probabilistic_bound"]
+    beta = numbers_at(pred, "probabilistic_bound.beta")
+    band = numbers_at(pred, "probabilistic_bound.band", len(beta))
+    cards: list[Card] = [
         (
             "Probability",
             tag("span", interval_text(ci), class_="big"),
@@ -297,7 +299,11 @@ def verdict_block(
         cards.append(("Domain", str(pb["domain"]), "grid points only"))
     if "decision" in pb:
         cards.append(("Sequential decision", str(pb["decision"]), "recorded by the sampler"))
-    grid = tag(
+    return cards
+
+
+def _cards(cards: list[Card]) -> Markup:
+    return tag(
         "dl",
         [
             tag(
@@ -311,6 +317,29 @@ def verdict_block(
         ],
         class_="cards",
     )
+
+
+_VERDICT_TITLES = {
+    "pass": "The certified bound meets the threshold",
+    "fail": "The certified bound is below the threshold",
+    "undecided": "The sequential test stopped undecided",
+    "certified": "What this certificate guarantees",
+}
+
+
+def verdict_block(
+    pred: Mapping[str, Any],
+    sig: Signature,
+    v: Verdict,
+    min_probability: float | None,
+    schema_problem: str | None = None,
+) -> Markup:
+    ci = certified_interval(pred)
+    conf = confidence_of(pred)
+    T_text = bound_text(number_at(pred, "controller.reach_time"), "up")
+    box = box_reading(pred)
+    where, caveat = _domain_words(pred["probabilistic_bound"], box)
+    lower = lower_text(ci)
     return tag(
         "section",
         tag(
@@ -318,20 +347,15 @@ def verdict_block(
             None if sig.verified else tag("span", "NOT VERIFIED", class_="badge badge-fail"),
             tag("span", v.label, class_=f"badge badge-{v.status}"),
             " ",
-            {
-                "pass": "The certified bound meets the threshold",
-                "fail": "The certified bound is below the threshold",
-                "undecided": "The sequential test stopped undecided",
-                "certified": "What this certificate guarantees",
-            }[v.status],
+            _VERDICT_TITLES[v.status],
             id="verdict-title",
         ),
         _signature_block(sig),
-        tag("p", claim, class_="claim", id="claim"),
-        tag("p", event, class_="event"),
+        tag("p", _claim(T_text, lower, conf), class_="claim", id="claim"),
+        tag("p", _event(where, ci), class_="event"),
         box_paragraph(box) if box is not None else None,
-        tag("p", outcome, class_=f"outcome outcome-{v.status}", id="outcome"),
-        grid,
+        tag("p", _outcome(v, lower), class_=f"outcome outcome-{v.status}", id="outcome"),
+        _cards(_verdict_cards(pred, v, ci, conf, T_text, box)),
         tag("p", caveat, class_="caveat"),
         tag("p", _mark(False), schema_problem, class_="caveat schema-bad")
         if schema_problem

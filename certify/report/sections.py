@@ -574,13 +574,13 @@ def box_bound_part(pred: Mapping[str, Any], box: BoxReading) -> Markup:
     )
 
 
-def bounds_section(pred: Mapping[str, Any]) -> Markup:
+def _probabilistic_part(pred: Mapping[str, Any], box: Any) -> Markup:
+    """Proposition 1 per output: β, band, successes, intervals and the scenario β."""
     pb = pred["probabilistic_bound"]
     per = list_of(pb, "per_dimension")
     beta = numbers_at(pred, "probabilistic_bound.beta")
     band = numbers_at(pred, "probabilistic_bound.band", len(beta))
     scen = list_of(pb, "scenario_beta")
-    box = box_reading(pred)
     rows = []
     for i, b in enumerate(beta):
         d = per[i] if i < len(per) and isinstance(per[i], Mapping) else {}
@@ -596,7 +596,7 @@ def bounds_section(pred: Mapping[str, Any]) -> Markup:
             )
         )
     slb = pb.get("scenario_lower_bound")
-    prob = join(
+    return join(
         tag("h3", "Probabilistic bound (Proposition 1, Monte-Carlo)"),
         tag(
             "p",
@@ -634,6 +634,10 @@ def bounds_section(pred: Mapping[str, Any]) -> Markup:
         if is_number(slb)
         else None,
     )
+
+
+def _deterministic_body(pred: Mapping[str, Any]) -> Markup:
+    """Lemmas 4–5: β̃ per output, or why it does not exist."""
     det = section_of(pred, "deterministic_bound")
     if "beta_tilde_sigma_bar" in det:
         keys = ("lipschitz", "rkhs_norm_bound", "beta_tilde", "beta_tilde_sigma_bar")
@@ -646,7 +650,7 @@ def bounds_section(pred: Mapping[str, Any]) -> Markup:
             )
             for i in range(len(cols[3]))
         ]
-        det_body = join(
+        return join(
             tag(
                 "p",
                 f"Lipschitz constants: {g6(det.get('lipschitz_source'))}. ",
@@ -654,19 +658,17 @@ def bounds_section(pred: Mapping[str, Any]) -> Markup:
             ),
             _table(["output", "Lᵢ", "Bᵢ ≥ ‖fᵢ‖ₖ", "β̃ᵢ", "β̃ᵢσ̄ᵢ (rounded up)"], drows),
         )
-    elif "error" in det:
-        det_body = tag(
-            "p",
-            tag("strong", "Not available: "),
-            str(det["error"]),
-            class_="unavailable",
-        )
-    else:
-        det_body = tag("p", "The certificate has no deterministic bound.")
+    if "error" in det:
+        return tag("p", tag("strong", "Not available: "), str(det["error"]), class_="unavailable")
+    return tag("p", "The certificate has no deterministic bound.")
+
+
+def bounds_section(pred: Mapping[str, Any]) -> Markup:
+    box = box_reading(pred)
     return _section(
         "bounds",
         "Error bounds",
-        prob,
+        _probabilistic_part(pred, box),
         box_bound_part(pred, box) if box is not None else None,
         tag("h3", "Deterministic bound (Lemmas 4–5, RKHS)"),
         tag(
@@ -685,7 +687,7 @@ def bounds_section(pred: Mapping[str, Any]) -> Markup:
             tag("sub", "i"),
             ".",
         ),
-        det_body,
+        _deterministic_body(pred),
     )
 
 
@@ -824,13 +826,9 @@ def _box_curve_note(pred: Mapping[str, Any], curve: Any) -> Markup | None:
     )
 
 
-def montecarlo_section(
-    pred: Mapping[str, Any], figs: Sequence[Any], resample: Any, box_curve: Any = None
-) -> Markup:
-    pb = pred["probabilistic_bound"]
-    sampler = section_of(pb, "sampler")
+def _factor_rows(sampler: Mapping[str, Any]) -> list[tuple[str, ...]]:
     factors = list_of(sampler, "factors")
-    frows = [
+    return [
         (
             f"output {k + 1}",
             g6(f.get("points")),
@@ -843,6 +841,38 @@ def montecarlo_section(
         for k, f in enumerate(factors)
         if isinstance(f, Mapping)
     ]
+
+
+def _resample_note(resample: Any) -> Markup | None:
+    """What re-sampling for the report found, against the certificate."""
+    if resample is None:
+        return None
+    same = resample.successes == resample.certified_successes
+    if resample.repeats_certified_run:
+        return tag(
+            "p",
+            _mark(same),
+            f"Re-sampled for this report with the certificate's grid and seed: "
+            f"{resample.successes} of {resample.realizations} realizations succeed; the "
+            f"certificate says {resample.certified_successes}."
+            + ("" if same else " (float32 rounding on another machine can move a few.)"),
+            class_="muted",
+        )
+    return tag(
+        "p",
+        f"The curve re-samples the first {resample.realizations} of the certificate's "
+        f"{resample.certified_realizations} realizations (same seed and streams); "
+        f"{resample.successes} of them succeed. Only the certificate's interval is certified.",
+        class_="muted",
+    )
+
+
+def montecarlo_section(
+    pred: Mapping[str, Any], figs: Sequence[Any], resample: Any, box_curve: Any = None
+) -> Markup:
+    pb = pred["probabilistic_bound"]
+    sampler = section_of(pb, "sampler")
+    frows = _factor_rows(sampler)
     realizations, successes = pb.get("realizations"), pb.get("successes")
     extra = []
     if "grid_interval" in pb:
@@ -851,28 +881,6 @@ def montecarlo_section(
         extra.append(("domain", g6(pb["domain"])))
     if "decision" in pb:
         extra.append(("sequential decision", g6(pb["decision"])))
-    re_note = None
-    if resample is not None:
-        same = resample.successes == resample.certified_successes
-        if resample.repeats_certified_run:
-            re_note = tag(
-                "p",
-                _mark(same),
-                f"Re-sampled for this report with the certificate's grid and seed: "
-                f"{resample.successes} of {resample.realizations} realizations succeed; the "
-                f"certificate says {resample.certified_successes}."
-                + ("" if same else " (float32 rounding on another machine can move a few.)"),
-                class_="muted",
-            )
-        else:
-            re_note = tag(
-                "p",
-                f"The curve re-samples the first {resample.realizations} of the certificate's "
-                f"{resample.certified_realizations} realizations (same seed and streams); "
-                f"{resample.successes} of them succeed. Only the certificate's interval is "
-                "certified.",
-                class_="muted",
-            )
     method = pb.get("method")
     # other method statements (e.g. of a box-valid lower end, of a sequential test), by name
     others = [
@@ -921,7 +929,7 @@ def montecarlo_section(
         tag("p", str(method), class_="method") if method else tag("p", "Not recorded."),
         others,
         _figures(figs),
-        re_note,
+        _resample_note(resample),
         _box_curve_note(pred, box_curve) if figs else None,
     )
 

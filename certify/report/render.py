@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from certify.base.errors import CertifyError
+from certify.report.blocks import code
+from certify.report.bound_sections import bounds_section, montecarlo_section
 from certify.report.fields import (
     ReportError,
     Signature,
@@ -41,13 +43,10 @@ from certify.report.fields import (
 )
 from certify.report.html import Markup, tag
 from certify.report.sections import (
-    bounds_section,
-    code,
     controller_section,
     data_section,
     guarantee_quote,
     model_section,
-    montecarlo_section,
     provenance_section,
     sets_section,
     validation_section,
@@ -118,6 +117,75 @@ def schema_problem(statement: Mapping[str, Any]) -> str | None:
     return None
 
 
+def _figures_for(
+    pred: Mapping[str, Any], figures: bool | FigureMaker, box_curve: bool
+) -> tuple[Any, str | None]:
+    """The figures drawn from the predicate (None if not), and a note on why there are none."""
+    if not figures:
+        return None, "Figures were not requested for this report."
+    from certify.report.figures import report_figures
+
+    maker: FigureMaker = (
+        functools.partial(report_figures, box_curve=box_curve) if figures is True else figures
+    )
+    try:
+        return maker(pred), None
+    except (CertifyError, ValueError, KeyError, TypeError) as e:
+        return None, f"The figures could not be regenerated from this certificate: {e}"
+
+
+def _head(title: str) -> Markup:
+    return tag(
+        "head",
+        tag("meta", charset="utf-8"),
+        tag("meta", http_equiv="Content-Security-Policy", content=CSP),
+        tag("meta", name="viewport", content="width=device-width, initial-scale=1"),
+        tag("meta", name="referrer", content="no-referrer"),
+        tag("meta", name="color-scheme", content="light"),
+        tag("title", title),
+        tag("style", Markup(_style())),
+    )
+
+
+def _header(statement: Mapping[str, Any], pred: Mapping[str, Any]) -> Markup:
+    return tag(
+        "header",
+        tag("p", "funnel-certify · reachability certificate", class_="kicker"),
+        tag("h1", "Reachability certificate"),
+        tag(
+            "p",
+            f"Created {g6(pred.get('created'))} · dataset ",
+            code(f"sha256:{dataset_digest(statement)[:16]}…"),
+            " · spec ",
+            code(f"{g6(pred.get('spec_digest'))[:16]}…"),
+            class_="muted",
+        ),
+    )
+
+
+_NAV = (
+    ("sets", "Sets"),
+    ("model", "Model"),
+    ("bounds", "Bounds"),
+    ("controller", "Controller"),
+    ("validation", "Validation"),
+    ("montecarlo", "Monte-Carlo"),
+    ("data", "Data"),
+    ("provenance", "Provenance"),
+)
+
+
+def _nav() -> Markup:
+    items = [tag("li", tag("a", label, href=f"#{ident}")) for ident, label in _NAV]
+    return tag("nav", tag("ul", items), aria_label="Sections")
+
+
+_FOOTER = (
+    " from the certificate alone: the figures are recomputed from its model section. "
+    "This page loads nothing and runs no script."
+)
+
+
 def render_report(
     statement: Mapping[str, Any],
     signature: Signature,
@@ -139,76 +207,18 @@ def render_report(
     _require(pred)
     v = verdict(pred, min_probability)
     problem = schema_problem(statement)
-
-    made = None
-    figure_note = None
-    if figures:
-        from certify.report.figures import report_figures
-
-        maker: FigureMaker = (
-            functools.partial(report_figures, box_curve=box_curve) if figures is True else figures
-        )
-        try:
-            made = maker(pred)
-        except (CertifyError, ValueError, KeyError, TypeError) as e:
-            figure_note = f"The figures could not be regenerated from this certificate: {e}"
-    else:
-        figure_note = "Figures were not requested for this report."
+    made, figure_note = _figures_for(pred, figures, box_curve)
     by_key: dict[str, list[Any]] = {}
     for f in made.figures if made else ():
         by_key.setdefault(f.key, []).append(f)
 
-    ci = certified_interval(pred)
     unverified = "" if signature.verified else "NOT VERIFIED · "
-    title = f"{unverified}{v.label}: P ∈ {interval_text(ci)} — reachability certificate"
-    created = g6(pred.get("created"))
-    head = tag(
-        "head",
-        tag("meta", charset="utf-8"),
-        tag("meta", http_equiv="Content-Security-Policy", content=CSP),
-        tag("meta", name="viewport", content="width=device-width, initial-scale=1"),
-        tag("meta", name="referrer", content="no-referrer"),
-        tag("meta", name="color-scheme", content="light"),
-        tag("title", title),
-        tag("style", Markup(_style())),
-    )
-    header = tag(
-        "header",
-        tag("p", "funnel-certify · reachability certificate", class_="kicker"),
-        tag("h1", "Reachability certificate"),
-        tag(
-            "p",
-            f"Created {created} · dataset ",
-            code(f"sha256:{dataset_digest(statement)[:16]}…"),
-            " · spec ",
-            code(f"{g6(pred.get('spec_digest'))[:16]}…"),
-            class_="muted",
-        ),
-    )
-    nav = tag(
-        "nav",
-        tag(
-            "ul",
-            [
-                tag("li", tag("a", label, href=f"#{ident}"))
-                for ident, label in (
-                    ("sets", "Sets"),
-                    ("model", "Model"),
-                    ("bounds", "Bounds"),
-                    ("controller", "Controller"),
-                    ("validation", "Validation"),
-                    ("montecarlo", "Monte-Carlo"),
-                    ("data", "Data"),
-                    ("provenance", "Provenance"),
-                )
-            ],
-        ),
-        aria_label="Sections",
-    )
+    interval = interval_text(certified_interval(pred))
+    title = f"{unverified}{v.label}: P ∈ {interval} — reachability certificate"
     main = tag(
         "main",
         verdict_block(pred, signature, v, min_probability, problem),
-        nav,
+        _nav(),
         tag("p", figure_note, class_="unavailable") if figure_note else None,
         sets_section(pred),
         model_section(pred, by_key.get("model", [])),
@@ -225,15 +235,9 @@ def render_report(
         provenance_section(statement, pred, signature, problem),
         guarantee_quote(pred),
     )
-    footer = tag(
-        "footer",
-        "Made by ",
-        code("certify report"),
-        " from the certificate alone: the figures are recomputed from its model section. "
-        "This page loads nothing and runs no script.",
-    )
-    body = tag("body", header, main, footer)
-    return "<!DOCTYPE html>\n" + tag("html", head, body, lang="en") + "\n"
+    footer = tag("footer", "Made by ", code("certify report"), _FOOTER)
+    body = tag("body", _header(statement, pred), main, footer)
+    return "<!DOCTYPE html>\n" + tag("html", _head(title), body, lang="en") + "\n"
 
 
 # --------------------------------------------------------------------------------------------

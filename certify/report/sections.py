@@ -6,10 +6,20 @@ but the statement and the figures drawn from it.
 
 from __future__ import annotations
 
-import base64
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from certify.report.blocks import (
+    XA,
+    XB,
+    code,
+    facts_block,
+    figures_block,
+    section_block,
+    status_mark,
+    table_block,
+)
+from certify.report.bound_sections import box_paragraph
 from certify.report.fields import (
     BoxReading,
     ReportError,
@@ -23,7 +33,6 @@ from certify.report.fields import (
     confidence_markup,
     confidence_of,
     dataset_digest,
-    domain_of,
     g6,
     interval_g,
     interval_text,
@@ -32,7 +41,6 @@ from certify.report.fields import (
     lower_text,
     number_at,
     numbers_at,
-    probability_down,
     section_of,
     value_at,
 )
@@ -42,78 +50,15 @@ from certify.report.html import Markup, join, tag
 # Building blocks
 
 
-def _table(
-    head: Sequence[object],
-    rows: Sequence[Sequence[object]],
-    *,
-    caption: str | None = None,
-    numeric_from: int = 1,
-) -> Markup:
-    """A table with a header row; the first column are row headers (th scope=row)."""
-    thead = tag("thead", tag("tr", [tag("th", h, scope="col") for h in head]))
-    body = []
-    for row in rows:
-        cells = [tag("th", row[0], scope="row")]
-        cells += [
-            tag("td", c, class_="num" if k + 1 >= numeric_from else None)
-            for k, c in enumerate(row[1:])
-        ]
-        body.append(tag("tr", cells))
-    return tag(
-        "div",
-        tag("table", tag("caption", caption) if caption else None, thead, tag("tbody", body)),
-        class_="scroll",
-    )
-
-
-def _facts(items: Sequence[tuple[object, object]]) -> Markup:
-    """A definition list of (term, value) pairs, values None left out."""
-    parts = [join(tag("dt", k), tag("dd", v)) for k, v in items if v is not None and v != ""]
-    return tag("dl", parts, class_="facts")
-
-
-def _section(ident: str, title: str, *body: object) -> Markup:
-    return tag("section", tag("h2", title), *body, id=ident)
-
-
-def code(text: object) -> Markup:
-    return tag("code", text)
-
-
-def _figure(fig: Any) -> Markup:
-    """An inline SVG image; its alt text carries the figure's key numbers."""
-    src = "data:image/svg+xml;base64," + base64.b64encode(fig.svg).decode("ascii")
-    return tag(
-        "figure",
-        tag("img", src=src, alt=fig.alt),
-        tag("figcaption", fig.title),
-        class_=f"fig fig-{fig.key}",
-    )
-
-
-def _figures(figs: Sequence[Any]) -> Markup | None:
-    return tag("div", [_figure(f) for f in figs], class_="figs") if figs else None
-
-
-def _mark(ok: bool) -> Markup:
-    """A symbol and a word: the status is never told by colour alone."""
-    return tag("span", "✔ " if ok else "✘ ", class_="sym", aria_hidden="true")
-
-
 # --------------------------------------------------------------------------------------------
 # Sections
-
-
-#: X_a and X_b as the paper writes them.
-XA = join("X", tag("sub", "a"))
-XB = join("X", tag("sub", "b"))
 
 
 def _signature_block(sig: Signature) -> Markup:
     if sig.verified:
         return tag(
             "p",
-            _mark(True),
+            status_mark(True),
             tag("strong", "Signature verified"),
             " against key id ",
             code(sig.keyid),
@@ -124,7 +69,7 @@ def _signature_block(sig: Signature) -> Markup:
         )
     return tag(
         "p",
-        _mark(False),
+        status_mark(False),
         tag("strong", "Signature NOT verified"),
         ": no verification key was given, so nothing on this page is authenticated",
         join(" (the envelope names key id ", code(sig.claimed_keyid), ", unchecked)")
@@ -157,44 +102,6 @@ def _domain_words(pb: Mapping[str, Any], box: BoxReading | None) -> tuple[str, M
         f"for every x on the {grid} grid over X",
         "A maximum over grid points cannot exceed the maximum over the continuous box, so the "
         "lower end is optimistic for the box X; the upper end stays valid.",
-    )
-
-
-def _allowance_words(box: BoxReading) -> str:
-    a = box.discretization_allowance
-    if a >= 0:
-        return (
-            f"discretization allowance grid_interval[0] − interval[0] = {a:.3g}: what the "
-            "statement on the whole box gives up against the grid points alone"
-        )
-    return (
-        f"grid_interval[0] − interval[0] = {a:.3g}: here the box lower end is above the grid's "
-        "own lower end, because the Kac–Rice bound is deterministic and spends none of the "
-        "confidence budget, while the grid's Clopper–Pearson end carries the sampling error"
-    )
-
-
-def box_paragraph(box: BoxReading) -> Markup:
-    """How the certified interval of a "box" certificate is made, in words."""
-    return tag(
-        "p",
-        "The lower end ",
-        tag("strong", lower_text(box.interval)),
-        f" is the {box.winner.replace('_', '–').title()} bound on the box "
-        f"(lower_bound.winner = {box.winner})",
-        " — deterministic given the model, it uses none of the confidence budget"
-        if box.winner == "kac_rice"
-        else None,
-        "; the upper end is the grid Monte-Carlo's Clopper–Pearson end, valid for the box "
-        "because the box event is contained in the grid event. Grid-only interval ",
-        tag("strong", interval_text(box.grid_interval), id="grid-interval"),
-        f" ({_allowance_words(box)}).",
-        " The box value exceeded the grid's upper end and was lowered to it (lowering a lower "
-        "bound keeps it valid)."
-        if box.lowered_to_grid_upper_end
-        else None,
-        class_="event box",
-        id="box-statement",
     )
 
 
@@ -246,7 +153,7 @@ def _outcome(v: Verdict, lower: str) -> Markup:
         "undecided": "could not yet be decided against",
     }[v.status]
     return join(
-        _mark(v.status == "pass")
+        status_mark(v.status == "pass")
         if v.status != "undecided"
         else tag("span", "? ", class_="sym", aria_hidden="true"),
         tag("strong", v.label),
@@ -357,7 +264,7 @@ def verdict_block(
         tag("p", _outcome(v, lower), class_=f"outcome outcome-{v.status}", id="outcome"),
         _cards(_verdict_cards(pred, v, ci, conf, T_text, box)),
         tag("p", caveat, class_="caveat"),
-        tag("p", _mark(False), schema_problem, class_="caveat schema-bad")
+        tag("p", status_mark(False), schema_problem, class_="caveat schema-bad")
         if schema_problem
         else None,
         id="verdict",
@@ -382,7 +289,7 @@ def sets_section(pred: Mapping[str, Any]) -> Markup:
         )
         for i in range(n)
     ]
-    return _section(
+    return section_block(
         "sets",
         "Sets",
         tag(
@@ -393,7 +300,7 @@ def sets_section(pred: Mapping[str, Any]) -> Markup:
             tag("sub", "b"),
             ", both inside the state box X where the model's error band is known.",
         ),
-        _table(
+        table_block(
             [
                 "dimension",
                 "X (state)",
@@ -436,7 +343,7 @@ def model_section(pred: Mapping[str, Any], figs: Sequence[Any]) -> Markup:
                 g6(d.get("log_marginal_likelihood")),
             )
         )
-    facts = _facts(
+    facts = facts_block(
         [
             ("kernel", g6(gp.get("kernel"))),
             ("hyperparameters", g6(gp.get("hyperparameters_source"))),
@@ -444,7 +351,7 @@ def model_section(pred: Mapping[str, Any], figs: Sequence[Any]) -> Markup:
             ("data points", g6(gp.get("data_points"))),
         ]
     )
-    return _section(
+    return section_block(
         "model",
         "Learned model",
         tag(
@@ -460,7 +367,7 @@ def model_section(pred: Mapping[str, Any], figs: Sequence[Any]) -> Markup:
             " over the continuous box X (rounded up).",
         ),
         facts,
-        _table(
+        table_block(
             [
                 "output",
                 "σ̄ᵢ",
@@ -474,220 +381,7 @@ def model_section(pred: Mapping[str, Any], figs: Sequence[Any]) -> Markup:
         )
         if rows
         else tag("p", "The certificate records no GP dimensions."),
-        _figures(figs),
-    )
-
-
-def _interval_or_dash(iv: Any) -> str:
-    ok = isinstance(iv, list) and len(iv) == 2 and all(is_number(x) for x in iv)
-    return interval_text(iv) if ok else "—"
-
-
-def box_bound_part(pred: Mapping[str, Any], box: BoxReading) -> Markup:
-    """The box lower end (docs/box_bound.md): the bound that won, and Kac–Rice per output."""
-    rows = [
-        (
-            f"output {k.output + 1}",
-            f"{k.beta:.6g}",
-            bound_text(k.expected_maxima, "up"),
-            bound_text(k.quadrature_allowance, "up"),
-            bound_text(k.sup_abs_exceedance, "up"),
-            k.precision,
-            "—" if k.smallest_cell is None else f"{k.smallest_cell:.3g}",
-        )
-        for k in box.kac_rice
-    ]
-    rigour = (
-        "not recorded (a certificate from before the rigour field)"
-        if box.rigour is None
-        else ", ".join(f"{part}: {v}" for part, v in box.rigour.items())
-    )
-    candidates = ", ".join(
-        f"{name} {probability_down(v)}" for name, v in sorted(box.candidates.items())
-    )
-    return join(
-        tag("h3", "Box lower end (Kac–Rice, valid on the continuous box)", id="box-bound"),
-        tag(
-            "p",
-            "P(sup",
-            tag("sub", "X"),
-            " |g",
-            tag("sub", "i"),
-            "| > β",
-            tag("sub", "i"),
-            ") ≤ min(1, 2B",
-            tag("sub", "i"),
-            "(β",
-            tag("sub", "i"),
-            ")), with B",
-            tag("sub", "i"),
-            "(β",
-            tag("sub", "i"),
-            ") an upper bound of the expected number of local maxima of the normalized error g",
-            tag("sub", "i"),
-            " = (f",
-            tag("sub", "i"),
-            " − μ",
-            tag("sub", "i"),
-            ")/σ",
-            tag("sub", "i"),
-            " above β",
-            tag("sub", "i"),
-            " on the faces of X; the lower end is Π",
-            tag("sub", "i"),
-            " max(0, 1 − 2B",
-            tag("sub", "i"),
-            "). B",
-            tag("sub", "i"),
-            " includes the quadrature allowance: the x-integral is Gauss–Legendre on a mesh "
-            "graded around every data point down to the width of its σ-dip, and the allowance "
-            "is the sum over cells of the difference between a cell's rule and its children's "
-            "(an a-posteriori estimate, not a proof: docs/box_bound.md §5; see rigour).",
-        ),
-        _facts(
-            [
-                ("lower end won by", code(box.winner)),
-                ("rigour", rigour),
-                ("candidates", candidates),
-                ("certified interval", interval_text(box.interval)),
-                ("grid-only interval", interval_text(box.grid_interval)),
-                ("grid lo − box lo", f"{box.discretization_allowance:.6g}"),
-                (
-                    "lowered to the grid's upper end",
-                    "yes" if box.lowered_to_grid_upper_end else "no",
-                ),
-            ]
-        ),
-        _table(
-            [
-                "output",
-                "βᵢ",
-                "Bᵢ(βᵢ), maxima above βᵢ",
-                "of which quadrature allowance",
-                "P(supₓ |gᵢ| > βᵢ) ≤",
-                "precision",
-                "smallest cell half-width",
-            ],
-            rows,
-            caption="Kac–Rice per output (upper bounds, rounded up)",
-        ),
-    )
-
-
-def _probabilistic_part(pred: Mapping[str, Any], box: Any) -> Markup:
-    """Proposition 1 per output: β, band, successes, intervals and the scenario β."""
-    pb = pred["probabilistic_bound"]
-    per = list_of(pb, "per_dimension")
-    beta = numbers_at(pred, "probabilistic_bound.beta")
-    band = numbers_at(pred, "probabilistic_bound.band", len(beta))
-    scen = list_of(pb, "scenario_beta")
-    rows = []
-    for i, b in enumerate(beta):
-        d = per[i] if i < len(per) and isinstance(per[i], Mapping) else {}
-        rows.append(
-            (
-                f"output {i + 1}",
-                f"{b:.6g}",
-                f"{band[i]:.6g}",
-                g6(d.get("successes")),
-                _interval_or_dash(d.get("interval")),
-                *([_interval_or_dash(d.get("grid_interval"))] if box is not None else []),
-                g6(scen[i]) if i < len(scen) else "—",
-            )
-        )
-    slb = pb.get("scenario_lower_bound")
-    return join(
-        tag("h3", "Probabilistic bound (Proposition 1, Monte-Carlo)"),
-        tag(
-            "p",
-            "Per output, the event |f",
-            tag("sub", "i"),
-            " − μ",
-            tag("sub", "i"),
-            "| ≤ β",
-            tag("sub", "i"),
-            "σ",
-            tag("sub", "i"),
-            " alone; the certificate's interval is for all outputs jointly. The scenario β is "
-            "the largest max|g",
-            tag("sub", "i"),
-            "| over the realizations.",
-        ),
-        _table(
-            [
-                "output",
-                "βᵢ",
-                "band βᵢσ̄ᵢ",
-                "successes",
-                "interval (this output, box)" if box is not None else "interval (this output)",
-                *(["grid-only interval"] if box is not None else []),
-                "scenario βᵢ",
-            ],
-            rows,
-        ),
-        tag(
-            "p",
-            "With the scenario β, the probability is at least ",
-            tag("strong", bound_text(float(slb), "down")),
-            f" at the same confidence (Campi–Garatti, {len(beta)} support constraints).",
-        )
-        if is_number(slb)
-        else None,
-    )
-
-
-def _deterministic_body(pred: Mapping[str, Any]) -> Markup:
-    """Lemmas 4–5: β̃ per output, or why it does not exist."""
-    det = section_of(pred, "deterministic_bound")
-    if "beta_tilde_sigma_bar" in det:
-        keys = ("lipschitz", "rkhs_norm_bound", "beta_tilde", "beta_tilde_sigma_bar")
-        cols = [list_of(det, k) for k in keys]
-        drows = [
-            (
-                f"output {i + 1}",
-                *[g6(c[i]) if i < len(c) else "—" for c in cols[:3]],
-                bound_text(float(cols[3][i]), "up") if is_number(cols[3][i]) else g6(cols[3][i]),
-            )
-            for i in range(len(cols[3]))
-        ]
-        return join(
-            tag(
-                "p",
-                f"Lipschitz constants: {g6(det.get('lipschitz_source'))}. ",
-                g6(det.get("lipschitz_method")) if det.get("lipschitz_method") else None,
-            ),
-            _table(["output", "Lᵢ", "Bᵢ ≥ ‖fᵢ‖ₖ", "β̃ᵢ", "β̃ᵢσ̄ᵢ (rounded up)"], drows),
-        )
-    if "error" in det:
-        return tag("p", tag("strong", "Not available: "), str(det["error"]), class_="unavailable")
-    return tag("p", "The certificate has no deterministic bound.")
-
-
-def bounds_section(pred: Mapping[str, Any]) -> Markup:
-    box = box_reading(pred)
-    return _section(
-        "bounds",
-        "Error bounds",
-        _probabilistic_part(pred, box),
-        box_bound_part(pred, box) if box is not None else None,
-        tag("h3", "Deterministic bound (Lemmas 4–5, RKHS)"),
-        tag(
-            "p",
-            "|f",
-            tag("sub", "i"),
-            "(x) − μ",
-            tag("sub", "i"),
-            "(x)| ≤ β̃",
-            tag("sub", "i"),
-            "σ",
-            tag("sub", "i"),
-            "(x) for every x, if f",
-            tag("sub", "i"),
-            " satisfies the Lipschitz-like condition with constant L",
-            tag("sub", "i"),
-            ".",
-        ),
-        _deterministic_body(pred),
+        figures_block(figs),
     )
 
 
@@ -714,7 +408,7 @@ def controller_section(pred: Mapping[str, Any], figs: Sequence[Any]) -> Markup:
         return g6(v[i])
 
     rows = [(f"x{i + 1}", *[cell(label, v, i) for label, v in cols]) for i in range(n)]
-    return _section(
+    return section_block(
         "controller",
         "Funnel controller (Theorem 1)",
         tag(
@@ -723,7 +417,7 @@ def controller_section(pred: Mapping[str, Any], figs: Sequence[Any]) -> Markup:
             tag("sup", "−εᵢt"),
             " + ρᵢ∞; φᵢ is the boundary layer of the smoothed sign (0: the paper's sign).",
         ),
-        _facts(
+        facts_block(
             [
                 ("control law", code(g6(c.get("law"))) if c.get("law") else None),
                 ("ε̄ = maxᵢ εᵢ", g6(c.get("decay_max"))),
@@ -736,15 +430,15 @@ def controller_section(pred: Mapping[str, Any], figs: Sequence[Any]) -> Markup:
                 ),
             ]
         ),
-        _table(["dimension", *[label for label, _ in cols]], rows),
-        _figures(figs),
+        table_block(["dimension", *[label for label, _ in cols]], rows),
+        figures_block(figs),
     )
 
 
 def validation_section(pred: Mapping[str, Any], resim: Any | None) -> Markup:
     v = section_of(pred, "validation")
     if not v:
-        return _section("validation", "Closed-loop validation", tag("p", "Not recorded."))
+        return section_block("validation", "Closed-loop validation", tag("p", "Not recorded."))
     plants = section_of(v, "plants")
     fields = ("trajectories", "reached", "reached_by_reach_time", "funnel_violations",
               "max_abs_u", "max_reach_time")  # fmt: skip
@@ -763,7 +457,7 @@ def validation_section(pred: Mapping[str, Any], resim: Any | None) -> Markup:
             f"({len(resim.trajectories)} trajectories); the table is the certificate's.",
             class_="muted",
         )
-    return _section(
+    return section_block(
         "validation",
         "Closed-loop validation",
         tag(
@@ -776,14 +470,14 @@ def validation_section(pred: Mapping[str, Any], resim: Any | None) -> Markup:
         ),
         tag(
             "p",
-            _mark(bool(ok)),
+            status_mark(bool(ok)),
             tag("strong", "all checks passed" if ok else "some checks failed"),
             f" (integrator: {g6(v.get('integrator'))})." if v.get("integrator") else ".",
             class_="ok" if ok else "bad",
         )
         if isinstance(ok, bool)
         else None,
-        _table(
+        table_block(
             [
                 "plant",
                 "trajectories",
@@ -796,141 +490,6 @@ def validation_section(pred: Mapping[str, Any], resim: Any | None) -> Markup:
             rows,
         ),
         note,
-    )
-
-
-def _box_curve_note(pred: Mapping[str, Any], curve: Any) -> Markup | None:
-    """Whether Fig. 4's box lower end was recomputed from the model section, and its check."""
-    if domain_of(pred) != "box":
-        return None
-    if curve is None:
-        return tag(
-            "p",
-            "Fig. 4 marks the certificate's box lower end at the certified β; ",
-            code("certify report --box-curve"),
-            " recomputes the Kac–Rice bound from the model section and draws it over β "
-            "(about as long as the certification's box bound took).",
-            class_="muted",
-        )
-    same = bool(curve.repeats_certified_value)
-    return tag(
-        "p",
-        _mark(same),
-        f"The Kac–Rice box lower end was recomputed for this report from the model section "
-        f"(the certificate's t-grid start and cells, {curve.seconds:.1f} s): "
-        f"{curve.recomputed:.9f} at the certified β; the certificate says "
-        + (f"{curve.certified:.9f}." if curve.certified is not None else "nothing.")
-        + ("" if same else " They differ: this page's curve is not the certified bound."),
-        class_="muted",
-        id="box-curve-check",
-    )
-
-
-def _factor_rows(sampler: Mapping[str, Any]) -> list[tuple[str, ...]]:
-    factors = list_of(sampler, "factors")
-    return [
-        (
-            f"output {k + 1}",
-            g6(f.get("points")),
-            g6(f.get("rank")),
-            g6(f.get("precision")),
-            g6(f.get("dtype")),
-            g6(f.get("max_residual_variance")),
-            g6(f.get("tolerance_reached")),
-        )
-        for k, f in enumerate(factors)
-        if isinstance(f, Mapping)
-    ]
-
-
-def _resample_note(resample: Any) -> Markup | None:
-    """What re-sampling for the report found, against the certificate."""
-    if resample is None:
-        return None
-    same = resample.successes == resample.certified_successes
-    if resample.repeats_certified_run:
-        return tag(
-            "p",
-            _mark(same),
-            f"Re-sampled for this report with the certificate's grid and seed: "
-            f"{resample.successes} of {resample.realizations} realizations succeed; the "
-            f"certificate says {resample.certified_successes}."
-            + ("" if same else " (float32 rounding on another machine can move a few.)"),
-            class_="muted",
-        )
-    return tag(
-        "p",
-        f"The curve re-samples the first {resample.realizations} of the certificate's "
-        f"{resample.certified_realizations} realizations (same seed and streams); "
-        f"{resample.successes} of them succeed. Only the certificate's interval is certified.",
-        class_="muted",
-    )
-
-
-def montecarlo_section(
-    pred: Mapping[str, Any], figs: Sequence[Any], resample: Any, box_curve: Any = None
-) -> Markup:
-    pb = pred["probabilistic_bound"]
-    sampler = section_of(pb, "sampler")
-    frows = _factor_rows(sampler)
-    realizations, successes = pb.get("realizations"), pb.get("successes")
-    extra = []
-    if "grid_interval" in pb:
-        extra.append(("grid-only interval", _interval_or_dash(pb["grid_interval"])))
-    if "domain" in pb:
-        extra.append(("domain", g6(pb["domain"])))
-    if "decision" in pb:
-        extra.append(("sequential decision", g6(pb["decision"])))
-    method = pb.get("method")
-    # other method statements (e.g. of a box-valid lower end, of a sequential test), by name
-    others = [
-        tag("p", tag("strong", k.removesuffix("_method").replace("_", " "), ": "), v,
-            class_="method")
-        for k, v in pb.items()
-        if k.endswith("_method") and isinstance(v, str)
-    ]  # fmt: skip
-    box_method = value_at(pred, "probabilistic_bound.lower_bound.method")
-    if isinstance(box_method, str):
-        others.append(tag("p", tag("strong", "box lower end: "), box_method, class_="method"))
-    return _section(
-        "montecarlo",
-        "Monte-Carlo details",
-        _facts(
-            [
-                ("realizations", g6(realizations)),
-                ("successes", g6(successes)),
-                ("estimate", g6(pb.get("estimate"))),
-                ("interval", interval_text(certified_interval(pred))),
-                ("confidence", confidence_markup(confidence_of(pred))),
-                ("grid", "×".join(g6(g) for g in pb.get("grid") or []) + " points over X"),
-                ("seed", g6(pb.get("seed"))),
-                ("bound mode", g6(pb.get("bound_mode"))),
-                ("precision", g6(sampler.get("dtype"))),
-                ("random streams", g6(sampler.get("streams"))),
-                *extra,
-            ]
-        ),
-        tag("h3", "Correlation factors"),
-        _table(
-            [
-                "factor",
-                "grid points",
-                "rank",
-                "precision",
-                "GEMM dtype",
-                "max residual variance",
-                "tolerance reached",
-            ],
-            frows,
-        )
-        if frows
-        else tag("p", "Not recorded."),
-        tag("h3", "Method"),
-        tag("p", str(method), class_="method") if method else tag("p", "Not recorded."),
-        others,
-        _figures(figs),
-        _resample_note(resample),
-        _box_curve_note(pred, box_curve) if figs else None,
     )
 
 
@@ -978,7 +537,7 @@ def data_section(statement: Mapping[str, Any], pred: Mapping[str, Any]) -> Marku
                 "; ".join(f"{g6(d.get('rows'))} rows: {g6(d.get('reason'))}" for d in drops),
             )
         )
-    return _section(
+    return section_block(
         "data",
         "Data",
         tag(
@@ -986,7 +545,7 @@ def data_section(statement: Mapping[str, Any], pred: Mapping[str, Any]) -> Marku
             "The digest is SHA-256 of the RFC 8785 canonical JSON of the spec's data: anyone "
             "holding the data can check it is the dataset certified.",
         ),
-        _facts(items),
+        facts_block(items),
     )
 
 
@@ -1027,10 +586,10 @@ def provenance_section(
     sw = section_of(pred, "software")
     from certify import __version__
 
-    return _section(
+    return section_block(
         "provenance",
         "Provenance",
-        _facts(
+        facts_block(
             [
                 ("software", f"{g6(sw.get('name'))} {g6(sw.get('version'))}"),
                 *_stack_facts(sw),
@@ -1043,9 +602,11 @@ def provenance_section(
                 ),
                 (
                     "schema",
-                    join(_mark(False), schema_problem)
+                    join(status_mark(False), schema_problem)
                     if schema_problem
-                    else join(_mark(True), "conforms to ", code("docs/certificate.schema.json")),
+                    else join(
+                        status_mark(True), "conforms to ", code("docs/certificate.schema.json")
+                    ),
                 ),
                 ("report", f"certify report (funnel-certify {__version__})"),
             ]
@@ -1057,7 +618,7 @@ def guarantee_quote(pred: Mapping[str, Any]) -> Markup | None:
     text = pred.get("guarantee")
     if not text:
         return None
-    return _section(
+    return section_block(
         "guarantee",
         "The certificate's own words",
         tag("blockquote", tag("p", str(text))),

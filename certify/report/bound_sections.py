@@ -1,0 +1,421 @@
+"""The report's sections on the bounds: the error bounds (Proposition 1, the box lower end,
+Lemmas 4–5) and the Monte-Carlo details, as :mod:`certify.report.html` markup."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from certify.report.blocks import (
+    code,
+    facts_block,
+    figures_block,
+    section_block,
+    status_mark,
+    table_block,
+)
+from certify.report.fields import (
+    BoxReading,
+    bound_text,
+    box_reading,
+    certified_interval,
+    confidence_markup,
+    confidence_of,
+    domain_of,
+    g6,
+    interval_text,
+    is_number,
+    list_of,
+    lower_text,
+    numbers_at,
+    probability_down,
+    section_of,
+    value_at,
+)
+from certify.report.html import Markup, join, tag
+
+
+def _allowance_words(box: BoxReading) -> str:
+    a = box.discretization_allowance
+    if a >= 0:
+        return (
+            f"discretization allowance grid_interval[0] − interval[0] = {a:.3g}: what the "
+            "statement on the whole box gives up against the grid points alone"
+        )
+    return (
+        f"grid_interval[0] − interval[0] = {a:.3g}: here the box lower end is above the grid's "
+        "own lower end, because the Kac–Rice bound is deterministic and spends none of the "
+        "confidence budget, while the grid's Clopper–Pearson end carries the sampling error"
+    )
+
+
+def box_paragraph(box: BoxReading) -> Markup:
+    """How the certified interval of a "box" certificate is made, in words."""
+    return tag(
+        "p",
+        "The lower end ",
+        tag("strong", lower_text(box.interval)),
+        f" is the {box.winner.replace('_', '–').title()} bound on the box "
+        f"(lower_bound.winner = {box.winner})",
+        " — deterministic given the model, it uses none of the confidence budget"
+        if box.winner == "kac_rice"
+        else None,
+        "; the upper end is the grid Monte-Carlo's Clopper–Pearson end, valid for the box "
+        "because the box event is contained in the grid event. Grid-only interval ",
+        tag("strong", interval_text(box.grid_interval), id="grid-interval"),
+        f" ({_allowance_words(box)}).",
+        " The box value exceeded the grid's upper end and was lowered to it (lowering a lower "
+        "bound keeps it valid)."
+        if box.lowered_to_grid_upper_end
+        else None,
+        class_="event box",
+        id="box-statement",
+    )
+
+
+def _interval_or_dash(iv: Any) -> str:
+    ok = isinstance(iv, list) and len(iv) == 2 and all(is_number(x) for x in iv)
+    return interval_text(iv) if ok else "—"
+
+
+def box_bound_part(pred: Mapping[str, Any], box: BoxReading) -> Markup:
+    """The box lower end (docs/box_bound.md): the bound that won, and Kac–Rice per output."""
+    rows = [
+        (
+            f"output {k.output + 1}",
+            f"{k.beta:.6g}",
+            bound_text(k.expected_maxima, "up"),
+            bound_text(k.quadrature_allowance, "up"),
+            bound_text(k.sup_abs_exceedance, "up"),
+            k.precision,
+            "—" if k.smallest_cell is None else f"{k.smallest_cell:.3g}",
+        )
+        for k in box.kac_rice
+    ]
+    rigour = (
+        "not recorded (a certificate from before the rigour field)"
+        if box.rigour is None
+        else ", ".join(f"{part}: {v}" for part, v in box.rigour.items())
+    )
+    candidates = ", ".join(
+        f"{name} {probability_down(v)}" for name, v in sorted(box.candidates.items())
+    )
+    return join(
+        tag("h3", "Box lower end (Kac–Rice, valid on the continuous box)", id="box-bound"),
+        tag(
+            "p",
+            "P(sup",
+            tag("sub", "X"),
+            " |g",
+            tag("sub", "i"),
+            "| > β",
+            tag("sub", "i"),
+            ") ≤ min(1, 2B",
+            tag("sub", "i"),
+            "(β",
+            tag("sub", "i"),
+            ")), with B",
+            tag("sub", "i"),
+            "(β",
+            tag("sub", "i"),
+            ") an upper bound of the expected number of local maxima of the normalized error g",
+            tag("sub", "i"),
+            " = (f",
+            tag("sub", "i"),
+            " − μ",
+            tag("sub", "i"),
+            ")/σ",
+            tag("sub", "i"),
+            " above β",
+            tag("sub", "i"),
+            " on the faces of X; the lower end is Π",
+            tag("sub", "i"),
+            " max(0, 1 − 2B",
+            tag("sub", "i"),
+            "). B",
+            tag("sub", "i"),
+            " includes the quadrature allowance: the x-integral is Gauss–Legendre on a mesh "
+            "graded around every data point down to the width of its σ-dip, and the allowance "
+            "is the sum over cells of the difference between a cell's rule and its children's "
+            "(an a-posteriori estimate, not a proof: docs/box_bound.md §5; see rigour).",
+        ),
+        facts_block(
+            [
+                ("lower end won by", code(box.winner)),
+                ("rigour", rigour),
+                ("candidates", candidates),
+                ("certified interval", interval_text(box.interval)),
+                ("grid-only interval", interval_text(box.grid_interval)),
+                ("grid lo − box lo", f"{box.discretization_allowance:.6g}"),
+                (
+                    "lowered to the grid's upper end",
+                    "yes" if box.lowered_to_grid_upper_end else "no",
+                ),
+            ]
+        ),
+        table_block(
+            [
+                "output",
+                "βᵢ",
+                "Bᵢ(βᵢ), maxima above βᵢ",
+                "of which quadrature allowance",
+                "P(supₓ |gᵢ| > βᵢ) ≤",
+                "precision",
+                "smallest cell half-width",
+            ],
+            rows,
+            caption="Kac–Rice per output (upper bounds, rounded up)",
+        ),
+    )
+
+
+def _probabilistic_part(pred: Mapping[str, Any], box: Any) -> Markup:
+    """Proposition 1 per output: β, band, successes, intervals and the scenario β."""
+    pb = pred["probabilistic_bound"]
+    per = list_of(pb, "per_dimension")
+    beta = numbers_at(pred, "probabilistic_bound.beta")
+    band = numbers_at(pred, "probabilistic_bound.band", len(beta))
+    scen = list_of(pb, "scenario_beta")
+    rows = []
+    for i, b in enumerate(beta):
+        d = per[i] if i < len(per) and isinstance(per[i], Mapping) else {}
+        rows.append(
+            (
+                f"output {i + 1}",
+                f"{b:.6g}",
+                f"{band[i]:.6g}",
+                g6(d.get("successes")),
+                _interval_or_dash(d.get("interval")),
+                *([_interval_or_dash(d.get("grid_interval"))] if box is not None else []),
+                g6(scen[i]) if i < len(scen) else "—",
+            )
+        )
+    slb = pb.get("scenario_lower_bound")
+    return join(
+        tag("h3", "Probabilistic bound (Proposition 1, Monte-Carlo)"),
+        tag(
+            "p",
+            "Per output, the event |f",
+            tag("sub", "i"),
+            " − μ",
+            tag("sub", "i"),
+            "| ≤ β",
+            tag("sub", "i"),
+            "σ",
+            tag("sub", "i"),
+            " alone; the certificate's interval is for all outputs jointly. The scenario β is "
+            "the largest max|g",
+            tag("sub", "i"),
+            "| over the realizations.",
+        ),
+        table_block(
+            [
+                "output",
+                "βᵢ",
+                "band βᵢσ̄ᵢ",
+                "successes",
+                "interval (this output, box)" if box is not None else "interval (this output)",
+                *(["grid-only interval"] if box is not None else []),
+                "scenario βᵢ",
+            ],
+            rows,
+        ),
+        tag(
+            "p",
+            "With the scenario β, the probability is at least ",
+            tag("strong", bound_text(float(slb), "down")),
+            f" at the same confidence (Campi–Garatti, {len(beta)} support constraints).",
+        )
+        if is_number(slb)
+        else None,
+    )
+
+
+def _deterministic_body(pred: Mapping[str, Any]) -> Markup:
+    """Lemmas 4–5: β̃ per output, or why it does not exist."""
+    det = section_of(pred, "deterministic_bound")
+    if "beta_tilde_sigma_bar" in det:
+        keys = ("lipschitz", "rkhs_norm_bound", "beta_tilde", "beta_tilde_sigma_bar")
+        cols = [list_of(det, k) for k in keys]
+        drows = [
+            (
+                f"output {i + 1}",
+                *[g6(c[i]) if i < len(c) else "—" for c in cols[:3]],
+                bound_text(float(cols[3][i]), "up") if is_number(cols[3][i]) else g6(cols[3][i]),
+            )
+            for i in range(len(cols[3]))
+        ]
+        return join(
+            tag(
+                "p",
+                f"Lipschitz constants: {g6(det.get('lipschitz_source'))}. ",
+                g6(det.get("lipschitz_method")) if det.get("lipschitz_method") else None,
+            ),
+            table_block(["output", "Lᵢ", "Bᵢ ≥ ‖fᵢ‖ₖ", "β̃ᵢ", "β̃ᵢσ̄ᵢ (rounded up)"], drows),
+        )
+    if "error" in det:
+        return tag("p", tag("strong", "Not available: "), str(det["error"]), class_="unavailable")
+    return tag("p", "The certificate has no deterministic bound.")
+
+
+def bounds_section(pred: Mapping[str, Any]) -> Markup:
+    box = box_reading(pred)
+    return section_block(
+        "bounds",
+        "Error bounds",
+        _probabilistic_part(pred, box),
+        box_bound_part(pred, box) if box is not None else None,
+        tag("h3", "Deterministic bound (Lemmas 4–5, RKHS)"),
+        tag(
+            "p",
+            "|f",
+            tag("sub", "i"),
+            "(x) − μ",
+            tag("sub", "i"),
+            "(x)| ≤ β̃",
+            tag("sub", "i"),
+            "σ",
+            tag("sub", "i"),
+            "(x) for every x, if f",
+            tag("sub", "i"),
+            " satisfies the Lipschitz-like condition with constant L",
+            tag("sub", "i"),
+            ".",
+        ),
+        _deterministic_body(pred),
+    )
+
+
+def _box_curve_note(pred: Mapping[str, Any], curve: Any) -> Markup | None:
+    """Whether Fig. 4's box lower end was recomputed from the model section, and its check."""
+    if domain_of(pred) != "box":
+        return None
+    if curve is None:
+        return tag(
+            "p",
+            "Fig. 4 marks the certificate's box lower end at the certified β; ",
+            code("certify report --box-curve"),
+            " recomputes the Kac–Rice bound from the model section and draws it over β "
+            "(about as long as the certification's box bound took).",
+            class_="muted",
+        )
+    same = bool(curve.repeats_certified_value)
+    return tag(
+        "p",
+        status_mark(same),
+        f"The Kac–Rice box lower end was recomputed for this report from the model section "
+        f"(the certificate's t-grid start and cells, {curve.seconds:.1f} s): "
+        f"{curve.recomputed:.9f} at the certified β; the certificate says "
+        + (f"{curve.certified:.9f}." if curve.certified is not None else "nothing.")
+        + ("" if same else " They differ: this page's curve is not the certified bound."),
+        class_="muted",
+        id="box-curve-check",
+    )
+
+
+def _factor_rows(sampler: Mapping[str, Any]) -> list[tuple[str, ...]]:
+    factors = list_of(sampler, "factors")
+    return [
+        (
+            f"output {k + 1}",
+            g6(f.get("points")),
+            g6(f.get("rank")),
+            g6(f.get("precision")),
+            g6(f.get("dtype")),
+            g6(f.get("max_residual_variance")),
+            g6(f.get("tolerance_reached")),
+        )
+        for k, f in enumerate(factors)
+        if isinstance(f, Mapping)
+    ]
+
+
+def _resample_note(resample: Any) -> Markup | None:
+    """What re-sampling for the report found, against the certificate."""
+    if resample is None:
+        return None
+    same = resample.successes == resample.certified_successes
+    if resample.repeats_certified_run:
+        return tag(
+            "p",
+            status_mark(same),
+            f"Re-sampled for this report with the certificate's grid and seed: "
+            f"{resample.successes} of {resample.realizations} realizations succeed; the "
+            f"certificate says {resample.certified_successes}."
+            + ("" if same else " (float32 rounding on another machine can move a few.)"),
+            class_="muted",
+        )
+    return tag(
+        "p",
+        f"The curve re-samples the first {resample.realizations} of the certificate's "
+        f"{resample.certified_realizations} realizations (same seed and streams); "
+        f"{resample.successes} of them succeed. Only the certificate's interval is certified.",
+        class_="muted",
+    )
+
+
+def montecarlo_section(
+    pred: Mapping[str, Any], figs: Sequence[Any], resample: Any, box_curve: Any = None
+) -> Markup:
+    pb = pred["probabilistic_bound"]
+    sampler = section_of(pb, "sampler")
+    frows = _factor_rows(sampler)
+    realizations, successes = pb.get("realizations"), pb.get("successes")
+    extra = []
+    if "grid_interval" in pb:
+        extra.append(("grid-only interval", _interval_or_dash(pb["grid_interval"])))
+    if "domain" in pb:
+        extra.append(("domain", g6(pb["domain"])))
+    if "decision" in pb:
+        extra.append(("sequential decision", g6(pb["decision"])))
+    method = pb.get("method")
+    # other method statements (e.g. of a box-valid lower end, of a sequential test), by name
+    others = [
+        tag("p", tag("strong", k.removesuffix("_method").replace("_", " "), ": "), v,
+            class_="method")
+        for k, v in pb.items()
+        if k.endswith("_method") and isinstance(v, str)
+    ]  # fmt: skip
+    box_method = value_at(pred, "probabilistic_bound.lower_bound.method")
+    if isinstance(box_method, str):
+        others.append(tag("p", tag("strong", "box lower end: "), box_method, class_="method"))
+    return section_block(
+        "montecarlo",
+        "Monte-Carlo details",
+        facts_block(
+            [
+                ("realizations", g6(realizations)),
+                ("successes", g6(successes)),
+                ("estimate", g6(pb.get("estimate"))),
+                ("interval", interval_text(certified_interval(pred))),
+                ("confidence", confidence_markup(confidence_of(pred))),
+                ("grid", "×".join(g6(g) for g in pb.get("grid") or []) + " points over X"),
+                ("seed", g6(pb.get("seed"))),
+                ("bound mode", g6(pb.get("bound_mode"))),
+                ("precision", g6(sampler.get("dtype"))),
+                ("random streams", g6(sampler.get("streams"))),
+                *extra,
+            ]
+        ),
+        tag("h3", "Correlation factors"),
+        table_block(
+            [
+                "factor",
+                "grid points",
+                "rank",
+                "precision",
+                "GEMM dtype",
+                "max residual variance",
+                "tolerance reached",
+            ],
+            frows,
+        )
+        if frows
+        else tag("p", "Not recorded."),
+        tag("h3", "Method"),
+        tag("p", str(method), class_="method") if method else tag("p", "Not recorded."),
+        others,
+        figures_block(figs),
+        _resample_note(resample),
+        _box_curve_note(pred, box_curve) if figs else None,
+    )

@@ -705,19 +705,12 @@ def _gate_option(s: argparse.ArgumentParser) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="certify", description="Monte-Carlo certification of GP-learned funnel controllers."
-    )
-    from certify import __version__
+def _common(sp: argparse.ArgumentParser) -> None:
+    sp.add_argument("--json", action="store_true", help="machine-readable output on stdout")
+    sp.add_argument("--debug", action="store_true", help="print the traceback of an error")
 
-    p.add_argument("--version", action="version", version=f"certify {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    def common(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("--json", action="store_true", help="machine-readable output on stdout")
-        sp.add_argument("--debug", action="store_true", help="print the traceback of an error")
-
+def _demo_parser(sub: Any) -> None:
     s = sub.add_parser("demo", help="the paper's case study end to end")
     s.add_argument("--out", default="demo-out", help="output folder (default: demo-out)")
     s.add_argument(
@@ -733,9 +726,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--key", help="signing key PEM (default: CERTIFY_SIGNING_KEY or dev key)")
     s.add_argument("--jobs", type=int, help="Monte-Carlo worker processes")
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
-    common(s)
+    _common(s)
     s.set_defaults(func=cmd_demo)
 
+
+def _run_parser(sub: Any) -> None:
     s = sub.add_parser("run", help="certify a spec locally")
     s.add_argument("spec", help="spec file (JSON or YAML)")
     s.add_argument("--out", default="out")
@@ -750,16 +745,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="stop with an error (exit 2) when the run takes longer (default: no limit)",
     )
     _gate_option(s)
-    common(s)
+    _common(s)
     s.set_defaults(func=cmd_run)
 
+
+def _verify_parser(sub: Any) -> None:
     s = sub.add_parser("verify", help="verify a certificate")
     s.add_argument("cert")
     s.add_argument("--key", help="public key PEM or JWKS .json (default: configured key)")
     s.add_argument("--min-probability", type=float, dest="min_probability")
-    common(s)
+    _common(s)
     s.set_defaults(func=cmd_verify)
 
+
+def _replay_parser(sub: Any) -> None:
     s = sub.add_parser(
         "replay", help="recompute a certificate from its spec and compare every number"
     )
@@ -782,9 +781,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="SECONDS",
         help="stop with an error (exit 2) when the recomputation takes longer",
     )
-    common(s)
+    _common(s)
     s.set_defaults(func=cmd_replay)
 
+
+def _submit_parser(sub: Any) -> None:
     s = sub.add_parser("submit", help="certify through the service")
     s.add_argument("spec")
     s.add_argument("--server", required=True)
@@ -797,9 +798,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="out")
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
     _gate_option(s)
-    common(s)
+    _common(s)
     s.set_defaults(func=cmd_submit)
 
+
+def _report_parser(sub: Any) -> None:
     s = sub.add_parser("report", help="a self-contained HTML report of a certificate")
     s.add_argument("cert")
     s.add_argument("--key", help="public key PEM or JWKS .json (without: NOT verified)")
@@ -810,9 +813,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="recompute the Kac–Rice box lower end over β for Fig. 4 (slow)",
     )
-    common(s)
+    _common(s)
     s.set_defaults(func=cmd_report)
 
+
+def _serve_parser(sub: Any) -> None:
     s = sub.add_parser("serve", help="start the service")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
@@ -820,18 +825,44 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-auth", action="store_true", help="no tokens (loopback only)")
     s.set_defaults(func=cmd_serve)
 
+
+def _keygen_parser(sub: Any) -> None:
     s = sub.add_parser("keygen", help="new ECDSA P-256 signing key")
     s.add_argument("--out", required=True)
     s.add_argument("--force", action="store_true", help="overwrite an existing key")
-    common(s)
+    _common(s)
     s.set_defaults(func=cmd_keygen)
 
+
+def _plot_parser(sub: Any) -> None:
     s = sub.add_parser("plot", help="figures from a certificate")
     s.add_argument("cert")
     s.add_argument("--out", default="figures")
     s.add_argument("--key", help="verify with this public key first")
-    common(s)
+    _common(s)
     s.set_defaults(func=cmd_plot)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="certify", description="Monte-Carlo certification of GP-learned funnel controllers."
+    )
+    from certify import __version__
+
+    p.add_argument("--version", action="version", version=f"certify {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in (
+        _demo_parser,
+        _run_parser,
+        _verify_parser,
+        _replay_parser,
+        _submit_parser,
+        _report_parser,
+        _serve_parser,
+        _keygen_parser,
+        _plot_parser,
+    ):
+        add(sub)
     return p
 
 

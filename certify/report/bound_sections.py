@@ -78,6 +78,47 @@ def _interval_or_dash(iv: Any) -> str:
     return interval_text(iv) if ok else "—"
 
 
+def _kac_rice_words() -> Markup:
+    """The Kac–Rice box lower end in words (docs/box_bound.md)."""
+    return tag(
+        "p",
+        "P(sup",
+        tag("sub", "X"),
+        " |g",
+        tag("sub", "i"),
+        "| > β",
+        tag("sub", "i"),
+        ") ≤ min(1, 2B",
+        tag("sub", "i"),
+        "(β",
+        tag("sub", "i"),
+        ")), with B",
+        tag("sub", "i"),
+        "(β",
+        tag("sub", "i"),
+        ") an upper bound of the expected number of local maxima of the normalized error g",
+        tag("sub", "i"),
+        " = (f",
+        tag("sub", "i"),
+        " − μ",
+        tag("sub", "i"),
+        ")/σ",
+        tag("sub", "i"),
+        " above β",
+        tag("sub", "i"),
+        " on the faces of X; the lower end is Π",
+        tag("sub", "i"),
+        " max(0, 1 − 2B",
+        tag("sub", "i"),
+        "). B",
+        tag("sub", "i"),
+        " includes the quadrature allowance: the x-integral is Gauss–Legendre on a mesh "
+        "graded around every data point down to the width of its σ-dip, and the allowance "
+        "is the sum over cells of the difference between a cell's rule and its children's "
+        "(an a-posteriori estimate, not a proof: docs/box_bound.md §5; see rigour).",
+    )
+
+
 def box_bound_part(pred: Mapping[str, Any], box: BoxReading) -> Markup:
     """The box lower end (docs/box_bound.md): the bound that won, and Kac–Rice per output."""
     rows = [
@@ -102,43 +143,7 @@ def box_bound_part(pred: Mapping[str, Any], box: BoxReading) -> Markup:
     )
     return join(
         tag("h3", "Box lower end (Kac–Rice, valid on the continuous box)", id="box-bound"),
-        tag(
-            "p",
-            "P(sup",
-            tag("sub", "X"),
-            " |g",
-            tag("sub", "i"),
-            "| > β",
-            tag("sub", "i"),
-            ") ≤ min(1, 2B",
-            tag("sub", "i"),
-            "(β",
-            tag("sub", "i"),
-            ")), with B",
-            tag("sub", "i"),
-            "(β",
-            tag("sub", "i"),
-            ") an upper bound of the expected number of local maxima of the normalized error g",
-            tag("sub", "i"),
-            " = (f",
-            tag("sub", "i"),
-            " − μ",
-            tag("sub", "i"),
-            ")/σ",
-            tag("sub", "i"),
-            " above β",
-            tag("sub", "i"),
-            " on the faces of X; the lower end is Π",
-            tag("sub", "i"),
-            " max(0, 1 − 2B",
-            tag("sub", "i"),
-            "). B",
-            tag("sub", "i"),
-            " includes the quadrature allowance: the x-integral is Gauss–Legendre on a mesh "
-            "graded around every data point down to the width of its σ-dip, and the allowance "
-            "is the sum over cells of the difference between a cell's rule and its children's "
-            "(an a-posteriori estimate, not a proof: docs/box_bound.md §5; see rigour).",
-        ),
+        _kac_rice_words(),
         facts_block(
             [
                 ("lower end won by", code(box.winner)),

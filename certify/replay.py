@@ -387,16 +387,13 @@ _INTERVALS = ("probabilistic_bound.interval[]", "probabilistic_bound.per_dimensi
 
 
 def _interval_rule(path: str, pb: Mapping[str, Any], probability_mode: bool) -> Rule:
-    """``interval[0]`` (overall and per output) in the box domain is the Kac–Rice lower end (a
-    float64 integral) unless it was lowered to the grid's upper end; the rest is Monte-Carlo."""
-    lb = pb.get("lower_bound") or {}
-    box_lower = (
-        path.endswith("[0]")
-        and pb.get("domain") == "box"
-        and lb.get("winner") == "kac_rice"
-        and not lb.get("lowered_to_grid_upper_end", False)
-    )
-    if not box_lower:
+    """``interval[0]`` (overall and per output) is the lower-bound method's own number where it
+    computed it (the box: the Kac–Rice float64 integral, unless lowered to the grid's upper
+    end); the rest is Monte-Carlo."""
+    from certify.statement import lower
+
+    method = lower.REGISTRY.get(str(pb.get("domain", "grid")))
+    if not (path.endswith("[0]") and method is not None and method.computed_lower_end(pb)):
         return "montecarlo"
     return "float32-sample" if probability_mode else "float64"
 

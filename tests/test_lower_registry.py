@@ -96,6 +96,9 @@ class ZeroBound:
     ) -> str:
         return f"{self.guarantee(problem, result, shown)} Upper end: {sample}; {verdict}."
 
+    def computed_lower_end(self, pb: Any) -> bool:
+        return True
+
     def summary_lines(self, pb: Any) -> list[str]:
         return [f"lower end   {pb['lower_bound']['value']} (the zero bound)"]
 

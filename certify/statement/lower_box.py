@@ -267,6 +267,11 @@ class KacRiceBox:
             f"data-dependent stopping time. {verdict[0].upper()}{verdict[1:]}."
         )
 
+    def computed_lower_end(self, pb: Mapping[str, Any]) -> bool:
+        """The Kac–Rice end (a float64 integral) unless it was lowered to the grid's upper end."""
+        lb = pb.get("lower_bound") or {}
+        return lb.get("winner") == "kac_rice" and not lb.get("lowered_to_grid_upper_end", False)
+
     def summary_lines(self, pb: Mapping[str, Any]) -> list[str]:
         from certify.bounds.stats import ConfidenceInterval, round_outward
 

@@ -99,5 +99,8 @@ class GridBound:
             f"i}} lies in {shown(result.probabilistic.interval)}: {sample}; {verdict}."
         )
 
+    def computed_lower_end(self, pb: Mapping[str, Any]) -> bool:
+        return False
+
     def summary_lines(self, pb: Mapping[str, Any]) -> list[str]:
         return []

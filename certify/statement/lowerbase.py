@@ -152,6 +152,12 @@ class LowerBound(Protocol):
         """The same for a sequential run: ``sample`` describes the CS, ``verdict`` the decision."""
         ...
 
+    def computed_lower_end(self, pb: Mapping[str, Any]) -> bool:
+        """Whether the certificate's ``interval[0]`` (overall and per output) is this method's
+        own computed number rather than the grid's Monte-Carlo end (``certify replay`` then
+        compares it as a float64 computation, not as a sample)."""
+        ...
+
     def summary_lines(self, pb: Mapping[str, Any]) -> list[str]:
         """The lines a text summary of a certificate adds for this method, read from its
         ``probabilistic_bound`` (``certify run`` / ``verify``: ``certify.cli.summary_lines``)."""

@@ -17,6 +17,7 @@ from certify.base.deadline import Checkpoint, Poll
 from certify.base.errors import CertifyError, InfeasibleError, SpecError, StageError
 from certify.base.runstats import StageRun, blas_threads
 from certify.bounds.fastposterior import fast_model
+from certify.bounds.kacrice import BoxBound
 from certify.bounds.rkhs import DeterministicBound, SigmaBar, deterministic_bound, sigma_bars
 from certify.diagnostics import convergence_warnings, warn_all
 from certify.model.gp import FitReport, GPModel
@@ -27,7 +28,6 @@ from certify.statement.lowerbase import LowerBound, LowerResult, Prepared, fixed
 from certify.statement.spec import Limits, Problem, parse_spec
 
 if TYPE_CHECKING:
-    from certify.bounds.kacrice import BoxBound
     from certify.bounds.montecarlo import MonteCarloResult
     from certify.bounds.stats import ProbabilisticBound
     from certify.control.funnel import Controller, FunnelParameters
@@ -88,7 +88,7 @@ class CertificationResult:
     timings: Mapping[str, float] = field(default_factory=dict)
     #: Convergence warnings of the fit and the σ̄ polish (see certify.diagnostics).
     warnings: tuple[str, ...] = ()
-    #: The Kac–Rice bound in the box domain (None in the grid domain).
+    #: The Kac–Rice bound in the box domain (None for the other lower-bound methods).
     box: BoxBound | None = None
     #: With montecarlo.stop: the stopped run and its decision (None for a fixed-size run).
     sequential: SequentialBound | None = None
@@ -299,7 +299,7 @@ def _certify(
         envelope=envelope,
         timings=dict(run.timings),
         warnings=notes,
-        box=lower_result.detail if lower_result.method == "box" else None,
+        box=lower_result.detail if isinstance(lower_result.detail, BoxBound) else None,
         sequential=seq,
         build=built,
         stages=tuple(run.stages),

@@ -1,34 +1,61 @@
-"""The certificate's predicate as one executable schema, and the one function that builds it.
+"""The one function that builds a certificate's predicate: :func:`build_predicate`.
 
-Every section of ``predicate`` (CONTRACT, "The certificate") is a frozen pydantic model below;
-:func:`build_predicate` fills them from the pipeline's results and nothing else writes a
-certificate field. :func:`json_schema` is the published JSON Schema of the whole in-toto
-statement (``docs/certificate.schema.json``, and the ``Statement`` schema of the service's
-OpenAPI document), so an independent verifier can validate a certificate without this code.
-
-The schema is versioned by the predicate type (``.../reachability/v1``): fields may be added
-freely; renaming or dropping one needs a new version. Reading goes the other way:
-:func:`controller_from_predicate` rebuilds the controller (μ, σ and the law of Theorem 1) from
-a certificate alone.
+Every section of ``predicate`` (CONTRACT, "The certificate") is a frozen pydantic model of
+:mod:`certify.statement.schema`; :func:`build_predicate` fills them from the pipeline's results
+and nothing else writes a certificate field. The lower-bound method of ``montecarlo.domain``
+(:mod:`certify.statement.lower`) writes its own section and words. Reading goes the other way:
+:mod:`certify.statement.readback` rebuilds the controller (μ, σ and the law of Theorem 1) from a
+certificate alone. The names of both modules are importable from here too.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
-from collections.abc import Mapping, Sequence
-from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from certify.base.errors import InvalidStatementError
+from certify.statement import lower
+from certify.statement.lowerbase import LowerResult
+from certify.statement.readback import (
+    check_model_rows,
+    controller_from_predicate,
+    funnel_parameters,
+    gp_model,
+)
+from certify.statement.schema import (
+    PREDICATE_TYPE,
+    SCHEMA_PATH,
+    STATEMENT_TYPE,
+    ControllerSection,
+    DataRecordSection,
+    DerivativeSection,
+    DeterministicBoundSection,
+    DimensionBoundSection,
+    DropSection,
+    FactorSection,
+    GPDimension,
+    GPSection,
+    ModelOutput,
+    ModelSection,
+    PlantSection,
+    Predicate,
+    ProbabilisticBoundSection,
+    ProbabilitySearchSection,
+    RowChoiceSection,
+    SamplerSection,
+    SetsSection,
+    Statement,
+    StoppingRuleSection,
+    ValidationSection,
+    json_schema,
+    json_schema_text,
+    parse_statement,
+)
 
 if TYPE_CHECKING:  # the builder reads these results; the schema itself needs none of them
     from certify.bounds.boxstatement import BoxStatement
     from certify.bounds.correlation import FactorInfo
-    from certify.bounds.kacrice import ExceedanceSummary
     from certify.bounds.montecarlo import MonteCarloResult
     from certify.bounds.rkhs import DeterministicBound, SigmaBar
     from certify.bounds.stats import (
@@ -57,597 +84,9 @@ __all__ = [
     "gp_model",
     "guarantee_text",
     "json_schema",
+    "json_schema_text",
+    "parse_statement",
 ]
-
-STATEMENT_TYPE = "https://in-toto.io/Statement/v1"
-PREDICATE_TYPE = "https://funnel-certify.dev/reachability/v1"
-#: The published JSON Schema of a statement (``python tools/certificate_schema.py`` writes it;
-#: a test keeps it equal to :func:`json_schema`).
-SCHEMA_PATH = Path(__file__).resolve().parent.parent.parent / "docs" / "certificate.schema.json"
-
-Vector = list[float]
-Matrix = list[list[float]]
-Interval = Annotated[list[float], Field(min_length=2, max_length=2)]
-
-
-def _absent_if_none(value: object) -> bool:
-    return value is None
-
-
-#: An optional field that is left out of the certificate (not written as null) when absent.
-OMIT_IF_NONE: Any = Field(None, exclude_if=_absent_if_none)
-
-
-class Section(BaseModel):
-    """A part of the certificate: frozen, and no field beyond those declared."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    def to_json(self) -> dict[str, Any]:
-        """Plain JSON values, absent optional fields left out."""
-        return self.model_dump(mode="json", by_alias=True)
-
-
-# --------------------------------------------------------------------------------------------
-# gp
-
-
-class GPDimension(Section):
-    """One output GP: its hyperparameters, evidence and σ̄_i = max over X of σ_i."""
-
-    signal_std: float
-    lengthscales: Vector
-    noise_std: float = Field(description="σ_f used by this output (given, or learned)")
-    noise_source: Literal["given", "fitted"]
-    log_marginal_likelihood: float = Field(
-        description="of the posterior used (on the rows of `model`), at these hyperparameters"
-    )
-    sigma_bar: float
-    sigma_bar_argmax: Vector
-    sigma_bar_method: str
-    at_bound: list[bool] = Field(
-        description="per log-parameter (log s, log l_j, and log(noise_std / s) when learned): "
-        "the fit ended at its bound"
-    )
-    noise_std_interval: Interval | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="learned noise: approximate 95 % interval exp(log σ_f ± 1.96 sd), sd from "
-        "the Laplace approximation (inverse negative LML Hessian over the free log-parameters)",
-    )
-    fit_log_marginal_likelihood: float | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="with a fit subset: the LML the optimiser reached on the fit subset",
-    )
-
-
-class RowChoiceSection(Section):
-    """Which rows of the data (as given) a stage used, and how they were chosen."""
-
-    rule: Literal["maximin", "greedy_posterior_variance"]
-    description: str
-    points: int
-    rows_in: int
-    seed: int
-    indices: list[int] = Field(description="sorted row indices into the data as given")
-    indices_sha256: str = Field(description="SHA-256 of the canonical JSON of `indices`")
-    rows_sha256: str | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description='reduction: SHA-256 of the canonical JSON {"x": rows, "y": rows} of the '
-        "rows the posterior is conditioned on (`model.x` and the outputs' y as columns)",
-    )
-    max_residual_variance: float | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="reduction: the largest posterior variance left at an unchosen row, in "
-        "units of the selection kernel's unit signal variance",
-    )
-    lengthscales: Vector | None = OMIT_IF_NONE
-    noise_ratio: float | None = OMIT_IF_NONE
-
-
-class GPSection(Section):
-    kernel: Literal["squared_exponential_ard"]
-    hyperparameters_source: Literal["given", "fitted"]
-    restarts: int
-    dimensions: list[GPDimension]
-    data_points: int = Field(description="rows of the data as given")
-    model_points: int | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="rows the posterior is conditioned on (fewer than data_points after a "
-        "reduction, see `reduction`)",
-    )
-    fit_subset: RowChoiceSection | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="gp.fit_points: the rows the hyperparameters were fitted on",
-    )
-    reduction: RowChoiceSection | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="data.max_points: the rows the posterior is conditioned on",
-    )
-
-
-# --------------------------------------------------------------------------------------------
-# data
-
-
-class DerivativeSection(Section):
-    """How ẋ was estimated from trajectories (certify.model.derivatives)."""
-
-    method: Literal["savgol", "spline"]
-    method_source: Literal["given", "default"] = Field(
-        description="default: savgol when every run is uniformly sampled, else spline"
-    )
-    window: list[int] | None = Field(
-        None, exclude_if=_absent_if_none, description="Savitzky–Golay window per state"
-    )
-    window_source: Literal["given", "plug-in"] | None = OMIT_IF_NONE
-    polyorder: int | None = OMIT_IF_NONE
-    dt: Interval | None = Field(
-        None, exclude_if=_absent_if_none, description="least and largest sample period"
-    )
-    lam: float | None = OMIT_IF_NONE
-    lam_source: Literal["given", "gcv"] | None = OMIT_IF_NONE
-    stride: int = Field(description="one derivative kept per this many samples")
-    gap_factor: float = Field(description="a step above this many median steps splits a run")
-    edges: str
-    measurement_noise_std: Vector | None = Field(
-        None, exclude_if=_absent_if_none, description="estimated from third differences"
-    )
-    derivative_error_std: Vector | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="predicted RMS error of ẋ (noise through the filter and leading bias)",
-    )
-
-
-class DropSection(Section):
-    reason: str
-    rows: int
-    runs: int
-
-
-class DataRecordSection(Section):
-    """What was sent and what the GP was conditioned on."""
-
-    form: Literal["x_y", "x_xdot_u", "trajectories"]
-    rows: int = Field(description="rows (samples) as sent")
-    points: int = Field(description="pairs (x, y) the GP is conditioned on")
-    runs: int | None = OMIT_IF_NONE
-    pieces: int | None = Field(
-        None, exclude_if=_absent_if_none, description="runs split at gaps into this many"
-    )
-    derivative: DerivativeSection | None = OMIT_IF_NONE
-    dropped: list[DropSection] | None = OMIT_IF_NONE
-
-
-# --------------------------------------------------------------------------------------------
-# probabilistic_bound
-
-
-class DimensionBoundSection(Section):
-    successes: int
-    interval: Interval
-    grid_interval: Interval | None = OMIT_IF_NONE
-
-
-class KacRiceSection(Section):
-    """B_i(β_i) ≥ E[# local maxima of g_i above β_i on the faces of X] for one output."""
-
-    output: int
-    beta: float
-    expected_maxima_above_beta: float
-    quadrature_allowance: float = Field(
-        description="part of the value that is the x-quadrature allowance"
-    )
-    sup_abs_exceedance_bound: float = Field(description="min(1, 2 B_i(β_i)) ≥ P(sup_X |g_i| > β_i)")
-    by_stratum: dict[str, float]
-    spatial_nodes: int
-    cells_per_axis: dict[str, int]
-    nodes_per_cell: int
-    t_grid: dict[str, float]
-    precision: str = Field(
-        description="precision of the posterior law: extended, float64 or mixed (see "
-        "precision_nodes)"
-    )
-    precision_nodes: dict[str, int] | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="integrand evaluations per precision of the posterior law (extended: long "
-        "double with a refined solve; float64: first-order rounding bound of σ² within "
-        "max_float64_rounding)",
-    )
-    max_float64_rounding: float | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="largest first-order rounding bound of σ² (relative) at a float64 node",
-    )
-    mesh: dict[str, dict[str, float]] | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="per kind of face: leaf cells, integrand evaluations and the smallest cell "
-        "half-width of the x-quadrature (graded around the data points' σ-dips)",
-    )
-    anchors: int | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="data points in or near X whose σ-dip graded the mesh",
-    )
-    narrowest_width: float | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="the narrowest σ-dip width 1/sd(∂_j g(x_p)) over those data points",
-    )
-    low_rank: dict[str, float] | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="the posterior law from a low-rank prior (docs/box_bound.md §8): its rank, "
-        "the factor's largest residual variance (prior_residual, relative to s²), the data "
-        "residual against the noise (data_residual_over_noise), the float64 rounding level η "
-        "(rounding, an estimate), the largest node inflation ε (epsilon) and κ = (1 + η + ε)/"
-        "(1 − η); the bound is κ^{m/2} B(β/√κ)",
-    )
-
-
-class BoxLowerBoundSection(Section):
-    """How the lower end valid on the continuous box was found (docs/box_bound.md)."""
-
-    method: str
-    winner: str
-    candidates: dict[str, float]
-    lowered_to_grid_upper_end: bool
-    kac_rice: list[KacRiceSection]
-    rigour: dict[str, str] | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="each part of the lower end: 'bound' (proved to go the right way, "
-        "docs/box_bound.md) or 'estimate' (an a-posteriori error estimate, shown conservative "
-        "by benchmarks/box_reference.py); 'overall' is 'estimate' if any part is",
-    )
-
-
-class FactorSection(Section):
-    """How one output's correlation on the grid was factored (montecarlo.FactorInfo)."""
-
-    output: int
-    method: str
-    precision: str
-    rank: int
-    points: int
-    tolerance_requested: float
-    tolerance: float
-    tolerance_reached: bool
-    max_residual_variance: float
-    max_diagonal_excess: float
-    noise_floor: float
-    sigma_rel_diff_vs_model: float
-    dtype: str
-    seconds: float
-    prior_rank: int | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="precision extended_low_rank: rank of the long-double factor of the prior "
-        "kernel on data and grid",
-    )
-    prior_residual: float | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="precision extended_low_rank: its largest residual variance / s^2",
-    )
-
-
-class SamplerSection(Section):
-    """How the realizations were drawn (everything but the statistics T themselves)."""
-
-    grid: list[int]
-    realizations: int
-    seed: int
-    dtype: str
-    chunk: int
-    streams: str
-    factors: list[FactorSection]
-    residual: str
-    elapsed_s: float
-    factor_s: float
-    sampling_s: float
-    flops: float
-    sampling_gflops: float
-    workers: int
-    requested: int | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="with montecarlo.stop: the cap asked for (realizations were drawn)",
-    )
-
-
-class StoppingRuleSection(Section):
-    """``montecarlo.stop``: when the sequential sampling stopped (certify.statement.sequential)."""
-
-    min_probability: float
-    confidence: float
-    max_realizations: int
-    check_every: int
-    lower_end: Literal["confidence_sequence", "kac_rice"] = Field(
-        description="what the pass side compared with p: the grid confidence sequence's lower "
-        "end, or the box's Kac–Rice lower end (computed before sampling)"
-    )
-    rule: str
-
-
-class ProbabilitySearchSection(Section):
-    """The `probability` mode: how the smallest common β certified at level p was found."""
-
-    probability: float
-    confidence: float
-    realizations: int
-    reachable: bool
-    beta: float | None
-    max_certifiable: float
-    realizations_needed: int
-    message: str
-    domain: Literal["box", "grid"] | None = OMIT_IF_NONE
-    grid_beta: float | None = OMIT_IF_NONE
-
-
-class ProbabilisticBoundSection(Section):
-    """Proposition 1 estimated by Monte-Carlo: P(E(β)) with a Clopper–Pearson interval."""
-
-    beta: Vector
-    band: Vector = Field(description="β_i σ̄_i")
-    realizations: int
-    confidence: float
-    successes: int
-    estimate: float
-    interval: Interval
-    method: str
-    per_dimension: list[DimensionBoundSection]
-    scenario_beta: Vector
-    scenario_lower_bound: float
-    scenario_violation: float
-    scenario_violation_per_dimension: float
-    grid: list[int]
-    seed: int
-    bound_mode: Literal["beta", "band", "probability"]
-    sampler: SamplerSection
-    domain: Literal["box", "grid"] = Field(
-        description="'box': interval[0] holds on the continuous box X; 'grid': on grid points"
-    )
-    grid_interval: Interval = Field(description="the grid-only Clopper–Pearson interval")
-    lower_bound: BoxLowerBoundSection | None = OMIT_IF_NONE
-    probability_search: ProbabilitySearchSection | None = OMIT_IF_NONE
-    # With montecarlo.stop (sequential sampling; `realizations` then counts the rows drawn):
-    sequential: bool | None = OMIT_IF_NONE
-    decision: Literal["pass", "fail", "undecided"] | None = OMIT_IF_NONE
-    min_probability: float | None = OMIT_IF_NONE
-    max_realizations: int | None = OMIT_IF_NONE
-    stopping_rule: StoppingRuleSection | None = OMIT_IF_NONE
-    scenario_method: str | None = OMIT_IF_NONE
-
-
-# --------------------------------------------------------------------------------------------
-# deterministic_bound, controller, model, validation, sets
-
-
-class DeterministicBoundSection(Section):
-    """Lemmas 4–5: β̃_i from an RKHS-norm bound, or the reason it does not exist (`error`)."""
-
-    lipschitz: Vector
-    lipschitz_source: Literal["given", "estimated"]
-    rkhs_norm_bound: Vector
-    radicand: Vector
-    lipschitz_method: str | None = OMIT_IF_NONE
-    error: str | None = OMIT_IF_NONE
-    beta_tilde: Vector | None = OMIT_IF_NONE
-    beta_tilde_sigma_bar: Vector | None = OMIT_IF_NONE
-
-
-class ControllerSection(Section):
-    """All constants of Theorem 1 (CONTRACT keys first, then what re-checking needs)."""
-
-    eta: Vector
-    rho0: Vector
-    rho_inf: Vector
-    decay: Vector
-    decay_max: float
-    c: Vector
-    d: Vector
-    beta: Vector
-    g: Matrix
-    reach_time: float
-    boundary_layer: Vector = Field(description="φ_i of the smoothed sign; 0 = the pure sign")
-    law: str
-    reach_time_per_dimension: Vector
-    rho_star: Vector
-    rho_inf_fraction: float
-    xi_nonempty: list[bool]
-    construction: list[str]
-    initial: Matrix
-    target: Matrix
-    invariant_box: Matrix
-
-
-class ModelOutput(Section):
-    y: Vector
-    signal_std: float
-    lengthscales: Vector
-    jitter: float
-    noise_std: float | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="this output's σ_f when learned (else the section's noise_std)",
-    )
-
-
-class ModelSection(Section):
-    """Everything needed to evaluate μ(x) and σ(x) exactly anywhere."""
-
-    kernel: Literal["squared_exponential_ard"]
-    prior_mean: Literal["zero"]
-    formula: str
-    noise_std: float = Field(
-        description="σ_f of every output; where outputs[i].noise_std is present (learned "
-        "noise) that one is output i's, and this is output 0's"
-    )
-    x: Matrix
-    outputs: list[ModelOutput]
-
-
-class PlantSection(Section):
-    trajectories: int
-    reached: int
-    reached_by_reach_time: int
-    funnel_violations: int
-    max_reach_time: float | None
-    max_abs_u: float
-
-
-class ValidationSection(PlantSection):
-    """Closed-loop simulation summary (all plants together), then per plant."""
-
-    reach_time_bound: float
-    t_final: float
-    integrator: str
-    plants: dict[str, PlantSection]
-    ok: bool
-    gp_evaluation: str | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="how the simulation evaluated μ and σ: 'exact', or at large N σ through "
-        "the low-rank identity of certify/bounds/fastposterior.py with the largest relative gap "
-        "bound of σ² to the exact one (μ exact)",
-    )
-
-
-class SetsSection(Section):
-    state: Matrix
-    initial: Matrix
-    target: Matrix
-
-
-class BlasLibrarySection(Section):
-    """One BLAS/LAPACK or OpenMP library loaded when the statement was made (threadpoolctl)."""
-
-    user_api: str = Field(description="'blas' or 'openmp'")
-    internal_api: str = Field(description="e.g. openblas, mkl, blis, flexiblas, openmp")
-    version: str | None
-    kernel: str | None = Field(
-        description="the kernel in use (OpenBLAS/BLIS `architecture`, e.g. SkylakeX, Haswell; "
-        "OPENBLAS_CORETYPE overrides it); null where the library does not say"
-    )
-    threading_layer: str | None
-    num_threads: int
-    prefix: str
-    filename: str = Field(description="the shared object's file name (numpy's and scipy's)")
-
-
-class Software(Section):
-    """What computed the certificate: the package, and (since issue 20) the numerical stack
-    below it (certify.base.stack). The stack's fields are absent from older certificates."""
-
-    name: str
-    version: str
-    python: str | None = OMIT_IF_NONE
-    implementation: str | None = OMIT_IF_NONE
-    numpy: str | None = OMIT_IF_NONE
-    scipy: str | None = OMIT_IF_NONE
-    blas: list[BlasLibrarySection] | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="the BLAS/LAPACK (and OpenMP) libraries loaded, with version and kernel",
-    )
-    threads: dict[str, int] | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="threads per user API (blas, openmp) when the statement was made, and "
-        "`cpus`; the fit, σ̄ polish, Monte-Carlo and simulation pin BLAS to 1 thread",
-    )
-    environment: dict[str, str] | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        description="thread and kernel environment variables that were set "
-        "(OPENBLAS_NUM_THREADS, OMP_NUM_THREADS, OPENBLAS_CORETYPE, ...)",
-    )
-    cpu: str | None = OMIT_IF_NONE
-    machine: str | None = OMIT_IF_NONE
-    platform: str | None = OMIT_IF_NONE
-    lock: str | None = Field(
-        None,
-        exclude_if=_absent_if_none,
-        pattern="^(sha256:[0-9a-f]{64}|unlocked)$",
-        description="sha256 of the requirements.lock the install came from, or 'unlocked'",
-    )
-
-
-class Predicate(Section):
-    """The predicate of ``https://funnel-certify.dev/reachability/v1``."""
-
-    gp: GPSection
-    probabilistic_bound: ProbabilisticBoundSection
-    deterministic_bound: DeterministicBoundSection
-    controller: ControllerSection
-    model: ModelSection
-    validation: ValidationSection
-    sets: SetsSection
-    guarantee: str
-    data: DataRecordSection | None = OMIT_IF_NONE
-    # Added by attest.build_statement when the statement is made:
-    spec_digest: str | None = OMIT_IF_NONE
-    software: Software | None = OMIT_IF_NONE
-    created: str | None = OMIT_IF_NONE
-
-
-class Digest(Section):
-    sha256: Annotated[str, Field(pattern="^[0-9a-f]{64}$")]
-
-
-class Subject(Section):
-    name: str
-    digest: Digest
-
-
-class Statement(Section):
-    """An in-toto Statement v1 carrying the reachability predicate."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
-
-    type_: Literal["https://in-toto.io/Statement/v1"] = Field(alias="_type")
-    subject: Annotated[list[Subject], Field(min_length=1)]
-    predicate_type: Literal["https://funnel-certify.dev/reachability/v1"] = Field(
-        alias="predicateType"
-    )
-    predicate: Predicate
-
-
-def json_schema() -> dict[str, Any]:
-    """The JSON Schema (2020-12) of a certificate's statement, as published."""
-    schema = Statement.model_json_schema(by_alias=True)
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "$id": "https://funnel-certify.dev/reachability/v1/statement.schema.json",
-        **schema,
-    }
-
-
-def json_schema_text() -> str:
-    """:func:`json_schema` as the bytes of ``docs/certificate.schema.json``."""
-    return json.dumps(json_schema(), indent=2, ensure_ascii=False, sort_keys=True) + "\n"
-
-
-def parse_statement(statement: Mapping[str, Any]) -> Statement:
-    """Validate a statement against the schema. Raises InvalidStatementError naming the field."""
-    try:
-        return Statement.model_validate(statement)
-    except ValidationError as e:
-        first = e.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "statement"
-        raise InvalidStatementError(
-            f"{where}: {first['msg']} ({e.error_count()} problem(s) in the statement)"
-        ) from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -813,10 +252,10 @@ def sampler_section(mc: MonteCarloResult) -> SamplerSection:
 
 
 def _search(
-    found: BetaForProbability | None, box: BoxStatement | None
+    found: BetaForProbability | None, result: LowerResult
 ) -> ProbabilitySearchSection | None:
-    """How β was found; in the box domain it is read off the box lower end (the grid's own
-    search is kept beside it as ``grid_beta`` and in the message)."""
+    """How β was found; a lower-bound method may read it off its own lower end (the box keeps
+    the grid's own search beside it as ``grid_beta`` and in the message)."""
     if found is None:
         return None
     grid = ProbabilitySearchSection(
@@ -829,83 +268,35 @@ def _search(
         realizations_needed=found.realizations_needed,
         message=found.message,
     )
-    if box is None:
-        return grid
-    beta = box.kac_rice[0].beta
-    return grid.model_copy(
-        update={
-            "reachable": True,
-            "beta": beta,
-            "message": (
-                f"common β = {beta:.6g} is the smallest whose Kac–Rice box lower end is ≥ "
-                f"{found.probability} (the box lower end needs no sample; on the grid alone: "
-                f"{found.message})"
-            ),
-            "domain": "box",
-            "grid_beta": found.beta,
-        }
-    )
-
-
-def _kac_rice(k: ExceedanceSummary) -> KacRiceSection:
-    first, last, nodes = k.t_grid
-    return KacRiceSection(
-        output=k.output,
-        beta=k.beta,
-        expected_maxima_above_beta=k.expected_maxima_above_beta,
-        quadrature_allowance=k.quadrature_allowance,
-        sup_abs_exceedance_bound=k.sup_abs_exceedance_bound,
-        by_stratum=dict(k.by_stratum),
-        spatial_nodes=k.spatial_nodes,
-        cells_per_axis=dict(k.cells_per_axis),
-        nodes_per_cell=k.nodes_per_cell,
-        t_grid={"from": first, "to": last, "nodes": nodes},
-        precision=k.precision,
-        precision_nodes=dict(k.precision_nodes) or None,
-        max_float64_rounding=k.max_float64_rounding,
-        mesh={kind: dict(v) for kind, v in k.mesh.items()} or None,
-        anchors=k.anchors,
-        narrowest_width=k.narrowest_width,
-        low_rank=None if k.low_rank is None else dataclasses.asdict(k.low_rank),
-    )
+    update = lower.member(result.method).search_update(result, found)
+    return grid.model_copy(update=update) if update else grid
 
 
 def _probabilistic(
     problem: Problem,
-    prob: ProbabilisticBound,
     sigma_bar: Sequence[float],
     mc: MonteCarloResult,
-    search: BetaForProbability | None,
-    box: BoxStatement | None,
+    result: LowerResult,
     seq: SequentialBound | None = None,
 ) -> ProbabilisticBoundSection:
-    """The grid statement, and in the box domain its lower ends replaced (docs/box_bound.md);
-    with montecarlo.stop, the stopping rule and its decision (certify.statement.sequential)."""
-    from certify.bounds.boxstatement import LOWER_METHOD
-
+    """The grid statement, its lower ends replaced by the method's own statement where it has
+    one (the box: docs/box_bound.md); with montecarlo.stop, the stopping rule and its decision
+    (certify.statement.sequential)."""
+    prob, member = result.probabilistic, lower.member(result.method)
     per = [_dimension(d) for d in prob.per_dimension]
-    interval, method, lower = prob.interval.to_list(), prob.method, None
-    if box is not None:
-        interval = box.interval.to_list()
-        method = f"{box.method} Grid statement: {prob.method}"
-        if seq is not None:
-            from certify.statement.sequential import BOX_NOTE
-
-            method = f"{method} {BOX_NOTE}"
+    interval, method = prob.interval.to_list(), prob.method
+    own = result.statement
+    if own is not None:
+        interval = own.interval.to_list()
+        method = f"{own.method} Grid statement: {prob.method}"
+        if seq is not None and member.gate_note is not None:
+            method = f"{method} {member.gate_note}"
         per = [
             DimensionBoundSection(
                 successes=d.successes, interval=ci.to_list(), grid_interval=d.interval
             )
-            for d, ci in zip(per, box.per_dimension, strict=True)
+            for d, ci in zip(per, own.per_dimension, strict=True)
         ]
-        lower = BoxLowerBoundSection(
-            method=LOWER_METHOD,
-            winner=box.lower_winner,
-            candidates=dict(box.lower_candidates),
-            lowered_to_grid_upper_end=box.clamped,
-            kac_rice=[_kac_rice(k) for k in box.kac_rice],
-            rigour=dict(box.kac_rice[0].rigour) if box.kac_rice else None,
-        )
     return ProbabilisticBoundSection(
         beta=list(prob.beta),
         band=[float(b * s) for b, s in zip(prob.beta, sigma_bar, strict=True)],
@@ -924,19 +315,19 @@ def _probabilistic(
         seed=problem.montecarlo.seed,
         bound_mode=problem.bound.mode,
         sampler=sampler_section(mc),
-        domain="box" if box is not None else "grid",
+        domain=member.name,
         grid_interval=prob.interval.to_list(),
-        lower_bound=lower,
-        probability_search=_search(search, box),
-        **({} if seq is None else _sequential_fields(seq, box is not None)),
+        lower_bound=member.certificate_section(result),
+        probability_search=_search(result.search, result),
+        **({} if seq is None else _sequential_fields(seq, result)),
     )
 
 
-def _sequential_fields(seq: SequentialBound, box: bool) -> dict[str, Any]:
+def _sequential_fields(seq: SequentialBound, result: LowerResult) -> dict[str, Any]:
     from certify.statement.sequential import SCENARIO_METHOD
 
-    rule = seq.rule
-    lower = "the box's Kac–Rice lower end at β" if box else None
+    rule, member = seq.rule, lower.member(result.method)
+    words = member.gate_words
     return {
         "sequential": True,
         "decision": seq.decision,
@@ -947,8 +338,8 @@ def _sequential_fields(seq: SequentialBound, box: bool) -> dict[str, Any]:
             confidence=rule.confidence,
             max_realizations=rule.max_realizations,
             check_every=rule.check_every,
-            lower_end="kac_rice" if box else "confidence_sequence",
-            rule=rule.description() if lower is None else rule.description(lower),
+            lower_end=member.gate_lower_end or "confidence_sequence",  # type: ignore[arg-type]
+            rule=rule.description() if words is None else rule.description(words),
         ),
         "scenario_method": SCENARIO_METHOD,
     }
@@ -1054,62 +445,48 @@ def guarantee_text(
     reach_time: float,
     box: BoxStatement | None = None,
     seq: SequentialBound | None = None,
+    *,
+    result: LowerResult | None = None,
 ) -> str:
     """The guarantee in words a control engineer can check by hand. Intervals are rounded
-    outward to 6 decimals, so the text never claims more than the numbers."""
+    outward to 6 decimals, so the text never claims more than the numbers. ``result``: the
+    lower-bound method's (default: the box statement ``box`` if given, else the grid's)."""
     from certify.bounds.stats import round_outward
 
     def shown(ci: ConfidenceInterval) -> str:
         r = round_outward(ci, 6)
         return f"[{r.lo:.6f}, {r.hi:.6f}]"
 
-    mc = problem.montecarlo
-    grid = "x".join(map(str, mc.grid))
+    result = result or _lower_result(prob, box)
+    member = lower.member(result.method)
     reach = (
         "On E(beta), the funnel controller with the parameters below keeps every trajectory "
         f"from X_a inside the funnel and inside X_b from t = {reach_time:.6g} on (Theorem 1)."
     )
-    if seq is not None:
-        return (
-            _sequential_guarantee(problem, prob, seq, box, shown)
-            + " "
-            + reach
-            + ("" if box is not None else _GRID_CAVEAT)
-        )
-    if box is not None:
-        return (
-            f"With confidence {mc.confidence:.12g}, the posterior probability of the event "
-            "E(beta) = {|f_i(x) - mu_i(x)| <= beta_i sigma_i(x) for all x in the continuous box "
-            f"X and all i}} lies in {shown(box.interval)}. The lower end is a deterministic "
-            "Kac-Rice bound on the expected number of local maxima of the normalized error above "
-            "beta (valid for the whole box, see lower_bound); the upper end is the Clopper-"
-            f"Pearson end of {prob.successes} of {mc.realizations} posterior realizations on "
-            f"the {grid} grid (grid-only interval {shown(prob.interval)}). " + reach
-        )
-    return (
-        f"With confidence {mc.confidence:.12g}, the posterior probability of the event "
-        "E(beta) = {|f_i(x) - mu_i(x)| <= beta_i sigma_i(x) for all grid points x and all i} "
-        f"lies in {shown(prob.interval)} (Clopper-Pearson, {prob.successes} of "
-        f"{mc.realizations} posterior realizations on the {grid} grid over X). "
-        + reach
-        + _GRID_CAVEAT
-    )
+    if seq is None:
+        interval = member.guarantee(problem, result, shown)
+    else:
+        interval = _sequential_guarantee(problem, prob, seq, result, shown)
+    return f"{interval} {reach}{member.caveat}"
 
 
-_GRID_CAVEAT = (
-    " A sup over a grid is below the sup over the box, so the lower end is optimistic for the "
-    "continuous box; the upper end stays valid."
-)
+def _lower_result(
+    prob: ProbabilisticBound,
+    box: BoxStatement | None,
+    search: BetaForProbability | None = None,
+) -> LowerResult:
+    """The older call form (a box statement or none) as a lower-bound result."""
+    return LowerResult("grid" if box is None else "box", prob, search, box)
 
 
 def _sequential_guarantee(
     problem: Problem,
     prob: ProbabilisticBound,
     seq: SequentialBound,
-    box: BoxStatement | None,
+    result: LowerResult,
     shown: Any,
 ) -> str:
-    """The statement of a sequential run (montecarlo.stop), grid or box, with its decision."""
+    """The statement of a sequential run (montecarlo.stop), with its decision."""
     rule = seq.rule
     p = f"{rule.min_probability:g}"
     grid = "x".join(map(str, problem.montecarlo.grid))
@@ -1125,22 +502,8 @@ def _sequential_guarantee(
         f"posterior realizations on the {grid} grid over X, valid at the data-dependent "
         "stopping time of the sequential rule"
     )
-    if box is None:
-        return (
-            f"With confidence {rule.confidence:.12g}, the posterior probability of the event "
-            "E(beta) = {|f_i(x) - mu_i(x)| <= beta_i sigma_i(x) for all grid points x and all "
-            f"i}} lies in {shown(prob.interval)}: {sample}; {verdict}."
-        )
-    return (
-        f"With confidence {rule.confidence:.12g}, the posterior probability of the event "
-        "E(beta) = {|f_i(x) - mu_i(x)| <= beta_i sigma_i(x) for all x in the continuous box "
-        f"X and all i}} lies in {shown(box.interval)}. The lower end holds for the continuous "
-        "box: a deterministic Kac-Rice bound on the expected number of local maxima of the "
-        "normalized error above beta (see lower_bound), computed before sampling; it uses none "
-        "of the confidence budget, so no split of delta is needed. The upper end is that of "
-        f"{sample} (grid-only interval {shown(prob.interval)}); so the interval is valid at "
-        f"that data-dependent stopping time. {verdict[0].upper()}{verdict[1:]}."
-    )
+    member = lower.member(result.method)
+    return member.sequential_guarantee(problem, result, seq, sample, verdict, shown)
 
 
 def build_predicate(
@@ -1157,24 +520,22 @@ def build_predicate(
     box: BoxStatement | None = None,
     sequential: SequentialBound | None = None,
     build: ModelBuild | None = None,
+    lower_bound: LowerResult | None = None,
 ) -> Predicate:
     """The certificate's predicate from the pipeline's results: the one place it is written.
 
     ``sequential`` (montecarlo.stop): the stopped run; ``probabilistic`` is then its grid
     statement (:meth:`certify.statement.sequential.SequentialBound.grid_bound`). ``build``: how the
-    model's rows were chosen (fit subset, reduction; certify.model.subsets)."""
+    model's rows were chosen (fit subset, reduction; certify.model.subsets). ``lower_bound``:
+    the lower-bound method's result (certify.statement.lower); without it, ``box`` (a box
+    statement) or the grid statement."""
     params = controller.params
     learned = any(r.noise_fitted for r in fit)
+    result = lower_bound or _lower_result(probabilistic, box, search)
     return Predicate(
         gp=_gp(problem, fit, sigma_bar, build),
         probabilistic_bound=_probabilistic(
-            problem,
-            probabilistic,
-            [s.value for s in sigma_bar],
-            montecarlo,
-            search,
-            box,
-            sequential,
+            problem, [s.value for s in sigma_bar], montecarlo, result, sequential
         ),
         deterministic_bound=deterministic_section(deterministic),
         controller=controller_section(params),
@@ -1185,160 +546,8 @@ def build_predicate(
             initial=problem.sets.initial.tolist(),
             target=problem.sets.target.tolist(),
         ),
-        guarantee=guarantee_text(problem, probabilistic, params.reach_time, box, sequential),
+        guarantee=guarantee_text(
+            problem, probabilistic, params.reach_time, seq=sequential, result=result
+        ),
         data=data_record_section(problem),
     )
-
-
-# --------------------------------------------------------------------------------------------
-# Reading a certificate back
-
-
-def gp_model(section: Mapping[str, Any]) -> GPModel:
-    """The exact GP model of a certificate's `model` section."""
-    from certify.model.gp import GPModel, GPPosterior, Hyperparameters
-
-    try:
-        m = ModelSection.model_validate(section)
-    except ValidationError as e:
-        raise InvalidStatementError(f"model: section is incomplete or malformed: {e}") from None
-    X = np.asarray(m.x, dtype=float)
-    outs = tuple(
-        GPPosterior.condition(
-            X,
-            np.asarray(o.y, float),
-            Hyperparameters(o.signal_std, tuple(o.lengthscales)),
-            m.noise_std if o.noise_std is None else o.noise_std,
-        )
-        for o in m.outputs
-    )
-    return GPModel(outs)
-
-
-def check_model_rows(predicate: Mapping[str, Any]) -> None:
-    """A reduced dataset (``gp.reduction``): the rows of ``model`` are the ones recorded.
-
-    Recomputes ``rows_sha256`` from ``model.x`` and the outputs' y and compares it, and checks
-    that ``model`` has ``points`` rows and ``indices`` has as many sorted, distinct entries
-    below ``rows_in``. A verifier holding the data can further check
-    ``x[indices] == model.x``. Raises InvalidStatementError on a mismatch."""
-    from certify.model.subsets import indices_digest, rows_digest
-
-    red = (predicate.get("gp") or {}).get("reduction")
-    if red is None:
-        return
-    model = predicate.get("model") or {}
-    try:
-        x = np.asarray(model["x"], dtype=float)
-        y = np.stack([np.asarray(o["y"], dtype=float) for o in model["outputs"]], axis=1)
-        idx = [int(i) for i in red["indices"]]
-    except (KeyError, TypeError, ValueError) as e:
-        raise InvalidStatementError(f"gp.reduction / model: malformed: {e}") from None
-    if len(x) != red.get("points") or len(idx) != len(x):
-        raise InvalidStatementError("gp.reduction: points does not match the rows of model.x")
-    if idx != sorted(set(idx)) or (idx and not 0 <= idx[0] <= idx[-1] < red.get("rows_in", 0)):
-        raise InvalidStatementError("gp.reduction.indices: must be sorted, distinct rows")
-    if indices_digest(idx) != red.get("indices_sha256"):
-        raise InvalidStatementError("gp.reduction.indices_sha256 does not match its indices")
-    if rows_digest(x, y) != red.get("rows_sha256"):
-        raise InvalidStatementError(
-            "gp.reduction.rows_sha256 does not match the rows of model: the model is not "
-            "conditioned on the recorded rows"
-        )
-
-
-def _vector(d: Mapping[str, Any], key: str, n: int | None) -> np.ndarray:
-    try:
-        v = np.asarray(d[key], dtype=float)
-    except KeyError:
-        raise InvalidStatementError(f"controller: missing key {key!r}") from None
-    except (TypeError, ValueError) as e:
-        raise InvalidStatementError(f"controller.{key}: malformed numbers: {e}") from None
-    if v.ndim != 1 or (n is not None and v.shape != (n,)) or not np.all(np.isfinite(v)):
-        raise InvalidStatementError(f"controller.{key}: must be {n or 'n'} finite numbers")
-    return v
-
-
-def _matrix(d: Mapping[str, Any], key: str, n: int) -> np.ndarray:
-    try:
-        a = np.asarray(d[key], dtype=float)
-    except KeyError:
-        raise InvalidStatementError(f"controller: missing key {key!r}") from None
-    except (TypeError, ValueError) as e:
-        raise InvalidStatementError(f"controller.{key}: malformed numbers: {e}") from None
-    if a.ndim != 2 or a.shape[0] != n or not np.all(np.isfinite(a)):
-        raise InvalidStatementError(f"controller.{key}: must be a finite matrix with {n} rows")
-    return a
-
-
-def funnel_parameters(d: Mapping[str, Any]) -> FunnelParameters:
-    """Theorem 1's constants from a `controller` section; every stored number is used as is.
-
-    Derived fields a section may lack (ρ*, T_i, Ξ_i ≠ ∅, the invariant box) are recomputed
-    from the stored constants exactly as :func:`certify.control.funnel.synthesize` computes them.
-    """
-    from certify.base.arrays import frozen_array
-    from certify.control import funnel
-
-    n = len(_vector(d, "eta", None))
-    names = ("eta", "rho0", "rho_inf", "decay", "c", "d", "beta", "boundary_layer")
-    vec = {k: _vector(d, k, n) for k in names}
-    g, initial, target = (_matrix(d, k, n) for k in ("g", "initial", "target"))
-    if np.any(vec["c"] <= 0) or np.any(vec["d"] <= 0) or np.any(vec["rho_inf"] <= 0):
-        raise InvalidStatementError("controller: c, d and rho_inf must be positive")
-    rs = np.asarray(d.get("rho_star", funnel.rho_star(vec["eta"], vec["c"], vec["d"], target)))
-    T = np.asarray(
-        d.get(
-            "reach_time_per_dimension",
-            funnel.reach_time(vec["rho0"], vec["rho_inf"], rs, vec["decay"]),
-        ),
-        dtype=float,
-    )
-    lo_x, hi_x = funnel.xi_set(initial, target)
-    nonempty = tuple(bool(v) for v in d.get("xi_nonempty", list(lo_x <= hi_x)))
-    default_construction = ["xi" if a < b else "hull" for a, b in zip(lo_x, hi_x, strict=True)]
-    construction = tuple(str(v) for v in d.get("construction", default_construction))
-    fraction = float(d.get("rho_inf_fraction", float(np.max(vec["rho_inf"] / rs))))
-    inv = d.get("invariant_box")
-    invariant = (
-        np.asarray(inv, dtype=float)
-        if inv is not None
-        else funnel.invariant_box(
-            vec["eta"],
-            vec["rho0"] + vec["rho_inf"],
-            vec["c"],
-            vec["d"],
-            vec["rho_inf"],
-            vec["boundary_layer"],
-            initial,
-        )
-    )
-    return funnel.FunnelParameters(
-        **{k: frozen_array(v) for k, v in vec.items()},
-        g=frozen_array(g),
-        initial=frozen_array(initial),
-        target=frozen_array(target),
-        rho_star=frozen_array(rs),
-        reach_time_per_dimension=frozen_array(T),
-        xi_nonempty=nonempty,
-        construction=construction,
-        rho_inf_fraction=fraction,
-        invariant_box=frozen_array(invariant),
-    )
-
-
-def controller_from_predicate(predicate: Mapping[str, Any]) -> Controller:
-    """The controller of a certificate's predicate (`model` + `controller`), exactly."""
-    from certify.control.funnel import Controller
-
-    for key in ("model", "controller"):
-        if key not in predicate:
-            raise InvalidStatementError(f"{key}: the predicate has no `{key}` section")
-    check_model_rows(predicate)
-    model = gp_model(predicate["model"])
-    params = funnel_parameters(predicate["controller"])
-    if model.n != params.n:
-        raise InvalidStatementError(
-            f"controller: model has {model.n} outputs but the controller {params.n} dimensions"
-        )
-    return Controller(params, model)

@@ -114,7 +114,16 @@ def test_the_graph_sees_every_module() -> None:
     assert len(MODULES) == len(list((ROOT / "certify").rglob("*.py"))) - 1 - len(SUBPACKAGES)
 
 
-STORE = ["store/__init__", "store/base", "store/sqlite", "store/postgres", "store/pglocal"]
+STORE = [
+    "store/__init__",
+    "store/base",
+    "store/records",
+    "store/schema",
+    "store/urls",
+    "store/sqlite",
+    "store/postgres",
+    "store/pglocal",
+]
 
 
 @pytest.mark.parametrize("module", [*STORE, "errors", "settings", "jobs"])

@@ -1,8 +1,9 @@
 """The job and certificate store: one interface, written once in portable SQL, two backends.
 
-``base``: the dialect-independent store (the interface and its guarantees, the records, the
-SQL, the schema migrations with the dialects' type names as slots); ``sqlite`` and
-``postgres``: the backends, which import ``base`` only; ``pglocal``: a throw-away local
+``base``: the dialect-independent store (the interface and its guarantees, the SQL);
+``records``: the job, certificate and dataset records; ``schema``: the migrations with the
+dialects' type names as slots, and what a backend provides; ``urls``: store URLs. ``sqlite``
+and ``postgres``: the backends, which import those modules only; ``pglocal``: a throw-away local
 PostgreSQL server (tests, benchmarks). This module is the factory, the one place that knows
 every backend; ``base`` never imports a backend.
 """
@@ -14,7 +15,8 @@ import os
 import time
 from pathlib import Path
 
-from service.store.base import _SQLITE_PREFIX, MARKER, Store, redact_url, store_kind
+from service.store.base import Store
+from service.store.urls import _SQLITE_PREFIX, MARKER, redact_url, store_kind
 
 
 def open_store(

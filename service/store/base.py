@@ -4,9 +4,10 @@ The factory :func:`service.store.open_store` gives a ``SqliteStore`` (``sqlite:/
 the embedded default: one file in WAL mode, one machine) or a ``PostgresStore``
 (``postgresql://...``: shared by any number of API replicas and workers). Everything that
 decides what happens to a job — idempotency, the queue bound, claiming, leases, attempt
-fencing, cancel — is in this module, and so is the schema (:data:`MIGRATIONS`, written once);
-a backend (``service.store.sqlite``, ``service.store.postgres``, which import this module and
-nothing of each other) supplies connections, transactions and a :class:`Dialect` (a few SQL
+fencing, cancel — is in this module; the schema is :mod:`service.store.schema` (written once),
+the records :mod:`service.store.records`, the URLs :mod:`service.store.urls`. A backend
+(``service.store.sqlite``, ``service.store.postgres``, which import these modules and nothing
+of each other) supplies connections, transactions and a :class:`Dialect` (a few SQL
 fragments and the column types the migrations leave open). This module imports no backend.
 
 Guarantees, on both backends:
@@ -46,10 +47,7 @@ import uuid
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager
-from dataclasses import dataclass
-from functools import cache
-from typing import Any, Literal, Protocol
-from urllib.parse import urlsplit, urlunsplit
+from typing import Any, Literal
 
 from service.errors import (
     DatasetQuotaError,
@@ -58,28 +56,25 @@ from service.errors import (
     ServiceError,
 )
 from service.errors import StoreUnavailableError as StoreUnavailableError  # re-exported
+from service.store.records import (
+    DATASET_COLUMNS,
+    JOB_COLUMNS,
+    STATUSES,
+    CertificateRecord,
+    DatasetRecord,
+    JobRecord,
+    StopReason,
+    dataset_from_row,
+    job_from_row,
+)
+from service.store.schema import OWN_TABLES, SCHEMA_VERSION, Connection, Dialect, render
+from service.store.schema import StoreSchemaError as StoreSchemaError  # re-exported
+from service.store.urls import MARKER, redact_url
+from service.store.urls import StoreConfigError as StoreConfigError  # re-exported
+from service.store.urls import sqlite_url as sqlite_url  # re-exported
+from service.store.urls import store_kind as store_kind  # re-exported
 
 logger = logging.getLogger("service.store")
-
-Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
-STATUSES: tuple[Status, ...] = ("queued", "running", "succeeded", "failed", "canceled")
-TERMINAL: frozenset[str] = frozenset({"succeeded", "failed", "canceled"})
-StopReason = Literal["deleted", "superseded", "canceled", "expired"]
-
-#: Version of the schema this software writes; a store at a lower version is migrated on open,
-#: one at a higher version is refused. 1: jobs and certificates; 2: warnings; 3: leases;
-#: 4: progress_detail (a stage's own report: with montecarlo.stop, the running confidence
-#: sequence); 5: datasets (uploaded data, per owner, addressed by content); 6: specs (the
-#: spec of each certificate, by its digest, for replay) and certificates.spec_digest.
-SCHEMA_VERSION = 6
-
-
-class StoreConfigError(ServiceError, ValueError):
-    """``CERTIFY_DATABASE_URL`` names no store this software can open."""
-
-
-class StoreSchemaError(RuntimeError):
-    """The store was written by a newer version of this software."""
 
 
 class StoreRefusedError(ServiceError, RuntimeError):
@@ -92,259 +87,6 @@ class StoreMissingError(StoreRefusedError):
 
 class StoreForeignError(StoreRefusedError):
     """The database (or file) is not a funnel-certify store: it holds something else."""
-
-
-#: Tables of this software's schema (any backend); a version-0 store holding others is foreign.
-OWN_TABLES = frozenset(
-    {"jobs", "certificates", "datasets", "specs", "certify_schema", "sqlite_sequence"}
-)
-
-
-# --------------------------------------------------------------------------------------------
-# Records
-
-
-@dataclass(frozen=True)
-class JobRecord:
-    """One job as stored."""
-
-    id: str
-    owner: str
-    status: Status
-    spec: dict[str, Any]
-    body_digest: str
-    realizations: int
-    idempotency_key: str | None
-    created: float
-    started: float | None
-    finished: float | None
-    attempt: int
-    stage: str | None
-    done: int
-    total: int
-    cancel_requested: bool
-    error: dict[str, Any] | None
-    timings: dict[str, float] | None
-    certificate_id: str | None
-    #: Convergence warnings of a succeeded run (certify.diagnostics).
-    warnings: tuple[str, ...] = ()
-    lease_owner: str | None = None  # the replica that runs (or last ran) the current attempt
-    lease_expires: float | None = None  # seconds since the epoch, on the store's clock
-    #: The stage's own report (with montecarlo.stop: the running confidence sequence), kept
-    #: until replaced and cleared when a new attempt starts.
-    progress_detail: dict[str, Any] | None = None
-
-    @property
-    def terminal(self) -> bool:
-        return self.status in TERMINAL
-
-    @property
-    def duration(self) -> float | None:
-        if self.started is None or self.finished is None:
-            return None
-        return self.finished - self.started
-
-
-@dataclass(frozen=True)
-class CertificateRecord:
-    id: str
-    job_id: str
-    owner: str
-    keyid: str
-    envelope: dict[str, Any]
-    created: float
-    #: the predicate's spec_digest (None for certificates stored before schema version 6)
-    spec_digest: str | None = None
-
-
-@dataclass(frozen=True)
-class DatasetRecord:
-    """One uploaded dataset of one owner. ``id`` is ``sha256:`` + the hex SHA-256 of its
-    canonical JSON, which ``data`` holds (when it was asked for) decoded."""
-
-    id: str
-    owner: str
-    form: str
-    encoding: str
-    rows: int
-    n: int
-    m: int
-    bytes: int  # size of the canonical JSON
-    created: float
-    data: dict[str, Any] | None = None
-
-
-_DATASET_COLUMNS = "id, owner, form, encoding, row_count, n, m, size_bytes, created"
-
-
-def _dataset(row: Sequence[Any], data: str | None = None) -> DatasetRecord:
-    return DatasetRecord(
-        id=row[0],
-        owner=row[1],
-        form=row[2],
-        encoding=row[3],
-        rows=int(row[4]),
-        n=int(row[5]),
-        m=int(row[6]),
-        bytes=int(row[7]),
-        created=float(row[8]),
-        data=json.loads(data) if data is not None else None,
-    )
-
-
-_JOB_COLUMNS = (
-    "j.id, j.owner, j.status, j.spec, j.body_digest, j.realizations, j.idempotency_key, "
-    "j.created, j.started, j.finished, j.attempt, j.stage, j.done, j.total, j.cancel_requested, "
-    "j.error, j.timings, (SELECT c.id FROM certificates c WHERE c.job_id = j.id LIMIT 1), "
-    "j.warnings, j.lease_owner, j.lease_expires, j.progress_detail"
-)
-
-
-def _job(row: Sequence[Any]) -> JobRecord:
-    return JobRecord(
-        id=row[0],
-        owner=row[1],
-        status=row[2],
-        spec=json.loads(row[3]),
-        body_digest=row[4],
-        realizations=row[5],
-        idempotency_key=row[6],
-        created=row[7],
-        started=row[8],
-        finished=row[9],
-        attempt=row[10],
-        stage=row[11],
-        done=row[12],
-        total=row[13],
-        cancel_requested=bool(row[14]),
-        error=json.loads(row[15]) if row[15] else None,
-        timings=json.loads(row[16]) if row[16] else None,
-        certificate_id=row[17],
-        warnings=tuple(json.loads(row[18])) if row[18] else (),
-        lease_owner=row[19],
-        lease_expires=row[20],
-        progress_detail=json.loads(row[21]) if row[21] else None,
-    )
-
-
-# --------------------------------------------------------------------------------------------
-# What a backend provides
-
-
-class Cursor(Protocol):
-    rowcount: int
-
-    def fetchone(self) -> Sequence[Any] | None: ...
-
-    def fetchall(self) -> list[Sequence[Any]]: ...
-
-
-class Connection(Protocol):
-    """A connection inside one transaction; SQL uses ``?`` placeholders on every backend."""
-
-    def execute(self, sql: str, params: Sequence[Any] = ()) -> Cursor: ...
-
-
-_V1 = (
-    """CREATE TABLE IF NOT EXISTS jobs (
-{seq_column}    id TEXT PRIMARY KEY,
-    owner TEXT NOT NULL,
-    status TEXT NOT NULL CHECK (status IN ('queued','running','succeeded','failed','canceled')),
-    spec TEXT NOT NULL,
-    body_digest TEXT NOT NULL,
-    realizations {bigint} NOT NULL,
-    idempotency_key TEXT,
-    created {real} NOT NULL,
-    started {real},
-    finished {real},
-    attempt INTEGER NOT NULL DEFAULT 0,
-    stage TEXT,
-    done {bigint} NOT NULL DEFAULT 0,
-    total {bigint} NOT NULL DEFAULT 0,
-    cancel_requested INTEGER NOT NULL DEFAULT 0,
-    error TEXT,
-    timings TEXT
-)""",
-    "CREATE UNIQUE INDEX IF NOT EXISTS jobs_idempotency "
-    "ON jobs(owner, idempotency_key) WHERE idempotency_key IS NOT NULL",
-    "CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status, created)",
-    """CREATE TABLE IF NOT EXISTS certificates (
-    id TEXT PRIMARY KEY,
-    job_id TEXT NOT NULL,
-    owner TEXT NOT NULL,
-    keyid TEXT NOT NULL,
-    envelope TEXT NOT NULL,
-    created {real} NOT NULL
-)""",
-    "CREATE INDEX IF NOT EXISTS certificates_job ON certificates(job_id)",
-)
-_V2 = ("ALTER TABLE jobs ADD COLUMN warnings TEXT",)
-_V3 = (
-    "ALTER TABLE jobs ADD COLUMN lease_owner TEXT",
-    "ALTER TABLE jobs ADD COLUMN lease_expires {real}",
-)
-_V4 = ("ALTER TABLE jobs ADD COLUMN progress_detail TEXT",)
-_V5 = (
-    """CREATE TABLE IF NOT EXISTS datasets (
-{seq_column}    owner TEXT NOT NULL,
-    id TEXT NOT NULL,
-    form TEXT NOT NULL,
-    encoding TEXT NOT NULL,
-    row_count {bigint} NOT NULL,
-    n INTEGER NOT NULL,
-    m INTEGER NOT NULL,
-    size_bytes {bigint} NOT NULL,
-    created {real} NOT NULL,
-    data TEXT NOT NULL,
-    PRIMARY KEY (owner, id)
-)""",
-    "CREATE INDEX IF NOT EXISTS datasets_owner_created ON datasets(owner, created)",
-)
-_V6 = (
-    # the specs certificates were computed from, by digest (replay); shared by certificates
-    """CREATE TABLE IF NOT EXISTS specs (
-    digest TEXT PRIMARY KEY,
-    spec TEXT NOT NULL,
-    created {real} NOT NULL
-)""",
-    "ALTER TABLE certificates ADD COLUMN spec_digest TEXT",
-    "CREATE INDEX IF NOT EXISTS certificates_spec ON certificates(spec_digest)",
-)
-
-#: migrations[v]: the statements from schema version v to v + 1, with a dialect's type slots.
-MIGRATIONS: tuple[tuple[str, ...], ...] = (_V1, _V2, _V3, _V4, _V5, _V6)
-
-
-@dataclass(frozen=True)
-class Dialect:
-    """The SQL fragments that differ between backends (substituted into ``{name}`` slots)."""
-
-    name: str
-    now: str  # seconds since the epoch (float), on the database server's clock
-    greatest: str  # two-argument maximum
-    seq: str  # insertion order, the tie-break of ``created``
-    claim_lock: str  # appended to the claim's SELECT
-    # the schema's column types that differ (MIGRATIONS): a float64, a 64-bit integer, and the
-    # insertion-order column of jobs and datasets ("" where the database has one: SQLite's rowid)
-    real: str
-    bigint: str
-    seq_column: str
-
-    def sql(self, template: str) -> str:
-        return template.format(
-            now=self.now, greatest=self.greatest, seq=self.seq, claim_lock=self.claim_lock
-        )
-
-    @property
-    def migrations(self) -> tuple[tuple[str, ...], ...]:
-        """migrations[v]: statements from version v to v+1 (MIGRATIONS in this dialect)."""
-        return _migrations(self.real, self.bigint, self.seq_column)
-
-
-@cache
-def _migrations(real: str, bigint: str, seq_column: str) -> tuple[tuple[str, ...], ...]:
-    slots = {"real": real, "bigint": bigint, "seq_column": seq_column}
-    return tuple(tuple(s.format(**slots) for s in step) for step in MIGRATIONS)
 
 
 class Store(ABC):
@@ -396,13 +138,13 @@ class Store(ABC):
     # -- helpers --------------------------------------------------------------------------
 
     def _q(self, template: str) -> str:
-        return _render(self.dialect, template)
+        return render(self.dialect, template)
 
     def _select_job(self, db: Connection, job_id: str) -> JobRecord | None:
         row = db.execute(
-            self._q(f"SELECT {_JOB_COLUMNS} FROM jobs j WHERE j.id=?"), (job_id,)
+            self._q(f"SELECT {JOB_COLUMNS} FROM jobs j WHERE j.id=?"), (job_id,)
         ).fetchone()
-        return _job(row) if row else None
+        return job_from_row(row) if row else None
 
     def _migrate(self, create: bool = True) -> None:
         """Bring the schema to SCHEMA_VERSION (one transaction; concurrent openers wait).
@@ -472,12 +214,12 @@ class Store(ABC):
             if idempotency_key is not None:
                 row = db.execute(
                     self._q(
-                        f"SELECT {_JOB_COLUMNS} FROM jobs j WHERE j.owner=? AND j.idempotency_key=?"
+                        f"SELECT {JOB_COLUMNS} FROM jobs j WHERE j.owner=? AND j.idempotency_key=?"
                     ),
                     (owner, idempotency_key),
                 ).fetchone()
                 if row is not None:
-                    job = _job(row)
+                    job = job_from_row(row)
                     if job.body_digest != body_digest:
                         raise IdempotencyConflictError(
                             "this Idempotency-Key was used with a different body; use a new key "
@@ -527,12 +269,12 @@ class Store(ABC):
         with self._read() as db:
             rows = db.execute(
                 self._q(
-                    f"SELECT {_JOB_COLUMNS} FROM jobs j {clause} ORDER BY j.created, j.{{seq}} "
+                    f"SELECT {JOB_COLUMNS} FROM jobs j {clause} ORDER BY j.created, j.{{seq}} "
                     "LIMIT ? OFFSET ?"
                 ),
                 (*args, limit, offset),
             ).fetchall()
-        return [_job(r) for r in rows]
+        return [job_from_row(r) for r in rows]
 
     def counts(self) -> dict[str, int]:
         """Number of jobs in each status (every status present, 0 if none)."""
@@ -889,7 +631,7 @@ class Store(ABC):
                 raise DatasetQuotaError(row[0], max_datasets)
             db.execute(
                 self._q(
-                    f"INSERT INTO datasets ({_DATASET_COLUMNS}, data) "
+                    f"INSERT INTO datasets ({DATASET_COLUMNS}, data) "
                     "VALUES (?, ?, ?, ?, ?, ?, ?, ?, {now}, ?)"
                 ),
                 (
@@ -913,12 +655,12 @@ class Store(ABC):
     ) -> DatasetRecord | None:
         data = ", data" if with_data else ""
         row = db.execute(
-            f"SELECT {_DATASET_COLUMNS}{data} FROM datasets WHERE owner=? AND id=?",
+            f"SELECT {DATASET_COLUMNS}{data} FROM datasets WHERE owner=? AND id=?",
             (owner, dataset_id),
         ).fetchone()
         if row is None:
             return None
-        return _dataset(row, row[9] if with_data else None)
+        return dataset_from_row(row, row[9] if with_data else None)
 
     def get_dataset(
         self, owner: str, dataset_id: str, *, with_data: bool = False
@@ -933,12 +675,12 @@ class Store(ABC):
         with self._read() as db:
             rows = db.execute(
                 self._q(
-                    f"SELECT {_DATASET_COLUMNS} FROM datasets WHERE owner=? "
+                    f"SELECT {DATASET_COLUMNS} FROM datasets WHERE owner=? "
                     "ORDER BY created, {seq} LIMIT ? OFFSET ?"
                 ),
                 (owner, limit, offset),
             ).fetchall()
-        return [_dataset(r) for r in rows]
+        return [dataset_from_row(r) for r in rows]
 
     def delete_dataset(self, owner: str, dataset_id: str) -> bool:
         """Delete ``owner``'s dataset; False if there is none. Jobs are not touched: each
@@ -951,50 +693,3 @@ class Store(ABC):
         with self._read() as db:
             row = db.execute("SELECT 1").fetchone()
             return row is not None and row[0] == 1
-
-
-@cache
-def _render(dialect: Dialect, template: str) -> str:
-    return dialect.sql(template)
-
-
-# --------------------------------------------------------------------------------------------
-# URLs
-
-
-StoreKind = Literal["sqlite", "postgresql"]
-_SQLITE_PREFIX = "sqlite:///"
-
-
-#: The file in CERTIFY_DATA_DIR that records the store this service created (JSON; written by
-#: :func:`service.store.open_service_store`, named in the refusal of a missing store).
-MARKER = "store.json"
-
-
-def store_kind(url: str) -> StoreKind:
-    """Which backend ``url`` names. Raises StoreConfigError naming the accepted forms."""
-    if url.startswith(_SQLITE_PREFIX) and len(url) > len(_SQLITE_PREFIX):
-        return "sqlite"
-    parts = urlsplit(url)
-    if parts.scheme in ("postgresql", "postgres") and (parts.netloc or parts.query):
-        return "postgresql"
-    raise StoreConfigError(
-        "CERTIFY_DATABASE_URL must be sqlite:///PATH or postgresql://USER:PASSWORD@HOST:PORT/DB "
-        f"(got {redact_url(url)!r}); leave it unset for a SQLite file in CERTIFY_DATA_DIR"
-    )
-
-
-def sqlite_url(path: object) -> str:
-    return f"{_SQLITE_PREFIX}{path}"
-
-
-def redact_url(url: str) -> str:
-    """``url`` with any password replaced by ``***``."""
-    try:
-        parts = urlsplit(url)
-    except ValueError:
-        return "<unparsable URL>"
-    if parts.password is None:
-        return url
-    host = parts.netloc.rpartition("@")[2]
-    return urlunsplit(parts._replace(netloc=f"{parts.username}:***@{host}"))

@@ -18,15 +18,9 @@ from contextlib import AbstractContextManager, contextmanager
 from functools import cache
 from typing import Any
 
-from service.store.base import (
-    Connection,
-    Cursor,
-    Dialect,
-    Store,
-    StoreConfigError,
-    StoreUnavailableError,
-    redact_url,
-)
+from service.store.base import Store, StoreUnavailableError
+from service.store.schema import Connection, Cursor, Dialect
+from service.store.urls import StoreConfigError, redact_url
 
 try:
     import psycopg

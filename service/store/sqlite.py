@@ -24,14 +24,13 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from service.store.base import (
-    Connection,
-    Dialect,
     Store,
     StoreForeignError,
     StoreMissingError,
     StoreUnavailableError,
-    sqlite_url,
 )
+from service.store.schema import Connection, Dialect
+from service.store.urls import sqlite_url
 
 SQLITE = Dialect(
     name="sqlite",

@@ -10,8 +10,8 @@ import dataclasses
 import logging
 import os
 import stat
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from pathlib import Path
 from typing import Any
 
@@ -19,20 +19,12 @@ from fastapi import FastAPI
 
 from certify import __version__
 from certify.statement.certificate import Statement
-from certify.statement.spec import Spec
+from certify.statement.spec import Limits, Spec
 from service import problems
 from service.auth import Authenticator
 from service.deps import AppState
-from service.jobs import (
-    DEFAULT_CERTIFY_FN,
-    CertifyFn,
-    DaskJobExecutor,
-    JobExecutor,
-    JobManager,
-    JobOutcome,
-    JobTask,
-    ThreadJobExecutor,
-)
+from service.executors import DaskJobExecutor, JobExecutor, ThreadJobExecutor
+from service.jobs import JobManager
 from service.metrics import ServiceMetrics
 from service.middleware import (
     BodyDeadlineMiddleware,
@@ -43,10 +35,11 @@ from service.middleware import (
 from service.openapi_doc import conform_responses
 from service.routes import certificates, datasets, docs, jobs, meta, replays, reports, verify
 from service.routes import certify as certify_routes
+from service.run import DEFAULT_CERTIFY_FN, CertifyFn, JobOutcome, JobTask
 from service.schemas import EnvelopePublic
 from service.settings import InsecureSettingsError, ServiceSettings
 from service.store import open_service_store
-from service.store.base import JobRecord
+from service.store.base import JobRecord, Store
 from service.workers import ProcessJobExecutor
 
 logger = logging.getLogger("service")
@@ -118,6 +111,10 @@ def private_dir(path: Path) -> None:
         )
 
 
+#: The routers, in the order their paths are matched and documented.
+ROUTERS = (certify_routes, datasets, jobs, certificates, reports, replays, verify, meta, docs)
+
+
 def create_app(
     settings: ServiceSettings | None = None,
     *,
@@ -140,67 +137,22 @@ def create_app(
     )
     limits = settings.limits()
     metrics = ServiceMetrics(store.counts)
-
-    def task_for(job: JobRecord) -> JobTask:
-        return JobTask(
-            job_id=job.id,
-            attempt=job.attempt,
-            store_url=store.url,
-            data_dir=str(settings.data_dir),
-            signing_key=str(settings.signing_key) if settings.signing_key else None,
-            n_jobs=settings.n_jobs,
-            progress_interval_s=settings.progress_interval_s,
-            limits=dataclasses.asdict(limits),
-            certify_fn=certify_fn,
-            dask_scheduler=settings.dask_scheduler,
-            lease_s=settings.lease_s,
-            job_timeout_s=settings.job_timeout,
-        )
-
-    def on_finished(outcome: JobOutcome) -> None:
-        if outcome.status != "superseded":
-            metrics.job_finished(
-                outcome.status, outcome.duration_s, outcome.realizations, outcome.montecarlo_s
-            )
-
     manager = JobManager(
         store,
         executor or _executor(settings),
-        task_for,
+        _task_for(settings, store, limits, certify_fn),
         settings.workers,
-        on_finished,
+        _on_finished(metrics),
         lease_s=settings.lease_s,
         max_attempts=settings.max_attempts,
         job_timeout_s=settings.job_timeout,
         stop_grace_s=settings.stop_grace_s,
     )
-
-    @asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        manager.start()
-        logger.info(
-            "service started",
-            extra={
-                "keyid": keyring.keyid,
-                "workers": settings.workers,
-                "executor": settings.executor,
-                "auth": not settings.no_auth,
-                "store": store.display_url,
-                "replica": manager.replica,
-            },
-        )
-        try:
-            yield
-        finally:
-            manager.stop()
-            store.close()
-            logger.info("service stopped")
-
     app = FastAPI(
         title="funnel-certify",
         version=__version__,
         description=DESCRIPTION,
-        lifespan=lifespan,
+        lifespan=_lifespan(settings, store, manager, keyring.keyid),
         debug=False,
         # /docs is served from local assets with a strict CSP (service/routes/docs.py); no
         # ReDoc page, which would load its script and fonts from CDNs
@@ -218,6 +170,83 @@ def create_app(
         limits=limits,
     )
     problems.install(app)
+    _add_middleware(app, settings, metrics)
+    for module in ROUTERS:
+        app.include_router(module.router)
+    app.openapi = _openapi(app)  # type: ignore[method-assign]
+    return app
+
+
+def _task_for(
+    settings: ServiceSettings,
+    store: Store,
+    limits: Limits,
+    certify_fn: str | CertifyFn,
+) -> Callable[[JobRecord], JobTask]:
+    """What the job manager hands a worker for one attempt of ``job``."""
+
+    def task_for(job: JobRecord) -> JobTask:
+        return JobTask(
+            job_id=job.id,
+            attempt=job.attempt,
+            store_url=store.url,
+            data_dir=str(settings.data_dir),
+            signing_key=str(settings.signing_key) if settings.signing_key else None,
+            n_jobs=settings.n_jobs,
+            progress_interval_s=settings.progress_interval_s,
+            limits=dataclasses.asdict(limits),
+            certify_fn=certify_fn,
+            dask_scheduler=settings.dask_scheduler,
+            lease_s=settings.lease_s,
+            job_timeout_s=settings.job_timeout,
+        )
+
+    return task_for
+
+
+def _on_finished(metrics: ServiceMetrics) -> Callable[[JobOutcome], None]:
+    """A finished run's metrics (a superseded run counts for whoever owns its job now)."""
+
+    def on_finished(outcome: JobOutcome) -> None:
+        if outcome.status != "superseded":
+            metrics.job_finished(
+                outcome.status, outcome.duration_s, outcome.realizations, outcome.montecarlo_s
+            )
+
+    return on_finished
+
+
+def _lifespan(
+    settings: ServiceSettings, store: Store, manager: JobManager, keyid: str
+) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
+    """Start the job manager with the app; stop it and close the store when the app stops."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        manager.start()
+        logger.info(
+            "service started",
+            extra={
+                "keyid": keyid,
+                "workers": settings.workers,
+                "executor": settings.executor,
+                "auth": not settings.no_auth,
+                "store": store.display_url,
+                "replica": manager.replica,
+            },
+        )
+        try:
+            yield
+        finally:
+            manager.stop()
+            store.close()
+            logger.info("service stopped")
+
+    return lifespan
+
+
+def _add_middleware(app: FastAPI, settings: ServiceSettings, metrics: ServiceMetrics) -> None:
+    """The request limits (body deadline and size, header size) and the request context."""
     app.add_middleware(BodyDeadlineMiddleware, seconds=settings.body_timeout_s)
     app.add_middleware(
         BodyLimitMiddleware,
@@ -226,20 +255,6 @@ def create_app(
     )
     app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_header_bytes)
     app.add_middleware(RequestContextMiddleware, metrics=metrics)
-    for module in (
-        certify_routes,
-        datasets,
-        jobs,
-        certificates,
-        reports,
-        replays,
-        verify,
-        meta,
-        docs,
-    ):
-        app.include_router(module.router)
-    app.openapi = _openapi(app)  # type: ignore[method-assign]
-    return app
 
 
 def serve(

@@ -39,7 +39,7 @@ from multiprocessing.connection import Connection, wait
 from typing import Any
 
 from service.errors import WorkerLostError
-from service.jobs import JobOutcome, JobTask, SharedFlag, init_worker, run_job
+from service.run import JobOutcome, JobTask, SharedFlag, init_worker, run_job
 
 logger = logging.getLogger("service.workers")
 

@@ -126,7 +126,7 @@ STORE = [
 ]
 
 
-@pytest.mark.parametrize("module", [*STORE, "errors", "settings", "jobs"])
+@pytest.mark.parametrize("module", [*STORE, "errors", "settings", "jobs", "run", "executors"])
 def test_service_core_is_free_of_http_types(module: str) -> None:
     names = imports_of(ROOT / "service" / f"{module}.py")
     http = {n for n in names if n.split(".")[0] in ("fastapi", "starlette")}

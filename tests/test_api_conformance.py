@@ -28,8 +28,8 @@ import httpx
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from specs import conformance_spec
 
-from certify.control.systems import get_system
 from certify.statement.keys import generate_private_key, write_keypair
 from service.problems import PROBLEM_JSON
 from service.process import ServiceProcess
@@ -67,17 +67,6 @@ CHECKS = (
 METHODS = ("GET", "POST", "PUT", "PATCH", "DELETE")
 
 
-def small_spec() -> dict:
-    return get_system("paper").spec(
-        N=20,
-        seed=5,
-        gp={"restarts": 0},
-        bound={"beta": [3.5, 3.5]},
-        montecarlo={"realizations": 1000, "grid": [15, 15], "seed": 1},
-        validation={"starts": 0},
-    )
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     """A real server with one finished job, so the ids the run uses exist."""
@@ -87,7 +76,7 @@ def server(tmp_path_factory):
     env = {**ENV, "CERTIFY_SIGNING_KEY": str(key)}
     with ServiceProcess(root / "data", tokens=f"submit:{SUBMIT},admin:{ADMIN}", env=env) as svc:
         h = {"Authorization": f"Bearer {SUBMIT}", "Prefer": "wait=120"}
-        r = httpx.post(f"{svc.url}/certify", json=small_spec(), headers=h, timeout=150)
+        r = httpx.post(f"{svc.url}/certify", json=conformance_spec(), headers=h, timeout=150)
         assert r.status_code == 201, r.text
         job_id = r.headers["Link"].split("/jobs/")[1].split(">")[0]
         cert_id = r.headers["Location"].rsplit("/", 1)[1]

@@ -13,20 +13,11 @@ import json
 import jsonschema
 import numpy as np
 import pytest
+from specs import certificate_spec as small_spec
 
 from certify.base.errors import InvalidStatementError
-from certify.control.systems import get_system
 from certify.pipeline import certify
 from certify.statement import certificate
-
-
-def small_spec(**overrides) -> dict:
-    base = {
-        "gp": {"restarts": 1},
-        "montecarlo": {"realizations": 300, "grid": [15, 15], "seed": 2},
-        "validation": {"starts": 1},
-    }
-    return get_system("paper").spec(N=25, seed=4, **{**base, **overrides})
 
 
 @pytest.fixture(scope="module")

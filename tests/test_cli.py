@@ -11,22 +11,9 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from certify.control.systems import get_system
+from specs import cli_spec
 
 EXE = shutil.which("certify", path=str(Path(sys.executable).parent)) or "certify"
-
-
-def small_spec() -> dict:
-    """The paper's case study on 30 points, small enough for many CLI runs."""
-    return get_system("paper").spec(
-        N=30,
-        seed=3,
-        gp={"restarts": 1},
-        bound={"beta": [3.0, 3.0]},
-        montecarlo={"realizations": 2000, "grid": [21, 21], "seed": 1},
-        validation={"starts": 2},
-    )
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -53,7 +40,7 @@ def run(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("cli")
-    (d / "spec.json").write_text(json.dumps(small_spec()))
+    (d / "spec.json").write_text(json.dumps(cli_spec()))
     return d
 
 
@@ -144,7 +131,7 @@ def test_verify_bad_signature_exit_3(certified, keypair, workdir):
 
 
 def test_bad_input_exit_2_names_field(workdir):
-    spec = small_spec()
+    spec = cli_spec()
     spec["sets"]["initial"] = [[-2, -3], [-3, -2]]
     (workdir / "bad.json").write_text(json.dumps(spec))
     r = run("run", str(workdir / "bad.json"), "--out", str(workdir / "bad-out"), "--json")
@@ -157,7 +144,7 @@ def test_bad_input_exit_2_names_field(workdir):
 
 
 def test_github_actions_annotation(workdir):
-    spec = small_spec()
+    spec = cli_spec()
     spec["noise_std"] = -1
     (workdir / "bad2.json").write_text(json.dumps(spec))
     r = run(
@@ -217,7 +204,7 @@ def test_convergence_warnings_and_debug_traceback(workdir):
     rng = np.random.default_rng(0)
     X = rng.uniform(-5, 5, (30, 2))
     Y = np.stack([X[:, 0], np.sin(X[:, 1])], axis=1) + 0.01 * rng.standard_normal((30, 2))
-    spec = small_spec()
+    spec = cli_spec()
     spec["data"] = {"x": X.tolist(), "y": Y.tolist()}  # f_1 ignores x_2, f_2 ignores x_1
     spec["montecarlo"] = {"realizations": 200, "grid": [11, 11], "seed": 1}
     (workdir / "flat.json").write_text(json.dumps(spec))

@@ -9,6 +9,7 @@ import signal
 
 import numpy as np
 import pytest
+from specs import fixed_hyperparameter_spec
 
 from certify.bounds.montecarlo import sample_sup_statistics
 from certify.daskrun import dask_backend
@@ -36,29 +37,6 @@ def model(paper_data):
     )
 
 
-def small_spec(paper_data) -> dict:
-    X, Y = paper_data
-    return {
-        "version": 1,
-        "data": {"x": X.tolist(), "y": Y.tolist()},
-        "noise_std": 0.01,
-        "sets": {
-            "state": BOX.tolist(),
-            "initial": [[-3, -2], [-3, -2]],
-            "target": [[1, 3], [1, 3]],
-        },
-        "gp": {
-            "hyperparameters": [
-                {"signal_std": 316.0, "lengthscales": [2.9, 177.0]},
-                {"signal_std": 25.3, "lengthscales": [1.67, 50.5]},
-            ]
-        },
-        "bound": {"band": [0.04, 0.04]},
-        "montecarlo": {"realizations": 5000, "grid": [25, 25], "seed": 11},
-        "validation": {"starts": 1},
-    }
-
-
 def test_payload_is_sent_once_per_worker_not_per_task(cluster, model, monkeypatch):
     """The factor (the big arrays) is pickled once per worker (broadcast), never per task."""
     from certify.bounds.montecarlo import _Payload
@@ -82,7 +60,7 @@ def test_payload_is_sent_once_per_worker_not_per_task(cluster, model, monkeypatc
 
 
 def test_certification_on_cluster_equals_local(cluster, paper_data):
-    spec = small_spec(paper_data)
+    spec = fixed_hyperparameter_spec(*paper_data)
     local = certify(spec)
     with dask_backend(cluster.scheduler_address) as client:
         worker_pids = set(client.run(os.getpid).values())
@@ -131,7 +109,7 @@ def test_cli_run_with_dask_flag_equals_local(cluster, paper_data, tmp_path):
     import sys
     from pathlib import Path
 
-    spec = small_spec(paper_data)
+    spec = fixed_hyperparameter_spec(*paper_data)
     (tmp_path / "spec.json").write_text(json.dumps(spec))
     env = {k: v for k, v in os.environ.items() if not k.startswith("CERTIFY_")}
     env["CERTIFY_DATA_DIR"] = str(tmp_path / "data")

@@ -14,6 +14,7 @@ from typing import Any
 
 import pytest
 import rfc8785
+from specs import toy_spec
 from test_service_api import (  # noqa: F401 (fixtures)
     OTHER,
     SUBMIT,
@@ -22,7 +23,6 @@ from test_service_api import (  # noqa: F401 (fixtures)
     client,
     fake,
     make_client,
-    spec,
     wait_for,
 )
 
@@ -30,7 +30,7 @@ from certify.base.errors import SpecError
 from certify.statement import attest
 from certify.statement.spec import data_shape, parse_spec
 
-DATA = spec()["data"]
+DATA = toy_spec()["data"]
 
 
 def digest_id(data: Any) -> str:
@@ -151,7 +151,7 @@ def test_a_dataset_belongs_to_the_client_that_uploaded_it(client) -> None:
         assert_problem(r, 404, "not-found")
     assert client.get("/datasets", headers=auth(OTHER)).json() == {"datasets": [], "count": 0}
     refused = client.post(
-        "/certify", json={**spec(), "data": {"dataset": ident}}, headers=auth(OTHER)
+        "/certify", json={**toy_spec(), "data": {"dataset": ident}}, headers=auth(OTHER)
     )
     assert [e["field"] for e in assert_problem(refused, 422)["errors"]] == ["data.dataset"]
     # the other client's own upload of the same data is its own resource
@@ -188,7 +188,7 @@ def test_uploads_may_exceed_the_body_limit_up_to_the_dataset_limit(make_client) 
     c = make_client(max_body_bytes=16 * 1024, max_dataset_bytes=1024 * 1024)
     assert len(json.dumps(data)) > 16 * 1024
     assert upload(c, data).status_code == 201
-    assert_problem(c.post("/certify", json={**spec(), "data": data}, headers=auth(SUBMIT)), 413)
+    assert_problem(c.post("/certify", json={**toy_spec(), "data": data}, headers=auth(SUBMIT)), 413)
     small = make_client(max_body_bytes=16 * 1024, max_dataset_bytes=16 * 1024)
     assert_problem(upload(small, data), 413, "payload-too-large")
 
@@ -206,10 +206,10 @@ def test_listing_is_paginated_oldest_first(client) -> None:
 
 def test_specs_refer_to_a_dataset_and_certify_its_id(client) -> None:
     ident = upload(client).json()["id"]
-    inline = client.post("/certify", json=spec(seed=1), headers=auth(SUBMIT)).json()
+    inline = client.post("/certify", json=toy_spec(seed=1), headers=auth(SUBMIT)).json()
     jobs = [
         client.post(
-            "/certify", json={**spec(seed=s), "data": {"dataset": ident}}, headers=auth(SUBMIT)
+            "/certify", json={**toy_spec(seed=s), "data": {"dataset": ident}}, headers=auth(SUBMIT)
         ).json()
         for s in (1, 2)
     ]
@@ -233,7 +233,7 @@ def test_specs_refer_to_a_dataset_and_certify_its_id(client) -> None:
     ],
 )
 def test_an_unusable_reference_is_refused_naming_data_dataset(client, data, message) -> None:
-    r = client.post("/certify", json={**spec(), "data": data}, headers=auth(SUBMIT))
+    r = client.post("/certify", json={**toy_spec(), "data": data}, headers=auth(SUBMIT))
     errors = assert_problem(r, 422, "spec-invalid")["errors"]
     assert errors[0]["field"].startswith("data") and message in errors[0]["message"], errors
     assert client.get("/jobs", headers=auth(SUBMIT)).json()["count"] == 0
@@ -243,14 +243,14 @@ def test_deleting_a_dataset_leaves_waiting_jobs_their_copy(client, fake) -> None
     ident = upload(client).json()["id"]
     fake.gate.clear()  # the first job holds the only worker; the second waits in the queue
     ref = {"data": {"dataset": ident}}
-    running = client.post("/certify", json={**spec(1), **ref}, headers=auth(SUBMIT)).json()
-    queued = client.post("/certify", json={**spec(2), **ref}, headers=auth(SUBMIT)).json()
+    running = client.post("/certify", json={**toy_spec(1), **ref}, headers=auth(SUBMIT)).json()
+    queued = client.post("/certify", json={**toy_spec(2), **ref}, headers=auth(SUBMIT)).json()
     wait_for(client, running["id"], until=lambda j: j["status"] == "running")
     assert client.get(f"/jobs/{queued['id']}", headers=auth(SUBMIT)).json()["status"] == "queued"
     assert client.delete(f"/datasets/{ident}", headers=auth(SUBMIT)).status_code == 204
     assert_problem(client.get(f"/datasets/{ident}", headers=auth(SUBMIT)), 404)
     assert_problem(client.delete(f"/datasets/{ident}", headers=auth(SUBMIT)), 404)
-    late = client.post("/certify", json={**spec(3), **ref}, headers=auth(SUBMIT))
+    late = client.post("/certify", json={**toy_spec(3), **ref}, headers=auth(SUBMIT))
     assert assert_problem(late, 422)["errors"][0]["field"] == "data.dataset"
     fake.gate.set()
     for job in (running, queued):
@@ -262,7 +262,7 @@ def test_deleting_a_dataset_leaves_waiting_jobs_their_copy(client, fake) -> None
 def test_a_dataset_id_needs_the_service() -> None:
     """The library alone (``certify run``) cannot resolve an id: a clear error on the field."""
     with pytest.raises(SpecError) as err:
-        parse_spec({**spec(), "data": {"dataset": "sha256:" + "b" * 64}})
+        parse_spec({**toy_spec(), "data": {"dataset": "sha256:" + "b" * 64}})
     (problem,) = err.value.problems
     assert problem.field == "data.dataset" and "certify submit" in problem.message
 

@@ -15,7 +15,8 @@ from pathlib import Path
 import httpx
 import pytest
 import rfc8785
-from test_service_e2e import ENV, small_spec
+from specs import case_study_spec
+from test_service_e2e import ENV
 
 from certify.sdk.client import Client, ConflictError, NotFoundError, SpecRejectedError
 from certify.statement import attest
@@ -26,10 +27,6 @@ pytestmark = pytest.mark.slow
 
 ALICE, BOB = "e2e-alice-token", "e2e-bob-token"
 TOKENS = f"submit:{ALICE},submit:{BOB}"
-
-
-def spec(seed: int) -> dict:
-    return small_spec(2_000, seed=seed)
 
 
 def subject_of(statement: dict) -> str:
@@ -50,7 +47,7 @@ def cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
 def test_datasets_through_the_real_service(tmp_path: Path) -> None:
     key = tmp_path / "signing.pem"
     write_keypair(key, generate_private_key())
-    data = spec(0)["data"]
+    data = case_study_spec(2_000, 0)["data"]
     size = len(rfc8785.dumps(data))
     env = {
         **ENV,
@@ -72,7 +69,9 @@ def test_datasets_through_the_real_service(tmp_path: Path) -> None:
 
             # two specs refer to it: both certificates certify the dataset's id
             done = [
-                alice.certify({**spec(s), "data": {"dataset": ident}}, poll_interval=0.1)
+                alice.certify(
+                    {**case_study_spec(2_000, s), "data": {"dataset": ident}}, poll_interval=0.1
+                )
                 for s in (0, 1)
             ]
             assert [subject_of(d.statement) for d in done] == [ident, ident]
@@ -84,7 +83,7 @@ def test_datasets_through_the_real_service(tmp_path: Path) -> None:
                 bob.dataset(ident)
             assert bob.datasets() == []
             with pytest.raises(SpecRejectedError) as err:
-                bob.certify({**spec(0), "data": {"dataset": ident}}, wait=False)
+                bob.certify({**case_study_spec(2_000, 0), "data": {"dataset": ident}}, wait=False)
             assert [p.field for p in err.value.problems] == ["data.dataset"]
 
             # limits: the count (CERTIFY_MAX_DATASETS = 2) and the size (2× the first one)
@@ -99,7 +98,7 @@ def test_datasets_through_the_real_service(tmp_path: Path) -> None:
 
             # `certify submit` uploads the data once and refers to it; twice: still one dataset
             spec_path = tmp_path / "spec.json"
-            spec_path.write_text(json.dumps(spec(2)))
+            spec_path.write_text(json.dumps(case_study_spec(2_000, 2)))
             subjects = []
             for run in ("first", "again"):
                 out = tmp_path / f"out-{run}"
@@ -117,14 +116,14 @@ def test_datasets_through_the_real_service(tmp_path: Path) -> None:
             with pytest.raises(NotFoundError):
                 alice.dataset(ident)
             with pytest.raises(SpecRejectedError):
-                alice.certify({**spec(0), "data": {"dataset": ident}}, wait=False)
+                alice.certify({**case_study_spec(2_000, 0), "data": {"dataset": ident}}, wait=False)
             assert bob.dataset(ident).id == ident
             jobs = httpx.get(f"{svc.url}/jobs", headers=a).json()["jobs"]
             assert [j["status"] for j in jobs] == ["succeeded", "succeeded"]
 
     # locally a dataset id cannot be resolved: exit 2, naming the field
     ref_path = tmp_path / "ref.json"
-    ref_path.write_text(json.dumps({**spec(0), "data": {"dataset": ident}}))
+    ref_path.write_text(json.dumps({**case_study_spec(2_000, 0), "data": {"dataset": ident}}))
     r = cli("run", str(ref_path), "--out", str(tmp_path / "local"), "--json", timeout=120)
     assert r.returncode == 2
     problems = json.loads(r.stdout)["problems"]

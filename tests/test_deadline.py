@@ -14,20 +14,11 @@ import joblib
 import numpy as np
 import pytest
 from _stop_tasks import polling_task
+from specs import deadline_spec
 
 from certify.base.deadline import NEVER, Checkpoint, RemoteStop, relay
 from certify.base.errors import CanceledError, SimulationError, TimedOutError
-from certify.control.systems import get_system
 from certify.pipeline import STAGES, certify
-
-
-def spec(domain: str = "grid", **overrides) -> dict:
-    base = {
-        "gp": {"restarts": 0},
-        "montecarlo": {"realizations": 3000, "grid": [21, 21], "seed": 2, "domain": domain},
-        "validation": {"starts": 1},
-    }
-    return get_system("paper").spec(N=40, seed=3, **{**base, **overrides})
 
 
 def test_checkpoint_says_why_and_where() -> None:
@@ -67,7 +58,7 @@ def test_every_stage_polls_inside_itself(stage) -> None:
 
     with pytest.raises(CanceledError) as e:
         certify(
-            spec("box" if stage == "box_bound" else "grid"),
+            deadline_spec("box" if stage == "box_bound" else "grid"),
             progress=progress,
             checkpoint=Checkpoint(cancel=cancel),
         )
@@ -78,7 +69,7 @@ def test_a_time_limit_ends_the_run_naming_the_stage() -> None:
     limit = 0.5
     t0 = time.monotonic()
     with pytest.raises(TimedOutError) as e:
-        certify(spec(montecarlo={"realizations": 400_000, "grid": [41, 41], "seed": 0}),
+        certify(deadline_spec(montecarlo={"realizations": 400_000, "grid": [41, 41], "seed": 0}),
                 checkpoint=Checkpoint.within(limit))  # fmt: skip
     late = time.monotonic() - t0 - limit
     assert e.value.stage in STAGES and e.value.limit_s == limit
@@ -106,20 +97,20 @@ def test_a_horizon_beyond_the_step_budget_is_refused_before_integrating() -> Non
     from certify.control.simulate import MAX_STEPS, simulate_many
     from certify.statement.spec import parse_spec
 
-    res = certify(spec(montecarlo={"realizations": 500, "grid": [11, 11], "seed": 0,
+    res = certify(deadline_spec(montecarlo={"realizations": 500, "grid": [11, 11], "seed": 0,
                                    "domain": "grid"}))  # fmt: skip
     controller = Controller(res.controller.params, res.model)
     t0 = time.monotonic()
     with pytest.raises(SimulationError, match=r"funnel\.decay"):
         simulate_many(controller, lambda X: np.zeros_like(X), [[-2.5, -2.5]], 1e4 * MAX_STEPS)
     assert time.monotonic() - t0 < 1.0
-    assert parse_spec(spec()).n == 2
+    assert parse_spec(deadline_spec()).n == 2
 
 
 def test_cli_run_timeout_exits_2_naming_the_stage(tmp_path) -> None:
     path = tmp_path / "spec.json"
-    path.write_text(json.dumps(spec(montecarlo={"realizations": 2_000_000, "grid": [41, 41],
-                                                "seed": 0})))  # fmt: skip
+    long_run = {"realizations": 2_000_000, "grid": [41, 41], "seed": 0}
+    path.write_text(json.dumps(deadline_spec(montecarlo=long_run)))
     env = {k: v for k, v in os.environ.items() if not k.startswith("CERTIFY_")}
     env.update({"NO_COLOR": "1", "CERTIFY_DATA_DIR": str(tmp_path / "data")})
     t0 = time.monotonic()

@@ -31,10 +31,10 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from specs import paper_spec, spec_on_data
 
 from certify.base.errors import KeyLoadError, RevokedKeyError, SignatureMismatchError, SpecError
 from certify.base.userfiles import MAX_CERTIFICATE_BYTES, MAX_DATA_FILE_BYTES, MAX_KEY_BYTES
-from certify.control.systems import get_system
 from certify.sdk import core as sdk_core
 from certify.statement import attest
 from certify.statement.keys import (
@@ -67,11 +67,6 @@ def _cli(*args: str, env: dict[str, str] | None = None, timeout: float = 60) -> 
             capture_output=True, text=True, env=base, timeout=timeout, cwd=cwd,
         )  # fmt: skip
     return r, time.monotonic() - started
-
-
-def _spec(data: dict) -> dict:
-    spec = get_system("paper").spec(N=10, seed=1, validation={"starts": 0})
-    return {**spec, "data": data}
 
 
 # ------------------------------------------------------------------------------ data.file
@@ -174,7 +169,7 @@ def test_cli_refuses_data_files_naming_the_field_and_showing_no_content(folders,
     spec_dir, outside = folders
     data_file = _setup_case(case, spec_dir, outside)
     spec_path = spec_dir / "spec.json"
-    spec_path.write_text(json.dumps(_spec({"file": data_file})))
+    spec_path.write_text(json.dumps(spec_on_data({"file": data_file})))
     r, elapsed = _cli("run", str(spec_path), "--out", str(spec_dir / "out"), "--json")
     out = r.stdout + r.stderr
     assert r.returncode == 2, out
@@ -194,9 +189,9 @@ def test_a_data_file_inside_the_folder_is_read_also_through_an_inner_symlink(fol
     (spec_dir / "sub" / "d.csv").write_text(text)
     (spec_dir / "alias.csv").symlink_to("sub/d.csv")
     for name in ("sub/d.csv", "./sub/d.csv", "alias.csv"):
-        (spec_dir / "s.json").write_text(json.dumps(_spec({"file": name})))
+        (spec_dir / "s.json").write_text(json.dumps(spec_on_data({"file": name})))
         assert load_spec_file(spec_dir / "s.json")["data"] == {"csv": text}
-    (spec_dir / "s.json").write_text(json.dumps(_spec({"file": "sub/d.csv", "csv": text})))
+    (spec_dir / "s.json").write_text(json.dumps(spec_on_data({"file": "sub/d.csv", "csv": text})))
     with pytest.raises(SpecError, match="not both"):
         load_spec_file(spec_dir / "s.json")
 
@@ -226,7 +221,7 @@ def test_generated_paths_read_inside_or_are_refused_by_field(tmp_path_factory, p
     (spec_dir / "inlink").symlink_to(spec_dir / "sub", target_is_directory=True)
     (spec_dir / "out.csv").symlink_to(outside / "out.csv")
     name = sep.join(parts)
-    (spec_dir / "s.json").write_text(json.dumps(_spec({"file": name})))
+    (spec_dir / "s.json").write_text(json.dumps(spec_on_data({"file": name})))
     try:
         data = load_spec_file(spec_dir / "s.json")["data"]
     except SpecError as e:
@@ -256,10 +251,7 @@ def signed(tmp_path_factory):
     """One real statement, and the keys current / retired / revoked / unknown."""
     from certify.pipeline import RunOptions, certify
 
-    spec = get_system("paper").spec(
-        N=15, seed=2, gp={"restarts": 0}, bound={"beta": [3.5, 3.5]},
-        montecarlo={"realizations": 500, "grid": [11, 11], "seed": 0}, validation={"starts": 0},
-    )  # fmt: skip
+    spec = paper_spec(15, 2, restarts=0, realizations=500, grid=11)
     statement = certify(spec, options=RunOptions(n_jobs=1)).statement
     root = tmp_path_factory.mktemp("keys")
     keys = {name: generate_private_key() for name in ("current", "retired", "revoked", "other")}

@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+from specs import large_data_spec, merged, system_spec
 
 from certify.base.deadline import Checkpoint
 from certify.base.errors import CanceledError, InvalidStatementError, SpecError
 from certify.bounds import montecarlo as mc
-from certify.control.systems import get_system, paper_f
+from certify.control.systems import paper_f
 from certify.model import gp, subsets
 from certify.model.gp import Hyperparameters
 from certify.pipeline import certify
@@ -109,7 +110,7 @@ def test_noise_learned_with_given_hyperparameters_only_moves_the_noise():
 
 
 def test_noise_std_accepts_a_number_or_exactly_fit():
-    spec = get_system("paper").spec(N=10, seed=0)
+    spec = system_spec("paper", 10, 0)
     assert parse_spec({**spec, "noise_std": "fit"}).noise_std == "fit"
     assert parse_spec({**spec, "noise_std": 0.02}).noise_std == 0.02
     for bad in ("0.01", "FIT", "auto", True, None, [0.01], -0.01, 0.0, float("nan")):
@@ -132,7 +133,7 @@ def test_noise_std_accepts_a_number_or_exactly_fit():
     ],
 )
 def test_new_counts_are_never_coerced(path, value):
-    spec = copy.deepcopy(get_system("paper").spec(N=10, seed=0))
+    spec = copy.deepcopy(system_spec("paper", 10, 0))
     section, key = path.split(".")
     spec[section] = {**(spec[section] or {}), key: value}
     with pytest.raises(SpecError) as e:
@@ -141,7 +142,7 @@ def test_new_counts_are_never_coerced(path, value):
 
 
 def test_rows_beyond_the_model_limit_need_a_reduction():
-    spec = get_system("paper").spec(N=30, seed=0)
+    spec = system_spec("paper", 30, 0)
     tight = Limits(max_points=30, max_model_points=20)
     with pytest.raises(SpecError) as e:
         parse_spec(spec, tight)
@@ -283,22 +284,13 @@ def test_low_rank_extended_covariance_is_as_accurate_as_long_double():
 # ------------------------------------------------------------------------------ certificates
 
 
-def small_spec(**overrides):
-    base = {
-        "gp": {"restarts": 0},
-        "montecarlo": {"realizations": 500, "grid": [15, 15], "seed": 2, "domain": "grid"},
-        "validation": {"starts": 1},
-        "bound": {"beta": [3.0, 3.0]},
-    }
-    return get_system("paper").spec(N=200, seed=3, **{**base, **overrides})
+#: A learned noise level, the GP fitted on 60 of the rows, the data reduced to 80 of 200.
+REDUCED = {"noise_std": "fit", "gp": {"fit_points": 60}, "data": {"max_points": 80}}
 
 
 @pytest.fixture(scope="module")
 def reduced():
-    s = small_spec()
-    s["noise_std"] = "fit"
-    s["gp"]["fit_points"] = 60
-    s["data"]["max_points"] = 80
+    s = merged(large_data_spec(), REDUCED)
     return certify(s, signer=KEY)
 
 
@@ -411,7 +403,7 @@ def assert_same(got, want, where="predicate", rel=1e-10):
 def test_a_given_noise_keeps_todays_certificate():
     """The golden numbers were written by main before this issue (85f5eff) for the same spec
     (tests/data/given_noise_predicate.json): a given noise_std gives the same certificate."""
-    r = certify(small_spec())
+    r = certify(large_data_spec())
     want = json.loads(GOLDEN.read_text(encoding="utf-8"))
     rel = golden_rel_tolerance(r.model)
     assert 1e-6 < rel < 1e-4  # the conditioning this tolerance was measured at (docstring)
@@ -440,10 +432,7 @@ def test_every_stage_honours_n_jobs(monkeypatch):
         return call(self, iterable)
 
     monkeypatch.setattr(joblib.Parallel, "__call__", recording)
-    s = small_spec()
-    s["noise_std"] = "fit"
-    s["gp"]["fit_points"] = 60
-    s["data"]["max_points"] = 80
+    s = merged(large_data_spec(), REDUCED)
     s["montecarlo"]["domain"] = "box"
     me = psutil.Process()
     before = {p.pid for p in me.children(recursive=True)}

@@ -9,23 +9,14 @@ import jsonschema
 import numpy as np
 import pytest
 import rfc8785
+from specs import pipeline_spec as spec
+from specs import system_spec
 
 from certify.base.errors import InfeasibleError, SpecError
 from certify.bounds import stats
-from certify.control.systems import get_system
 from certify.pipeline import certify
 from certify.statement import attest, certificate
 from certify.statement.keys import generate_private_key
-
-
-def spec(**overrides) -> dict:
-    base = {
-        "gp": {"restarts": 1},
-        "montecarlo": {"realizations": 3000, "grid": [21, 21], "seed": 2},
-        "validation": {"starts": 1},
-    }
-    return get_system("paper").spec(N=40, seed=3, **{**base, **overrides})
-
 
 KEY = generate_private_key()
 
@@ -121,7 +112,7 @@ def test_box_and_grid_statements_share_the_sample_and_the_upper_end():
 def test_box_domain_is_refused_beyond_three_dimensions():
     from certify.statement.spec import parse_spec
 
-    s = get_system("paper").spec(N=20, seed=0)
+    s = system_spec("paper", 20, 0)
     n = 4
     s["data"] = {"x": np.random.default_rng(0).uniform(-1, 1, (20, n)).tolist(),
                  "y": np.zeros((20, n)).tolist()}  # fmt: skip

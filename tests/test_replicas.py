@@ -17,7 +17,8 @@ from typing import Any
 
 import httpx
 import pytest
-from test_service_e2e import _bound, small_spec
+from specs import case_study_spec
+from test_service_e2e import _bound
 
 from certify.pipeline import RunOptions, certify
 from certify.statement import attest
@@ -109,7 +110,7 @@ def test_a_killed_replicas_jobs_are_finished_by_the_other(tmp_path, store_on, si
     url, store = store_on
     a, b = replicas(2, url, tmp_path, signing_key)
     try:
-        specs = [small_spec(150_000, seed=s) for s in range(3)]
+        specs = [case_study_spec(150_000, mc_seed=s) for s in range(3)]
         ids = []
         for i, spec in enumerate(specs):  # spread the submissions over both replicas
             svc = (a, b)[i % 2]
@@ -169,7 +170,7 @@ def test_cancel_keys_tenants_and_queue_bound_hold_across_replicas(
     url, store = store_on
     a, b = replicas(2, url, tmp_path, signing_key, CERTIFY_QUEUE_SIZE="3")
     try:
-        long_spec = small_spec(5_000_000, seed=1)  # runs long enough to be canceled
+        long_spec = case_study_spec(5_000_000, mc_seed=1)  # runs long enough to be canceled
         key = {"Idempotency-Key": "alice-retries"}
         first = httpx.post(f"{a.url}/certify", json=long_spec, headers=h(ALICE, **key))
         again = httpx.post(f"{b.url}/certify", json=long_spec, headers=h(ALICE, **key))
@@ -188,7 +189,9 @@ def test_cancel_keys_tenants_and_queue_bound_hold_across_replicas(
 
         # the queue bound (3 unfinished jobs) counts the jobs of both replicas
         more = [
-            httpx.post(f"{svc.url}/certify", json=small_spec(5_000_000, seed=s), headers=h(BOB))
+            httpx.post(
+                f"{svc.url}/certify", json=case_study_spec(5_000_000, mc_seed=s), headers=h(BOB)
+            )
             for s, svc in ((2, b), (3, a), (4, b))
         ]
         assert [r.status_code for r in more] == [202, 202, 429]
@@ -220,7 +223,7 @@ def test_a_store_outage_longer_than_the_lease_ends_in_a_rerun(tmp_path, signing_
     from service.store.pglocal import LocalPostgres
 
     require_postgres()
-    spec = small_spec(150_000, seed=7)
+    spec = case_study_spec(150_000, mc_seed=7)
     with LocalPostgres() as pg:
         url = pg.create_database()
         (svc,) = replicas(1, url, tmp_path, signing_key, CERTIFY_LEASE_S="2")

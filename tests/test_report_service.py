@@ -13,9 +13,9 @@ from pathlib import Path
 import httpx
 import pytest
 from browser import Browser
+from specs import case_study_spec
 from system_deps import require_chromium
 
-from certify.control.systems import get_system
 from certify.report.render import CSP, interval_text
 from certify.sdk.client import Client
 from certify.statement.keys import generate_private_key, jwks_to_public_keys, keyid, write_keypair
@@ -25,17 +25,6 @@ pytestmark = pytest.mark.slow
 
 OWNER, OTHER, ADMIN = "report-owner-token", "report-other-token", "report-admin-token"
 TOKENS = f"submit:{OWNER},submit:{OTHER},admin:{ADMIN}"
-
-
-def small_spec(seed: int = 0) -> dict:
-    return get_system("paper").spec(
-        N=30,
-        seed=11,
-        gp={"restarts": 1},
-        bound={"beta": [3.5, 3.5]},
-        montecarlo={"realizations": 2000, "grid": [21, 21], "seed": seed},
-        validation={"starts": 0},
-    )
 
 
 def bearer(token: str) -> dict[str, str]:
@@ -53,7 +42,7 @@ def test_report_endpoint_auth_link_and_browser(tmp_path) -> None:
     }
     with ServiceProcess(tmp_path / "data", tokens=TOKENS, env=env) as svc:
         with Client(svc.url, token=OWNER) as client:
-            done = client.certify(small_spec(), poll_interval=0.1)
+            done = client.certify(case_study_spec(), poll_interval=0.1)
         job = httpx.get(f"{svc.url}/jobs/{done.job_id}", headers=bearer(OWNER)).json()
         assert job["report_url"] == f"{job['certificate_url']}/report"
         url = f"{svc.url}{job['report_url']}"
@@ -97,7 +86,7 @@ def test_report_endpoint_auth_link_and_browser(tmp_path) -> None:
 
         # the CLI: submit --report writes the same kind of page beside the certificate
         spec_path = tmp_path / "spec.json"
-        spec_path.write_text(json.dumps(small_spec(seed=1)))
+        spec_path.write_text(json.dumps(case_study_spec(mc_seed=1)))
         cli_env = {k: v for k, v in os.environ.items() if not k.startswith("CERTIFY_")}
         r = subprocess.run(
             [sys.executable, "-m", "certify.cli", "submit", str(spec_path), "--server", svc.url,

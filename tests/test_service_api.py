@@ -17,6 +17,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from specs import toy_spec
 
 from certify.base.errors import CanceledError, InfeasibleError
 from certify.statement import attest
@@ -35,24 +36,6 @@ TOKENS = f"submit:{SUBMIT},submit:{OTHER},admin:{ADMIN}"
 
 def auth(token: str) -> dict[str, str]:
     return {"Authorization": f"Bearer {token}"}
-
-
-def spec(seed: int = 0, realizations: int = 1000) -> dict[str, Any]:
-    return {
-        "version": 1,
-        "data": {
-            "x": [[-1.0, 0.5], [0.5, -1.0], [2.0, 2.0]],
-            "y": [[-1.1, 0.4], [0.6, -1.0], [2.1, 1.9]],
-        },
-        "noise_std": 0.01,
-        "sets": {
-            "state": [[-5, 5], [-5, 5]],
-            "initial": [[-3, -2], [-3, -2]],
-            "target": [[1, 3], [1, 3]],
-        },
-        "bound": {"band": [0.04, 0.04]},
-        "montecarlo": {"realizations": realizations, "grid": [11, 11], "seed": seed},
-    }
 
 
 class FakePipeline:
@@ -165,7 +148,7 @@ def assert_problem(r, status: int, slug: str | None = None) -> dict[str, Any]:
 
 def test_submit_progress_certificate_verify(client, fake) -> None:
     fake.gate.clear()
-    r = client.post("/certify", json=spec(), headers=auth(SUBMIT))
+    r = client.post("/certify", json=toy_spec(), headers=auth(SUBMIT))
     assert r.status_code == 202
     job = r.json()
     assert r.headers["location"] == f"/jobs/{job['id']}"
@@ -183,7 +166,7 @@ def test_submit_progress_certificate_verify(client, fake) -> None:
     assert verified.statement["predicate"]["probabilistic_bound"]["realizations"] == 1000
     assert verified.keyid == keys["keys"][0]["kid"]
     assert verified.statement["subject"][0]["digest"]["sha256"] == attest.dataset_digest(
-        spec()["data"]
+        toy_spec()["data"]
     )
     v = client.post("/verify", json=env).json()
     assert v["valid"] and v["keyid"] == verified.keyid and v["statement"] == verified.statement
@@ -198,7 +181,9 @@ def test_keys_are_the_configured_key(client, tmp_path) -> None:
 
 
 def test_prefer_wait_answers_201_with_the_certificate(client) -> None:
-    r = client.post("/certify", json=spec(seed=3), headers={**auth(SUBMIT), "Prefer": "wait=10"})
+    r = client.post(
+        "/certify", json=toy_spec(seed=3), headers={**auth(SUBMIT), "Prefer": "wait=10"}
+    )
     assert r.status_code == 201, r.text
     assert r.headers["preference-applied"] == "wait=10"
     env = r.json()
@@ -209,13 +194,13 @@ def test_prefer_wait_answers_201_with_the_certificate(client) -> None:
 
 def test_prefer_wait_times_out_with_202(client, fake) -> None:
     fake.gate.clear()
-    r = client.post("/certify", json=spec(), headers={**auth(SUBMIT), "Prefer": "wait=0.2"})
+    r = client.post("/certify", json=toy_spec(), headers={**auth(SUBMIT), "Prefer": "wait=0.2"})
     assert r.status_code == 202 and r.json()["status"] in ("queued", "running")
 
 
 def test_failed_job_carries_its_problem(client, fake) -> None:
     fake.fail = InfeasibleError("funnel.rho_inf_fraction: X_b too small for this band")
-    job = client.post("/certify", json=spec(), headers=auth(SUBMIT)).json()
+    job = client.post("/certify", json=toy_spec(), headers=auth(SUBMIT)).json()
     done = wait_for(client, job["id"])
     assert done["status"] == "failed" and done["certificate_url"] is None
     assert done["error"]["type"].endswith("/infeasible")
@@ -224,7 +209,7 @@ def test_failed_job_carries_its_problem(client, fake) -> None:
 
 def test_unexpected_worker_error_is_opaque(client, fake) -> None:
     fake.fail = RuntimeError("boom at /home/secret/module.py line 12")
-    job = client.post("/certify", json=spec(), headers=auth(SUBMIT)).json()
+    job = client.post("/certify", json=toy_spec(), headers=auth(SUBMIT)).json()
     done = wait_for(client, job["id"])
     assert done["status"] == "failed" and done["error"]["status"] == 500
     assert "/home/secret" not in json.dumps(done)
@@ -261,7 +246,7 @@ def test_open_endpoints(client) -> None:
 
 
 def test_roles_and_ownership(client) -> None:
-    job = client.post("/certify", json=spec(), headers=auth(SUBMIT)).json()
+    job = client.post("/certify", json=toy_spec(), headers=auth(SUBMIT)).json()
     done = wait_for(client, job["id"])
     cert_url = done["certificate_url"]
     # another submit token sees neither the job nor its certificate (404, not 403: no leak)
@@ -284,7 +269,7 @@ def test_roles_and_ownership(client) -> None:
 
 def test_no_auth_on_loopback(make_client) -> None:
     c = make_client(no_auth=True, api_tokens="")
-    r = c.post("/certify", json=spec(), headers={"Prefer": "wait=10"})
+    r = c.post("/certify", json=toy_spec(), headers={"Prefer": "wait=10"})
     assert r.status_code == 201
 
 
@@ -292,7 +277,7 @@ def test_no_auth_on_loopback(make_client) -> None:
 
 
 def test_spec_violations_are_422_listing_every_field(client, fake) -> None:
-    bad = spec()
+    bad = toy_spec()
     bad["sets"]["initial"] = [[-3, -2], [4, -4]]  # reversed interval
     bad["montecarlo"]["confidence"] = 1.5
     bad["noise_std"] = -1
@@ -305,7 +290,7 @@ def test_spec_violations_are_422_listing_every_field(client, fake) -> None:
 
 
 def test_semantic_spec_violation_names_the_field(client) -> None:
-    bad = spec()
+    bad = toy_spec()
     bad["sets"]["initial"] = [[-3, -2], [4, -4]]
     body = assert_problem(client.post("/certify", json=bad, headers=auth(SUBMIT)), 422)
     assert [e["field"] for e in body["errors"]] == ["sets.initial[1]"]
@@ -315,10 +300,10 @@ def test_dataset_over_the_limits_is_422(make_client, monkeypatch) -> None:
     monkeypatch.setenv("CERTIFY_MAX_REALIZATIONS", "500")
     monkeypatch.setenv("CERTIFY_MAX_POINTS", "2")
     c = make_client()
-    r = c.post("/certify", json=spec(realizations=1000), headers=auth(SUBMIT))
+    r = c.post("/certify", json=toy_spec(realizations=1000), headers=auth(SUBMIT))
     body = assert_problem(r, 422, "spec-invalid")
     assert any(e["field"] == "data.x" and "limit" in e["message"] for e in body["errors"])
-    small = spec(realizations=1000)
+    small = toy_spec(realizations=1000)
     small["data"] = {"x": small["data"]["x"][:2], "y": small["data"]["y"][:2]}
     body = assert_problem(c.post("/certify", json=small, headers=auth(SUBMIT)), 422)
     assert [e["field"] for e in body["errors"]] == ["montecarlo.realizations"]
@@ -341,7 +326,7 @@ def test_malformed_bodies(client, content, ctype, status, slug) -> None:
 
 
 def test_body_size_limit(client) -> None:
-    big = spec()
+    big = toy_spec()
     big["data"]["pad"] = "x" * (70 * 1024)
     body = assert_problem(client.post("/certify", json=big, headers=auth(SUBMIT)), 413)
     assert "65536" in body["detail"]
@@ -380,42 +365,46 @@ def test_unexpected_error_is_a_generic_500(client, monkeypatch) -> None:
 def test_queue_full_is_429_with_retry_after(make_client, fake) -> None:
     c = make_client(queue_size=2)
     fake.gate.clear()
-    ids = [c.post("/certify", json=spec(seed=i), headers=auth(SUBMIT)).json()["id"] for i in (1, 2)]
-    r = c.post("/certify", json=spec(seed=3), headers=auth(SUBMIT))
+    ids = [
+        c.post("/certify", json=toy_spec(seed=i), headers=auth(SUBMIT)).json()["id"] for i in (1, 2)
+    ]
+    r = c.post("/certify", json=toy_spec(seed=3), headers=auth(SUBMIT))
     body = assert_problem(r, 429, "queue-full")
     assert int(r.headers["retry-after"]) >= 1 and body["limit"] == 2
     fake.gate.set()
     for i in ids:
         assert wait_for(c, i)["status"] == "succeeded"
-    assert c.post("/certify", json=spec(seed=3), headers=auth(SUBMIT)).status_code == 202
+    assert c.post("/certify", json=toy_spec(seed=3), headers=auth(SUBMIT)).status_code == 202
 
 
 def test_idempotency_replay_conflict_and_scope(client, fake) -> None:
     h = {**auth(SUBMIT), "Idempotency-Key": "key-1"}
-    first = client.post("/certify", json=spec(seed=5), headers=h)
+    first = client.post("/certify", json=toy_spec(seed=5), headers=h)
     # the same body in another key order and spacing is the same body (canonical JSON)
-    same = json.dumps(dict(reversed(list(spec(seed=5).items()))), indent=3)
+    same = json.dumps(dict(reversed(list(toy_spec(seed=5).items()))), indent=3)
     replay = client.post(
         "/certify", content=same, headers={**h, "Content-Type": "application/json"}
     )
     assert first.status_code == replay.status_code == 202
     assert replay.json()["id"] == first.json()["id"]
     assert replay.headers["idempotent-replayed"] == "true"
-    conflict = client.post("/certify", json=spec(seed=6), headers=h)
+    conflict = client.post("/certify", json=toy_spec(seed=6), headers=h)
     assert_problem(conflict, 422, "idempotency-conflict")
     other = client.post(
-        "/certify", json=spec(seed=5), headers={**auth(OTHER), "Idempotency-Key": "key-1"}
+        "/certify", json=toy_spec(seed=5), headers={**auth(OTHER), "Idempotency-Key": "key-1"}
     )
     assert other.status_code == 202 and other.json()["id"] != first.json()["id"]
     wait_for(client, first.json()["id"])
     wait_for(client, other.json()["id"], token=OTHER)
     assert sorted(fake.runs) == [5, 5]  # two jobs ran, not three
-    done = client.post("/certify", json=spec(seed=5), headers={**h, "Prefer": "wait=5"})
+    done = client.post("/certify", json=toy_spec(seed=5), headers={**h, "Prefer": "wait=5"})
     assert done.status_code == 201  # a replay of a finished job answers its certificate
 
 
 def test_idempotency_key_length_is_bounded(client) -> None:
-    r = client.post("/certify", json=spec(), headers={**auth(SUBMIT), "Idempotency-Key": "k" * 300})
+    r = client.post(
+        "/certify", json=toy_spec(), headers={**auth(SUBMIT), "Idempotency-Key": "k" * 300}
+    )
     assert_problem(r, 422)
 
 
@@ -424,7 +413,7 @@ def test_idempotency_key_length_is_bounded(client) -> None:
 
 def test_cancel_running_job_stops_between_batches(client, fake) -> None:
     fake.gate.clear()
-    job = client.post("/certify", json=spec(), headers=auth(SUBMIT)).json()
+    job = client.post("/certify", json=toy_spec(), headers=auth(SUBMIT)).json()
     assert fake.in_batches.wait(5)
     r = client.post(f"/jobs/{job['id']}/cancel", headers=auth(SUBMIT))
     assert r.status_code in (200, 202) and r.json()["cancel_requested"]
@@ -436,8 +425,8 @@ def test_cancel_running_job_stops_between_batches(client, fake) -> None:
 
 def test_cancel_queued_job_never_runs(client, fake) -> None:
     fake.gate.clear()
-    first = client.post("/certify", json=spec(seed=1), headers=auth(SUBMIT)).json()
-    second = client.post("/certify", json=spec(seed=2), headers=auth(SUBMIT)).json()
+    first = client.post("/certify", json=toy_spec(seed=1), headers=auth(SUBMIT)).json()
+    second = client.post("/certify", json=toy_spec(seed=2), headers=auth(SUBMIT)).json()
     r = client.post(f"/jobs/{second['id']}/cancel", headers=auth(SUBMIT))
     assert r.status_code == 200 and r.json()["status"] == "canceled"
     fake.gate.set()
@@ -448,7 +437,7 @@ def test_cancel_queued_job_never_runs(client, fake) -> None:
 
 
 def test_cancel_finished_job_is_409(client) -> None:
-    job = client.post("/certify", json=spec(), headers=auth(SUBMIT)).json()
+    job = client.post("/certify", json=toy_spec(), headers=auth(SUBMIT)).json()
     wait_for(client, job["id"])
     assert_problem(client.post(f"/jobs/{job['id']}/cancel", headers=auth(SUBMIT)), 409)
 
@@ -462,7 +451,7 @@ def test_jobs_left_by_a_crash_are_rerun_on_start(tmp_path, fake) -> None:
     store = open_store(s.store_url())
     job, _ = store.create_job(
         owner="x",
-        spec=spec(seed=9),
+        spec=toy_spec(seed=9),
         body_digest="d",
         realizations=1000,
         idempotency_key=None,
@@ -480,7 +469,7 @@ def test_jobs_left_by_a_crash_are_rerun_on_start(tmp_path, fake) -> None:
 
 
 def test_metrics_count_jobs_and_durations(client) -> None:
-    job = client.post("/certify", json=spec(), headers=auth(SUBMIT)).json()
+    job = client.post("/certify", json=toy_spec(), headers=auth(SUBMIT)).json()
     wait_for(client, job["id"])
     text = client.get("/metrics").text
     assert 'certify_jobs{state="succeeded"} 1.0' in text
@@ -544,7 +533,7 @@ def test_job_that_cannot_be_started_fails_instead_of_hanging(tmp_path, fake) -> 
     s = make_settings(tmp_path)
     app = create_app(s, executor=_RefusingExecutor(1), certify_fn=fake)
     with TestClient(app, raise_server_exceptions=False) as c:
-        job = c.post("/certify", json=spec(), headers=auth(SUBMIT)).json()
+        job = c.post("/certify", json=toy_spec(), headers=auth(SUBMIT)).json()
         j = wait_for(c, job["id"], timeout=20)
         assert j["status"] == "failed"
         assert "scheduler" not in json.dumps(j["error"])  # no internals leak

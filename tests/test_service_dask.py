@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from test_service_e2e import small_spec
+from specs import case_study_spec
 
 from certify.pipeline import RunOptions, certify
 from certify.statement import attest
@@ -57,7 +57,7 @@ def assert_same_bound(remote: dict[str, Any], spec: dict[str, Any]) -> None:
 
 
 def test_configured_dask_scheduler_is_used_and_agrees_with_local(tmp_path) -> None:
-    spec = small_spec(20_000, seed=5)
+    spec = case_study_spec(20_000, mc_seed=5)
     with distributed.LocalCluster(
         n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
     ) as cluster:
@@ -71,7 +71,7 @@ def test_configured_dask_scheduler_is_used_and_agrees_with_local(tmp_path) -> No
 
 
 def test_dask_executor_runs_whole_jobs_on_the_cluster(tmp_path) -> None:
-    spec = small_spec(5_000, seed=9)
+    spec = case_study_spec(5_000, mc_seed=9)
     with distributed.LocalCluster(
         n_workers=1, threads_per_worker=1, host="127.0.0.1", dashboard_address=None
     ) as cluster:

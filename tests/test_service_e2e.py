@@ -13,8 +13,8 @@ from pathlib import Path
 
 import httpx
 import pytest
+from specs import case_study_spec
 
-from certify.control.systems import get_system
 from certify.sdk.client import Client
 from certify.statement import attest
 from certify.statement.keys import generate_private_key, jwks_to_public_keys, write_keypair
@@ -25,18 +25,6 @@ pytestmark = pytest.mark.slow
 SUBMIT, ADMIN = "e2e-submit-token", "e2e-admin-token"
 TOKENS = f"submit:{SUBMIT},admin:{ADMIN}"
 ENV = {"CERTIFY_N_JOBS": "1", "CERTIFY_PROGRESS_INTERVAL_S": "0.05"}
-
-
-def small_spec(realizations: int, seed: int = 0) -> dict:
-    """The paper's case study on 30 points with a coarse grid and no random validation starts."""
-    return get_system("paper").spec(
-        N=30,
-        seed=11,
-        gp={"restarts": 1},
-        bound={"beta": [3.5, 3.5]},
-        montecarlo={"realizations": realizations, "grid": [21, 21], "seed": seed},
-        validation={"starts": 0},
-    )
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +45,7 @@ def test_submit_poll_fetch_verify(tmp_path, signing_key) -> None:
         seen: list[tuple[str, int, int]] = []
         with Client(svc.url, token=SUBMIT) as client:
             done = client.certify(
-                small_spec(20_000), poll_interval=0.1, progress=lambda *a: seen.append(a)
+                case_study_spec(20_000), poll_interval=0.1, progress=lambda *a: seen.append(a)
             )
         stages = [s for s, _, _ in seen]
         assert "montecarlo" in stages and stages[-1] == "done"
@@ -75,7 +63,7 @@ def test_submit_poll_fetch_verify(tmp_path, signing_key) -> None:
         lo, hi = pb["interval"]
         assert lo <= pb["successes"] / 20_000 <= hi
         assert verified.statement["subject"][0]["digest"]["sha256"] == attest.dataset_digest(
-            small_spec(20_000)["data"]
+            case_study_spec(20_000)["data"]
         )
         assert httpx.post(f"{svc.url}/verify", json=env_json).json()["valid"] is True
 
@@ -85,7 +73,7 @@ def test_submit_poll_fetch_verify(tmp_path, signing_key) -> None:
         # the CLI's `certify submit` against the same server
         out = tmp_path / "out"
         spec_path = tmp_path / "spec.json"
-        spec_path.write_text(json.dumps(small_spec(2_000, seed=1)))
+        spec_path.write_text(json.dumps(case_study_spec(2_000, mc_seed=1)))
         cli_env = {k: v for k, v in os.environ.items() if not k.startswith("CERTIFY_")}
         r = subprocess.run(
             [sys.executable, "-m", "certify.cli", "submit", str(spec_path), "--server", svc.url,
@@ -136,7 +124,7 @@ def test_crash_mid_job_then_restart_gives_the_same_result(tmp_path, signing_key)
     process of the server's session survives it, and the re-run gives the same numbers."""
     from certify.pipeline import RunOptions, certify
 
-    spec = small_spec(400_000, seed=3)
+    spec = case_study_spec(400_000, mc_seed=3)
     env = {**ENV, "CERTIFY_SIGNING_KEY": str(signing_key), "CERTIFY_N_JOBS": "2"}
     h = {"Authorization": f"Bearer {SUBMIT}", "Idempotency-Key": "crash-test"}
     svc = ServiceProcess(tmp_path / "data", tokens=TOKENS, env=env)

@@ -19,7 +19,8 @@ from pathlib import Path
 import httpx
 import pytest
 from fastapi.testclient import TestClient
-from test_service_e2e import _bound, small_spec
+from specs import case_study_spec
+from test_service_e2e import _bound
 
 from certify.statement.keys import generate_private_key, write_keypair
 from service.main import create_app
@@ -47,7 +48,7 @@ def test_the_data_dir_and_database_files_are_created_private(tmp_path) -> None:
         # them); SQLite gives them the database file's permissions
         with contextlib.closing(sqlite3.connect(db)) as held:
             held.execute("SELECT COUNT(*) FROM jobs").fetchall()
-            c.post("/certify", json=small_spec(1000), headers=H)  # a write through the service
+            c.post("/certify", json=case_study_spec(1000), headers=H)  # a write through the service
             for suffix in ("-wal", "-shm"):
                 assert mode(Path(f"{db}{suffix}")) == 0o600
         assert mode(data / MARKER) == 0o600 and mode(data / "keys") == 0o700
@@ -124,7 +125,7 @@ def test_a_database_deleted_under_a_running_server_answers_503(tmp_path) -> None
             Path(f"{db}{suffix}").unlink(missing_ok=True)
         for method, path in (("GET", "/jobs"), ("GET", "/jobs/x"), ("GET", "/healthz"),
                              ("POST", "/certify")):  # fmt: skip
-            r = c.request(method, path, headers=H, json=small_spec(1000))
+            r = c.request(method, path, headers=H, json=case_study_spec(1000))
             assert r.status_code == 503, (path, r.status_code, r.text)
             assert r.headers["content-type"].startswith("application/problem+json")
             assert str(tmp_path) not in r.text
@@ -182,7 +183,7 @@ def test_an_unwritable_store_mid_job_ends_in_a_rerun_and_healthz_says_so(tmp_pat
     data = tmp_path / "data"
     env = {"CERTIFY_SIGNING_KEY": str(key), "CERTIFY_LEASE_S": "2", "CERTIFY_N_JOBS": "1",
            "CERTIFY_PROGRESS_INTERVAL_S": "0.05"}  # fmt: skip
-    spec = small_spec(50_000, seed=5)
+    spec = case_study_spec(50_000, mc_seed=5)
     with (
         ServiceProcess(data, tokens=f"admin:{TOKEN}", env=env) as svc,
         httpx.Client(base_url=svc.url, headers=H, timeout=30) as http,

@@ -11,10 +11,11 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from specs import system_spec
 
 from certify.base.errors import ConvergenceWarning, SpecError
 from certify.bounds.montecarlo import grid_points
-from certify.control.systems import SYSTEMS, get_system
+from certify.control.systems import SYSTEMS
 from certify.pipeline import certify
 from certify.statement import attest
 from certify.statement.keys import generate_private_key
@@ -40,7 +41,7 @@ def runs_json(k: int = 3, L: int = 80, dt: float = 0.01) -> list[dict]:
 
 
 def spec_with(data: dict) -> dict:
-    spec = get_system("paper").spec(N=5, seed=0)
+    spec = system_spec("paper", 5, 0)
     spec["data"] = data
     spec["noise_std"] = 0.05
     return spec
@@ -251,7 +252,7 @@ def test_data_shape_of_every_form():
     # the shape of a full spec's data is the one parse_spec finds
     p = parse_spec(spec_with({"trajectories": tr}))
     assert p.data.shape == data_shape({"trajectories": tr})
-    assert parse_spec(get_system("paper").spec(N=7)).data.shape == DataShape("x_y", 7, 2, 0)
+    assert parse_spec(system_spec("paper", 7)).data.shape == DataShape("x_y", 7, 2, 0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -322,7 +323,7 @@ def test_report_data_section_shows_the_derivative_method():
     assert "sample period 0.01 s" in html
     assert "trimmed:" in html and "rows: stride: one derivative kept per" in html
     assert "trajectories" in html
-    pairs = data_record_section(parse_spec(get_system("paper").spec(N=7)))
+    pairs = data_record_section(parse_spec(system_spec("paper", 7)))
     assert pairs is not None and pairs.to_json() == {"form": "x_y", "rows": 7, "points": 7}
 
 

@@ -142,14 +142,30 @@ SLOW = frozenset(
         "tests/test_box_reference.py::test_issue21_1d_nine_points_noise_1e4",
         "tests/test_box_reference.py::test_issue21_2d_lattice_6x6_noise_1e4",
         "tests/test_box_resolution.py::test_certify_refuses_an_unresolvable_box_bound_with_its_problem",
+        # measured with `--durations=30` at load 6-8 (issue 22: the fast lane under 3 min)
+        "tests/test_sequential.py::test_box_gate_fails_early_on_the_grid_upper_end",  # box_runs
+        "tests/test_sequential.py::test_box_gate_never_passes_on_the_grid_lower_end",  # box_runs
+        "tests/test_fastposterior.py::"
+        "test_sigma_is_within_its_gap_of_long_double_and_mu_is_the_exact_paths",
+        "tests/test_large_data.py::test_every_stage_honours_n_jobs",
+        "tests/test_files_and_keys.py::test_revocation_wins_and_unknown_statuses_are_refused",
+        "tests/test_runstats.py::test_certify_run_prints_the_stage_times",
+        "tests/test_runstats.py::test_the_run_records_every_timed_stage",
+        "tests/test_box_reference.py::test_stationary_prior_sup_between_rice_bounds",
+        "tests/test_weightspace.py::test_the_sandwich_holds_against_the_exact_law",
+        "tests/test_weightspace.py::test_the_inflation_covers_a_coarse_factor",
+        "tests/test_weightspace.py::test_the_path_is_chosen_by_rank_against_the_data",
+        "tests/test_systems.py::test_generated_data_lie_in_x_and_carry_the_stated_noise",
+        "tests/test_box_resolution.py::test_isolated_point_tends_to_half_chi_square",
     }
 )
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        nodeid = item.nodeid.split("[")[0]
-        if nodeid in SLOW or nodeid.split("::")[0] in SLOW:
+        # an entry names a file, a test (all its parameters) or one parametrized case
+        test = item.nodeid.split("[")[0]
+        if {item.nodeid, test, test.split("::")[0]} & SLOW:
             item.add_marker(pytest.mark.slow)
 
 

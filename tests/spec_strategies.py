@@ -8,8 +8,7 @@ import re
 from typing import Any
 
 from hypothesis import strategies as st
-
-from certify.control.systems import get_system
+from specs import paper_spec
 
 EDGES = [
     0.0,
@@ -51,11 +50,11 @@ vector = st.lists(numbers, min_size=2, max_size=2)
 
 def base() -> dict[str, Any]:
     """The paper's task on 12 points, as small as the pipeline allows (≈ 3 s per run)."""
-    return get_system("paper").spec(
-        N=12,
-        seed=3,
-        gp={"restarts": 0},
-        bound={"beta": [3.0, 3.0]},
+    return paper_spec(
+        12,
+        3,
+        restarts=0,
+        beta=3.0,
         montecarlo={
             "realizations": 64,
             "grid": [7, 7],
@@ -63,7 +62,6 @@ def base() -> dict[str, Any]:
             "domain": "grid",
             "confidence": 0.999,
         },
-        validation={"starts": 0},
     )
 
 

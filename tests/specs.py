@@ -34,11 +34,18 @@ PAPER_SETS: Mapping[str, Any] = {
     "target": [[1, 3], [1, 3]],
 }
 
+#: The hyperparameters fitted on the paper's case study (docs/method.md §5), for tests that fix
+#: them instead of fitting.
+PAPER_HYPERPARAMETERS: list[dict[str, Any]] = [
+    {"signal_std": 316.0, "lengthscales": [2.9, 177.0]},
+    {"signal_std": 25.3, "lengthscales": [1.67, 50.5]},
+]
+
 
 def system_spec(name: str = "paper", N: int | None = None, seed: int = 0, **sections: Any) -> Spec:
     """``name``'s spec on ``N`` points generated with ``seed`` (the system's defaults);
     ``sections`` replace whole top-level sections."""
-    return get_system(name).spec(N=N, seed=seed, **sections)
+    return get_system(name).spec(N=N, seed=seed, **copy.deepcopy(sections))
 
 
 def paper_spec(
@@ -88,7 +95,7 @@ def data_spec(
         "data": {"x": x, "y": y},
         "noise_std": noise_std,
         "sets": sets,
-        **sections,
+        **copy.deepcopy(sections),
     }
 
 
@@ -147,12 +154,7 @@ def fixed_hyperparameter_spec(x: Any, y: Any) -> Spec:
         x.tolist(),
         y.tolist(),
         state=[[-5.0, 5.0], [-5.0, 5.0]],
-        gp={
-            "hyperparameters": [
-                {"signal_std": 316.0, "lengthscales": [2.9, 177.0]},
-                {"signal_std": 25.3, "lengthscales": [1.67, 50.5]},
-            ]
-        },
+        gp={"hyperparameters": PAPER_HYPERPARAMETERS},
         bound={"band": [0.04, 0.04]},
         montecarlo={"realizations": 5000, "grid": [25, 25], "seed": 11},
         validation={"starts": 1},

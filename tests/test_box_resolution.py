@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.stats
+from specs import PAPER_HYPERPARAMETERS, paper_spec
 
 from certify.base.errors import BoxBoundUnresolvedError
 from certify.bounds import fieldlaw, kacrice, xrule
@@ -217,23 +218,18 @@ def test_certify_refuses_an_unresolvable_box_bound_with_its_problem(monkeypatch)
     import joblib
 
     from certify.cli import EXIT_INPUT, exit_code_for
-    from certify.control.systems import get_system
     from certify.pipeline import certify
     from service.problems import problem_for
 
-    spec = get_system("paper").spec(
-        N=30,
-        seed=3,
+    spec = paper_spec(
+        30,
+        3,
+        beta=4.0,
+        mc_seed=2,
+        domain="box",
+        starts=1,
         noise_std=1e-6,
-        gp={
-            "hyperparameters": [
-                {"signal_std": 316.0, "lengthscales": [2.9, 177.0]},
-                {"signal_std": 25.3, "lengthscales": [1.67, 50.5]},
-            ]
-        },
-        montecarlo={"realizations": 2000, "grid": [21, 21], "seed": 2, "domain": "box"},
-        bound={"beta": [4.0, 4.0]},
-        validation={"starts": 1},
+        gp={"hyperparameters": PAPER_HYPERPARAMETERS},
     )
     monkeypatch.setattr(kacrice, "MAX_NODES", 30_000)
     with joblib.parallel_config(backend="threading"), pytest.raises(BoxBoundUnresolvedError) as e:

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from specs import paper_spec
 
 from certify.bounds.montecarlo import grid_points
-from certify.control.systems import get_system
 from certify.statement.certificate import gp_model
 
 EXE = str(Path(sys.executable).parent / "certify")
@@ -23,13 +23,14 @@ PUBLISHED = [
 
 
 def run_case(tmp_path: Path, name: str, hyperparameters) -> dict:
-    spec = get_system("paper").spec(
-        N=50,
-        seed=0,
+    spec = paper_spec(
+        50,
+        0,
+        beta=None,
+        grid=41,
+        starts=2,
         gp={"hyperparameters": hyperparameters, "restarts": 3},
         bound={"band": [0.04, 0.04]},
-        montecarlo={"realizations": 2000, "grid": [41, 41], "seed": 0},
-        validation={"starts": 2},
     )
     path = tmp_path / f"{name}.json"
     path.write_text(json.dumps(spec))

@@ -9,22 +9,14 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from certify.control.systems import get_system
+from specs import paper_spec
 
 EXE = str(Path(sys.executable).with_name("certify"))
 
 
 def gate_spec(beta: float) -> dict:
     """The case study on 30 points: P(E(β)) ≈ 0.998, 0.90, 0.50 at β = 4.3, 3.39, 2.7."""
-    return get_system("paper").spec(
-        N=30,
-        seed=3,
-        gp={"restarts": 1},
-        bound={"beta": [beta, beta]},
-        montecarlo={"realizations": 2000, "grid": [21, 21], "seed": 1},
-        validation={"starts": 1},
-    )
+    return paper_spec(30, 3, beta=beta, mc_seed=1, starts=1)
 
 
 @pytest.fixture(scope="module")

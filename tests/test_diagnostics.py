@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.optimize
+from specs import paper_spec
 
 from certify.base.errors import ConvergenceWarning
 from certify.bounds.rkhs import SigmaBar, sigma_bar
-from certify.control.systems import get_system
 from certify.diagnostics import convergence_warnings
 from certify.model.gp import FitReport, Hyperparameters, fit_hyperparameters, fit_model_with_reports
 from certify.pipeline import certify
@@ -79,14 +79,7 @@ def test_the_sigma_bar_polish_is_recorded_and_reported() -> None:
 
 def test_the_pipeline_warns_and_keeps_the_warnings() -> None:
     X, Y = linear_data()
-    spec = get_system("paper").spec(
-        N=20,
-        seed=1,
-        gp={"restarts": 1},
-        bound={"beta": [3.0, 3.0]},
-        montecarlo={"realizations": 100, "grid": [11, 11], "seed": 0},
-        validation={"starts": 0},
-    )
+    spec = paper_spec(20, 1, beta=3.0, realizations=100, grid=11)
     spec["data"] = {"x": X.tolist(), "y": Y.tolist()}
     with pytest.warns(ConvergenceWarning, match="lengthscales"):
         result = certify(spec)

@@ -11,6 +11,7 @@ import json
 import jsonschema
 import numpy as np
 import pytest
+from specs import paper_spec
 
 from certify.bounds import fastposterior, fieldlaw, weightspace
 from certify.control.systems import get_system
@@ -69,13 +70,8 @@ def test_a_large_box_certificate_records_its_low_rank_law(N: int) -> None:
     """Paper plant, N rows, box domain: both the box bound and the validation go low-rank
     (rank ≈ 86 ≤ N/4), the certificate says so, matches the schema and its bound is a
     probability below the grid's upper end."""
-    spec = get_system("paper").spec(
-        N=N,
-        seed=3,
-        gp={"restarts": 0},
-        montecarlo={"realizations": 400, "grid": [15, 15], "seed": 2, "domain": "box"},
-        validation={"starts": 1},
-        bound={"beta": [4.0, 4.0]},
+    spec = paper_spec(
+        N, 3, restarts=0, beta=4.0, realizations=400, grid=15, mc_seed=2, domain="box", starts=1
     )
     r = certify(spec)
     pred = r.predicate

@@ -6,21 +6,16 @@ from __future__ import annotations
 import json
 
 import pytest
+from specs import paper_spec
 
 from certify import cli
 from certify.base.runstats import StageRun, stage_lines, stages_json
-from certify.control.systems import get_system
 from certify.pipeline import RunOptions, certify
 
 
 def tiny_spec() -> dict:
-    return get_system("paper").spec(
-        N=30,
-        seed=3,
-        gp={"restarts": 0},
-        bound={"beta": [3.0, 3.0]},
-        montecarlo={"realizations": 500, "grid": [11, 11], "seed": 1, "domain": "grid"},
-        validation={"starts": 1},
+    return paper_spec(
+        30, 3, restarts=0, beta=3.0, realizations=500, grid=11, mc_seed=1, domain="grid", starts=1
     )
 
 

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import scipy.stats
+from specs import paper_spec
 
 from certify.bounds import confseq, stats
 from certify.bounds.montecarlo import CHUNK, sample_sup_statistics
@@ -137,15 +138,14 @@ def test_stop_rule_rejects_bad_values():
 
 
 def gate_spec(**mc) -> dict:
-    from certify.control.systems import get_system
 
-    return get_system("paper").spec(
-        N=30,
-        seed=3,
-        gp={"restarts": 1},
+    return paper_spec(
+        30,
+        3,
+        beta=None,
+        starts=1,
         bound={"band": [0.6, 1.5]},
         montecarlo={"realizations": 3000, "grid": [15, 15], "seed": 2, **mc},
-        validation={"starts": 1},
     )
 
 

@@ -8,9 +8,9 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from specs import PAPER_HYPERPARAMETERS, paper_spec
 
 from certify.bounds.stats import ConfidenceInterval
-from certify.control.systems import get_system
 from certify.statement.keys import generate_private_key, write_keypair
 from certify.statement.sequential import SequentialState
 from service.jobs import JobTask, ThreadJobExecutor, _Watch
@@ -23,23 +23,18 @@ HEAD = {"Authorization": f"Bearer {TOKEN}"}
 
 
 def gate_spec(beta: float, gate: float, realizations: int) -> dict[str, Any]:
-    return get_system("paper").spec(
-        N=30,
-        seed=3,
-        gp={
-            "hyperparameters": [
-                {"signal_std": 316.0, "lengthscales": [2.9, 177.0]},
-                {"signal_std": 25.3, "lengthscales": [1.67, 50.5]},
-            ]
-        },
-        bound={"beta": [beta, beta]},
+    return paper_spec(
+        30,
+        3,
+        beta=beta,
+        starts=1,
+        gp={"hyperparameters": PAPER_HYPERPARAMETERS},
         montecarlo={
             "realizations": realizations,
             "grid": [15, 15],
             "seed": 1,
             "stop": {"min_probability": gate},
         },
-        validation={"starts": 1},
     )
 
 

@@ -114,10 +114,19 @@ def test_the_graph_sees_every_module() -> None:
     assert len(MODULES) == len(list((ROOT / "certify").rglob("*.py"))) - 1 - len(SUBPACKAGES)
 
 
-STORE = ["store/__init__", "store/base", "store/sqlite", "store/postgres", "store/pglocal"]
+STORE = [
+    "store/__init__",
+    "store/base",
+    "store/records",
+    "store/schema",
+    "store/urls",
+    "store/sqlite",
+    "store/postgres",
+    "store/pglocal",
+]
 
 
-@pytest.mark.parametrize("module", [*STORE, "errors", "settings", "jobs"])
+@pytest.mark.parametrize("module", [*STORE, "errors", "settings", "jobs", "run", "executors"])
 def test_service_core_is_free_of_http_types(module: str) -> None:
     names = imports_of(ROOT / "service" / f"{module}.py")
     http = {n for n in names if n.split(".")[0] in ("fastapi", "starlette")}

@@ -256,23 +256,7 @@ def probability_figure(
         lx.semilogy(x, np.maximum(1 - per[:, i], floor), lw=1.1, color=f"C{i}")
     ax.plot(x, joint, "k-", lw=2, label="grid, all outputs (re-sampled)")
     lx.semilogy(x, np.maximum(1 - joint, floor), "k-", lw=2)
-    box_text = ""
-    if box is not None:
-        # exact from the t-grid start on (below it the bound is valid but loose: not drawn)
-        s_from = max(t / b for t, b in zip(box.t_from, beta, strict=True))
-        s_box = np.linspace(s_from, top, 160)
-        p_box = np.array([box.bound.lower(s * beta) for s in s_box])
-        x_box = s_box * beta[0] if common else s_box
-        ax.plot(x_box, p_box, color="tab:purple", ls="--", lw=1.6,
-                label="box lower end (Kac–Rice, recomputed)")  # fmt: skip
-        # not floored: the bound is no sample, it may fall below 1/(2S) (the axis cuts it)
-        lx.semilogy(x_box, 1 - p_box, color="tab:purple", ls="--", lw=1.6)
-        box_text = (
-            f" The dashed curve is the Kac–Rice box lower end recomputed from the model section "
-            f"for β from {s_from * beta[0] if common else s_from:.3g} on; at the certified β it "
-            f"is {box.recomputed:.6f}"
-            + (f" (the certificate: {box.certified:.6f})." if box.certified is not None else ".")
-        )
+    box_text = "" if box is None else _box_curve(ax, lx, box, beta, common, top)
     if grid_iv is not None:
         glo, ghi = (float(v) for v in grid_iv)
         xg = x_cert - 0.015 * float(x[-1] - x[0])  # just left of the certified bar
@@ -305,6 +289,45 @@ def probability_figure(
     path = out / "fig4_probability.svg"
     fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
+    return Figure(
+        key="probability",
+        title="Fig. 4 — probability of the event E(β) against β",
+        alt=_probability_alt(beta, lo, hi, grid_iv, common, x_cert, resample, S, box_text),
+        svg=_read_svg(path),
+    )
+
+
+def _box_curve(ax: Any, lx: Any, box: BoxCurve, beta: Array, common: bool, top: float) -> str:
+    """The recomputed Kac–Rice box lower end on both panels; the words that describe it."""
+    # exact from the t-grid start on (below it the bound is valid but loose: not drawn)
+    s_from = max(t / b for t, b in zip(box.t_from, beta, strict=True))
+    s_box = np.linspace(s_from, top, 160)
+    p_box = np.array([box.bound.lower(s * beta) for s in s_box])
+    x_box = s_box * beta[0] if common else s_box
+    ax.plot(x_box, p_box, color="tab:purple", ls="--", lw=1.6,
+            label="box lower end (Kac–Rice, recomputed)")  # fmt: skip
+    # not floored: the bound is no sample, it may fall below 1/(2S) (the axis cuts it)
+    lx.semilogy(x_box, 1 - p_box, color="tab:purple", ls="--", lw=1.6)
+    return (
+        f" The dashed curve is the Kac–Rice box lower end recomputed from the model section "
+        f"for β from {s_from * beta[0] if common else s_from:.3g} on; at the certified β it "
+        f"is {box.recomputed:.6f}"
+        + (f" (the certificate: {box.certified:.6f})." if box.certified is not None else ".")
+    )
+
+
+def _probability_alt(
+    beta: Array,
+    lo: float,
+    hi: float,
+    grid_iv: Any,
+    common: bool,
+    x_cert: float,
+    resample: Resample,
+    S: int,
+    box_text: str,
+) -> str:
+    """The text alternative of Fig. 4."""
     betas = ", ".join(f"{b:.4g}" for b in beta)
     full = round_outward(ConfidenceInterval(lo, hi), 6)
     certified = f"[{full.lo:.6f}, {full.hi:.6f}]"
@@ -312,17 +335,12 @@ def probability_figure(
     if grid_iv is not None:
         g = round_outward(ConfidenceInterval(*(float(v) for v in grid_iv)), 6)
         grid_words = f" beside the grid-only interval [{g.lo:.6f}, {g.hi:.6f}]"
-    return Figure(
-        key="probability",
-        title="Fig. 4 — probability of the event E(β) against β",
-        alt=(
-            f"Empirical probability that |f_i − μ_i| ≤ β_i σ_i on the grid for all outputs, "
-            f"against {'the common β' if common else 'a scale s of the certified β'}, from "
-            f"{resample.successes} of {S} re-sampled realizations at the certified β = ({betas}); "
-            f"the certificate's interval {certified} is marked at "
-            f"{'β' if common else 's'} = {x_cert:.4g}{grid_words}.{box_text}"
-        ),
-        svg=_read_svg(path),
+    return (
+        f"Empirical probability that |f_i − μ_i| ≤ β_i σ_i on the grid for all outputs, "
+        f"against {'the common β' if common else 'a scale s of the certified β'}, from "
+        f"{resample.successes} of {S} re-sampled realizations at the certified β = ({betas}); "
+        f"the certificate's interval {certified} is marked at "
+        f"{'β' if common else 's'} = {x_cert:.4g}{grid_words}.{box_text}"
     )
 
 

@@ -173,13 +173,21 @@ async def create_certification(
     else:
         headers["Idempotent-Replayed"] = "true"
     wait_s = prefer_wait(prefer, state.settings.max_wait_s)
-    if wait_s is not None:
-        headers["Preference-Applied"] = f"wait={wait_s:g}"
-        job = await _wait_until_done(state, job, wait_s)
-        if job.status == "succeeded" and job.certificate_id:
-            cert = await run_in_threadpool(state.store.get_certificate, job.certificate_id)
-            if cert is not None:
-                headers["Location"] = f"/certificates/{cert.id}"
-                headers["Link"] = f'</jobs/{job.id}>; rel="related"'
-                return JSONResponse(cert.envelope, status_code=201, headers=headers)
+    if wait_s is None:
+        return JSONResponse(job_public(job), status_code=202, headers=headers)
+    headers["Preference-Applied"] = f"wait={wait_s:g}"
+    return await _answer_after_waiting(state, job, wait_s, headers)
+
+
+async def _answer_after_waiting(
+    state: AppState, job: JobRecord, wait_s: float, headers: dict[str, str]
+) -> JSONResponse:
+    """``Prefer: wait=N``: 201 with the certificate when the job is done in time, else 202."""
+    job = await _wait_until_done(state, job, wait_s)
+    if job.status == "succeeded" and job.certificate_id:
+        cert = await run_in_threadpool(state.store.get_certificate, job.certificate_id)
+        if cert is not None:
+            headers["Location"] = f"/certificates/{cert.id}"
+            headers["Link"] = f'</jobs/{job.id}>; rel="related"'
+            return JSONResponse(cert.envelope, status_code=201, headers=headers)
     return JSONResponse(job_public(job), status_code=202, headers=headers)

@@ -217,7 +217,7 @@ def test_certify_refuses_an_unresolvable_box_bound_with_its_problem(monkeypatch)
     box-bound-unresolved (422 problem+json, CLI exit 2), never signed from a coarser rule."""
     import joblib
 
-    from certify.cli import EXIT_INPUT, exit_code_for
+    from certify.cli_output import EXIT_INPUT, exit_code_for
     from certify.pipeline import certify
     from service.problems import problem_for
 

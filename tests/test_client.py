@@ -538,13 +538,13 @@ def test_datasets_upload_reference_read_delete(client_for, tmp_path) -> None:
     ],
 )
 def test_certify_submit_refers_to_the_uploaded_data(answer, uploaded) -> None:
-    from certify import cli
+    from certify import cli_commands
 
     svc = Scripted({("POST", "/datasets"): [answer]})
     notes: list[str] = []
     console = type("C", (), {"info": notes.append, "warn": notes.append})()
     spec = {"version": 1, "data": {"x": [[1.0]], "y": [[2.0]]}}
     with Client("http://svc.test", transport=httpx.MockTransport(svc)) as c:
-        sent = cli._by_reference(c, spec, console)
+        sent = cli_commands._by_reference(c, spec, console)
     assert (sent["data"] == {"dataset": DATASET["id"]}) is uploaded
     assert (sent == spec) is not uploaded and bool(notes) is not uploaded

@@ -77,7 +77,7 @@ def test_every_subpackage_says_what_it_owns(package: str) -> None:
 def test_imports_go_down_only(module: str) -> None:
     mine = layers.package_of(module)
     for target in GRAPH[module]:
-        if module != "certify.cli":  # `certify serve` starts the service: a shell over both
+        if module != "certify.cli_commands":  # `certify serve` starts the service
             assert not target.startswith("service"), f"{module} imports the service ({target})"
         if not target.startswith("certify."):
             continue

@@ -18,7 +18,7 @@ from specs import small_paper_spec
 
 from certify.base.errors import ArgumentError, SpecError
 from certify.bounds.stats import ConfidenceInterval, ProbabilisticBound
-from certify.cli import summary_lines
+from certify.cli_output import summary_lines
 from certify.pipeline import certify
 from certify.statement import certificate, lower
 from certify.statement.lowerbase import LowerResult, Prepared, Shown, grid_bound

@@ -183,7 +183,7 @@ def test_headings_in_order_and_figures_with_numbers(made) -> None:
 
 
 def test_numbers_are_the_cli_numbers_and_bounds_round_outward(made) -> None:
-    from certify.cli import summary_lines
+    from certify.cli_output import summary_lines
 
     st = made["statement"]
     pb, ctrl = st["predicate"]["probabilistic_bound"], st["predicate"]["controller"]

@@ -202,7 +202,7 @@ def test_an_unexpected_exception_in_a_stage_is_a_stage_error(monkeypatch) -> Non
     """The stage is the last one reported; the cause is kept; the shells map it once."""
     from certify import pipeline
     from certify.base.errors import StageError
-    from certify.cli import EXIT_INPUT, exit_code_for
+    from certify.cli_output import EXIT_INPUT, exit_code_for
     from service.problems import problem_for
 
     def broken(*args: Any, **kw: Any) -> Any:

@@ -160,7 +160,8 @@ class LowerBound(Protocol):
 
     def summary_lines(self, pb: Mapping[str, Any]) -> list[str]:
         """The lines a text summary of a certificate adds for this method, read from its
-        ``probabilistic_bound`` (``certify run`` / ``verify``: ``certify.cli.summary_lines``)."""
+        ``probabilistic_bound`` (``certify run`` / ``verify``:
+        ``certify.cli_output.summary_lines``)."""
         ...
 
 

@@ -7,7 +7,6 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from certify.report.blocks import (
-    code,
     facts_block,
     figures_block,
     section_block,
@@ -15,62 +14,20 @@ from certify.report.blocks import (
     table_block,
 )
 from certify.report.fields import (
-    BoxReading,
     bound_text,
-    box_reading,
     certified_interval,
     confidence_markup,
     confidence_of,
-    domain_of,
     g6,
     interval_text,
     is_number,
     list_of,
-    lower_text,
     numbers_at,
-    probability_down,
     section_of,
-    value_at,
 )
 from certify.report.html import Markup, join, tag
-
-
-def _allowance_words(box: BoxReading) -> str:
-    a = box.discretization_allowance
-    if a >= 0:
-        return (
-            f"discretization allowance grid_interval[0] − interval[0] = {a:.3g}: what the "
-            "statement on the whole box gives up against the grid points alone"
-        )
-    return (
-        f"grid_interval[0] − interval[0] = {a:.3g}: here the box lower end is above the grid's "
-        "own lower end, because the Kac–Rice bound is deterministic and spends none of the "
-        "confidence budget, while the grid's Clopper–Pearson end carries the sampling error"
-    )
-
-
-def box_paragraph(box: BoxReading) -> Markup:
-    """How the certified interval of a "box" certificate is made, in words."""
-    return tag(
-        "p",
-        "The lower end ",
-        tag("strong", lower_text(box.interval)),
-        f" is the {box.winner.replace('_', '–').title()} bound on the box "
-        f"(lower_bound.winner = {box.winner})",
-        " — deterministic given the model, it uses none of the confidence budget"
-        if box.winner == "kac_rice"
-        else None,
-        "; the upper end is the grid Monte-Carlo's Clopper–Pearson end, valid for the box "
-        "because the box event is contained in the grid event. Grid-only interval ",
-        tag("strong", interval_text(box.grid_interval), id="grid-interval"),
-        f" ({_allowance_words(box)}).",
-        " The box value exceeded the grid's upper end and was lowered to it (lowering a lower "
-        "bound keeps it valid)."
-        if box.lowered_to_grid_upper_end
-        else None,
-        class_="event box",
-        id="box-statement",
-    )
+from certify.report.lower_parts import part_of, view_of
+from certify.report.part_base import PartView
 
 
 def _interval_or_dash(iv: Any) -> str:
@@ -78,103 +35,7 @@ def _interval_or_dash(iv: Any) -> str:
     return interval_text(iv) if ok else "—"
 
 
-def _kac_rice_words() -> Markup:
-    """The Kac–Rice box lower end in words (docs/box_bound.md)."""
-    return tag(
-        "p",
-        "P(sup",
-        tag("sub", "X"),
-        " |g",
-        tag("sub", "i"),
-        "| > β",
-        tag("sub", "i"),
-        ") ≤ min(1, 2B",
-        tag("sub", "i"),
-        "(β",
-        tag("sub", "i"),
-        ")), with B",
-        tag("sub", "i"),
-        "(β",
-        tag("sub", "i"),
-        ") an upper bound of the expected number of local maxima of the normalized error g",
-        tag("sub", "i"),
-        " = (f",
-        tag("sub", "i"),
-        " − μ",
-        tag("sub", "i"),
-        ")/σ",
-        tag("sub", "i"),
-        " above β",
-        tag("sub", "i"),
-        " on the faces of X; the lower end is Π",
-        tag("sub", "i"),
-        " max(0, 1 − 2B",
-        tag("sub", "i"),
-        "). B",
-        tag("sub", "i"),
-        " includes the quadrature allowance: the x-integral is Gauss–Legendre on a mesh "
-        "graded around every data point down to the width of its σ-dip, and the allowance "
-        "is the sum over cells of the difference between a cell's rule and its children's "
-        "(an a-posteriori estimate, not a proof: docs/box_bound.md §5; see rigour).",
-    )
-
-
-def box_bound_part(pred: Mapping[str, Any], box: BoxReading) -> Markup:
-    """The box lower end (docs/box_bound.md): the bound that won, and Kac–Rice per output."""
-    rows = [
-        (
-            f"output {k.output + 1}",
-            f"{k.beta:.6g}",
-            bound_text(k.expected_maxima, "up"),
-            bound_text(k.quadrature_allowance, "up"),
-            bound_text(k.sup_abs_exceedance, "up"),
-            k.precision,
-            "—" if k.smallest_cell is None else f"{k.smallest_cell:.3g}",
-        )
-        for k in box.kac_rice
-    ]
-    rigour = (
-        "not recorded (a certificate from before the rigour field)"
-        if box.rigour is None
-        else ", ".join(f"{part}: {v}" for part, v in box.rigour.items())
-    )
-    candidates = ", ".join(
-        f"{name} {probability_down(v)}" for name, v in sorted(box.candidates.items())
-    )
-    return join(
-        tag("h3", "Box lower end (Kac–Rice, valid on the continuous box)", id="box-bound"),
-        _kac_rice_words(),
-        facts_block(
-            [
-                ("lower end won by", code(box.winner)),
-                ("rigour", rigour),
-                ("candidates", candidates),
-                ("certified interval", interval_text(box.interval)),
-                ("grid-only interval", interval_text(box.grid_interval)),
-                ("grid lo − box lo", f"{box.discretization_allowance:.6g}"),
-                (
-                    "lowered to the grid's upper end",
-                    "yes" if box.lowered_to_grid_upper_end else "no",
-                ),
-            ]
-        ),
-        table_block(
-            [
-                "output",
-                "βᵢ",
-                "Bᵢ(βᵢ), maxima above βᵢ",
-                "of which quadrature allowance",
-                "P(supₓ |gᵢ| > βᵢ) ≤",
-                "precision",
-                "smallest cell half-width",
-            ],
-            rows,
-            caption="Kac–Rice per output (upper bounds, rounded up)",
-        ),
-    )
-
-
-def _probabilistic_part(pred: Mapping[str, Any], box: Any) -> Markup:
+def _probabilistic_part(pred: Mapping[str, Any], part: PartView) -> Markup:
     """Proposition 1 per output: β, band, successes, intervals and the scenario β."""
     pb = pred["probabilistic_bound"]
     per = list_of(pb, "per_dimension")
@@ -191,7 +52,7 @@ def _probabilistic_part(pred: Mapping[str, Any], box: Any) -> Markup:
                 f"{band[i]:.6g}",
                 g6(d.get("successes")),
                 _interval_or_dash(d.get("interval")),
-                *([_interval_or_dash(d.get("grid_interval"))] if box is not None else []),
+                *([_interval_or_dash(d.get("grid_interval"))] if part.grid_column else []),
                 g6(scen[i]) if i < len(scen) else "—",
             )
         )
@@ -219,8 +80,8 @@ def _probabilistic_part(pred: Mapping[str, Any], box: Any) -> Markup:
                 "βᵢ",
                 "band βᵢσ̄ᵢ",
                 "successes",
-                "interval (this output, box)" if box is not None else "interval (this output)",
-                *(["grid-only interval"] if box is not None else []),
+                part.interval_header,
+                *(["grid-only interval"] if part.grid_column else []),
                 "scenario βᵢ",
             ],
             rows,
@@ -264,12 +125,12 @@ def _deterministic_body(pred: Mapping[str, Any]) -> Markup:
 
 
 def bounds_section(pred: Mapping[str, Any]) -> Markup:
-    box = box_reading(pred)
+    part = view_of(pred)
     return section_block(
         "bounds",
         "Error bounds",
-        _probabilistic_part(pred, box),
-        box_bound_part(pred, box) if box is not None else None,
+        _probabilistic_part(pred, part),
+        part.bound_block,
         tag("h3", "Deterministic bound (Lemmas 4–5, RKHS)"),
         tag(
             "p",
@@ -288,33 +149,6 @@ def bounds_section(pred: Mapping[str, Any]) -> Markup:
             ".",
         ),
         _deterministic_body(pred),
-    )
-
-
-def _box_curve_note(pred: Mapping[str, Any], curve: Any) -> Markup | None:
-    """Whether Fig. 4's box lower end was recomputed from the model section, and its check."""
-    if domain_of(pred) != "box":
-        return None
-    if curve is None:
-        return tag(
-            "p",
-            "Fig. 4 marks the certificate's box lower end at the certified β; ",
-            code("certify report --box-curve"),
-            " recomputes the Kac–Rice bound from the model section and draws it over β "
-            "(about as long as the certification's box bound took).",
-            class_="muted",
-        )
-    same = bool(curve.repeats_certified_value)
-    return tag(
-        "p",
-        status_mark(same),
-        f"The Kac–Rice box lower end was recomputed for this report from the model section "
-        f"(the certificate's t-grid start and cells, {curve.seconds:.1f} s): "
-        f"{curve.recomputed:.9f} at the certified β; the certificate says "
-        + (f"{curve.certified:.9f}." if curve.certified is not None else "nothing.")
-        + ("" if same else " They differ: this page's curve is not the certified bound."),
-        class_="muted",
-        id="box-curve-check",
     )
 
 
@@ -381,9 +215,7 @@ def montecarlo_section(
         for k, v in pb.items()
         if k.endswith("_method") and isinstance(v, str)
     ]  # fmt: skip
-    box_method = value_at(pred, "probabilistic_bound.lower_bound.method")
-    if isinstance(box_method, str):
-        others.append(tag("p", tag("strong", "box lower end: "), box_method, class_="method"))
+    others += view_of(pred).method_notes
     return section_block(
         "montecarlo",
         "Monte-Carlo details",
@@ -422,5 +254,5 @@ def montecarlo_section(
         others,
         figures_block(figs),
         _resample_note(resample),
-        _box_curve_note(pred, box_curve) if figs else None,
+        part_of(pred).figure_note(pred, box_curve) if figs else None,
     )

@@ -24,7 +24,6 @@ PROBABILITY_DIGITS = 6
 DIGITS = 6
 
 Status = Literal["pass", "fail", "undecided", "certified"]
-Domain = Literal["box", "grid"]
 
 
 class ReportError(CertifyError, ValueError):
@@ -147,15 +146,15 @@ def certified_interval(pred: Mapping[str, Any]) -> ConfidenceInterval:
     return _interval_at(pred, "probabilistic_bound.interval")
 
 
-def domain_of(pred: Mapping[str, Any]) -> Domain:
-    """Where the lower end holds: ``probabilistic_bound.domain`` ("grid" when absent: the
-    certificates made before the box bound were grid statements)."""
+def domain_of(pred: Mapping[str, Any]) -> str:
+    """The lower-bound method that made the lower end: ``probabilistic_bound.domain`` ("grid"
+    when absent: the certificates made before the box bound were grid statements)."""
     d = value_at(pred, "probabilistic_bound.domain")
     if d is None:
         return "grid"
-    if d not in ("box", "grid"):
-        raise ReportError(f"predicate.probabilistic_bound.domain: {d!r:.80} is not 'box' or 'grid'")
-    return "box" if d == "box" else "grid"
+    if not isinstance(d, str) or not d:
+        raise ReportError(f"predicate.probabilistic_bound.domain: {d!r:.80} is not a method name")
+    return d
 
 
 @dataclass(frozen=True)
@@ -196,8 +195,8 @@ class BoxReading:
 
 
 def box_reading(pred: Mapping[str, Any]) -> BoxReading | None:
-    """The checked box statement, or None for a "grid" certificate."""
-    if domain_of(pred) == "grid":
+    """The checked box statement, or None for a certificate of another method."""
+    if domain_of(pred) != "box":
         return None
     where = "probabilistic_bound.lower_bound"
     lb = value_at(pred, where)

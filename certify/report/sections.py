@@ -19,14 +19,11 @@ from certify.report.blocks import (
     status_mark,
     table_block,
 )
-from certify.report.bound_sections import box_paragraph
 from certify.report.fields import (
-    BoxReading,
     ReportError,
     Signature,
     Verdict,
     bound_text,
-    box_reading,
     box_text,
     boxes_at,
     certified_interval,
@@ -45,6 +42,8 @@ from certify.report.fields import (
     value_at,
 )
 from certify.report.html import Markup, join, tag
+from certify.report.lower_parts import view_of
+from certify.report.part_base import Card, PartView
 
 # --------------------------------------------------------------------------------------------
 # Building blocks
@@ -82,26 +81,6 @@ def _signature_block(sig: Signature) -> Markup:
         ".",
         class_="sig sig-bad",
         id="signature",
-    )
-
-
-def _domain_words(pb: Mapping[str, Any], box: BoxReading | None) -> tuple[str, Markup | str]:
-    """(where the event is asserted, what to know about that) for the bound's domain."""
-    if box is not None:
-        return (
-            "for every x in the continuous box X",
-            join(
-                "The lower end holds on the continuous box X, not only on the sampling grid: "
-                "the grid-only interval and the Kac–Rice numbers are under ",
-                tag("a", "Error bounds", href="#box-bound"),
-                ".",
-            ),
-        )
-    grid = "×".join(str(g) for g in pb.get("grid") or []) or "the"
-    return (
-        f"for every x on the {grid} grid over X",
-        "A maximum over grid points cannot exceed the maximum over the continuous box, so the "
-        "lower end is optimistic for the box X; the upper end stays valid.",
     )
 
 
@@ -164,11 +143,8 @@ def _outcome(v: Verdict, lower: str) -> Markup:
     )
 
 
-Card = tuple[str, Any, Any]
-
-
 def _verdict_cards(
-    pred: Mapping[str, Any], v: Verdict, ci: Any, conf: float, T_text: str, box: Any
+    pred: Mapping[str, Any], v: Verdict, ci: Any, conf: float, T_text: str, part: PartView
 ) -> list[Card]:
     """The key numbers of the verdict: (label, value, note) per card."""
     pb = pred["probabilistic_bound"]
@@ -178,7 +154,7 @@ def _verdict_cards(
         (
             "Probability",
             tag("span", interval_text(ci), class_="big"),
-            "certified interval, joint" + (", on the continuous box X" if box else ""),
+            "certified interval, joint" + part.probability_note,
         ),
         ("Confidence", confidence_markup(conf, exact=False), f"{conf:.12g}, of the interval"),
         ("β", ", ".join(f"{b:.6g}" for b in beta), "per output"),
@@ -192,18 +168,8 @@ def _verdict_cards(
             ),
         ),
     ]
-    if box is not None:
-        cards.insert(
-            1,
-            (
-                "Grid only",
-                interval_text(box.grid_interval),
-                f"grid points alone; grid lo − box lo = {box.discretization_allowance:.3g}",
-            ),
-        )
-        cards.append(("Domain", "box", f"continuous X; lower end: {box.winner}"))
-    elif "domain" in pb:
-        cards.append(("Domain", str(pb["domain"]), "grid points only"))
+    cards[1:1] = part.lead_cards
+    cards += part.domain_cards
     if "decision" in pb:
         cards.append(("Sequential decision", str(pb["decision"]), "recorded by the sampler"))
     return cards
@@ -244,8 +210,7 @@ def verdict_block(
     ci = certified_interval(pred)
     conf = confidence_of(pred)
     T_text = bound_text(number_at(pred, "controller.reach_time"), "up")
-    box = box_reading(pred)
-    where, caveat = _domain_words(pred["probabilistic_bound"], box)
+    part = view_of(pred)
     lower = lower_text(ci)
     return tag(
         "section",
@@ -259,11 +224,11 @@ def verdict_block(
         ),
         _signature_block(sig),
         tag("p", _claim(T_text, lower, conf), class_="claim", id="claim"),
-        tag("p", _event(where, ci), class_="event"),
-        box_paragraph(box) if box is not None else None,
+        tag("p", _event(part.where, ci), class_="event"),
+        part.statement,
         tag("p", _outcome(v, lower), class_=f"outcome outcome-{v.status}", id="outcome"),
-        _cards(_verdict_cards(pred, v, ci, conf, T_text, box)),
-        tag("p", caveat, class_="caveat"),
+        _cards(_verdict_cards(pred, v, ci, conf, T_text, part)),
+        tag("p", part.caveat, class_="caveat"),
         tag("p", status_mark(False), schema_problem, class_="caveat schema-bad")
         if schema_problem
         else None,

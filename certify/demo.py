@@ -23,6 +23,7 @@ from certify.control.simulate import validate
 from certify.control.systems import LoggedRun, get_system
 from certify.model import derivatives
 from certify.pipeline import CertificationResult, Progress, RunOptions, certify
+from certify.report.lower_parts import part_named
 from certify.statement import attest
 from certify.statement.certificate import controller_from_predicate
 from certify.statement.keys import public_pem
@@ -284,7 +285,7 @@ def summary_text(s: Mapping[str, Any]) -> list[str]:
     plo, phi = round_outward(ConfidenceInterval(*s["paper_band_interval"]), 5).to_list()
     glo, ghi = round_outward(ConfidenceInterval(*s["grid_interval"]), 5).to_list()
     gplo, gphi = round_outward(ConfidenceInterval(*s["paper_band_grid_interval"]), 5).to_list()
-    where = "on the continuous box X" if s["domain"] == "box" else "on the grid points"
+    where = part_named(s["domain"]).place
     tv = s["validation"]
     return [
         "",

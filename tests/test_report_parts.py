@@ -66,3 +66,9 @@ def test_a_method_without_a_part_or_a_section_names_the_field(
     del zero_statement["predicate"]["probabilistic_bound"]["lower_bound"]
     with pytest.raises(ReportError, match=r"probabilistic_bound\.domain: 'zero' has no report"):
         render_report(zero_statement, Signature(False), figures=False)
+
+
+def test_the_demo_summary_says_where_by_the_part() -> None:
+    assert lower_parts.part_named("box").place == "on the continuous box X"
+    assert lower_parts.part_named("grid").place == "on the grid points"
+    assert lower_parts.part_named("zero").place == "where the zero lower bound holds"

@@ -184,6 +184,7 @@ class BoxPart:
     """The "box" method's part of the report."""
 
     name = "box"
+    place = "on the continuous box X"
 
     def view(self, pred: Mapping[str, Any]) -> PartView:
         box = box_reading(pred)

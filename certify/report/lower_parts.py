@@ -39,6 +39,7 @@ class GridPart:
     """The "grid" method's part: the event on the grid points, the grid's caveat."""
 
     name = "grid"
+    place = "on the grid points"
 
     def view(self, pred: Mapping[str, Any]) -> PartView:
         pb = pred["probabilistic_bound"]
@@ -69,6 +70,7 @@ class GenericPart:
 
     def __init__(self, name: str) -> None:
         self.name = name
+        self.place = f"where the {name} lower bound holds"
 
     def view(self, pred: Mapping[str, Any]) -> PartView:
         where = "probabilistic_bound.lower_bound"
@@ -118,7 +120,11 @@ REPORT_PARTS: dict[str, ReportPart] = {"box": BoxPart(), "grid": GridPart()}
 
 def part_of(pred: Mapping[str, Any]) -> ReportPart:
     """The report part of the method that made the certificate's lower end."""
-    name = domain_of(pred)
+    return part_named(domain_of(pred))
+
+
+def part_named(name: str) -> ReportPart:
+    """The report part of the lower-bound method ``name`` (the generic one when it has none)."""
     return REPORT_PARTS.get(name) or GenericPart(name)
 
 

@@ -49,6 +49,8 @@ class ReportPart(Protocol):
     """A lower-bound method's part of the report."""
 
     name: str
+    place: str
+    """Where the certified interval holds, in a few words ("on the grid points")."""
 
     def view(self, pred: Mapping[str, Any]) -> PartView:
         """The method's pieces of the report of ``pred`` (a ReportError names a bad field)."""

@@ -74,6 +74,7 @@ SLOW = frozenset(
         # single tests
         "tests/test_weightspace.py::"
         "test_the_inflated_low_rank_bound_covers_the_exact_bound_and_stays_close",
+        "tests/test_weightspace.py::test_the_sandwich_holds_in_three_dimensions",
         "tests/test_fastposterior.py::test_a_large_box_certificate_records_its_low_rank_law[420]",
         "tests/test_kacrice.py::test_box_lower_end_is_below_a_fine_grid_probability",
         "tests/test_kacrice.py::"

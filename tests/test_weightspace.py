@@ -162,3 +162,17 @@ def test_the_inflation_covers_a_coarse_factor(monkeypatch, tolerance: float) -> 
     assert np.all(hi <= 1 + eta + eps), float(np.max(hi - 1 - eps))
     assert float(np.max(hi - 1)) > 10 * eta  # the truncation shows ...
     assert float(np.max((hi - 1) / eps)) > 1e-3  # ... and ε is of its order, not vacuous
+
+
+def test_the_sandwich_holds_in_three_dimensions() -> None:
+    """n = 3 (m = 10 orders): 2400 points in [0, 4]³ with long lengthscales (rank ≈ 270)."""
+    rng = np.random.default_rng(0)
+    X = rng.uniform(0, 4, (2400, 3))
+    y = np.sin(X).sum(axis=1) + 0.05 * rng.standard_normal(2400)
+    post = _post(X, y, 1.0, (5.0, 6.0, 8.0), 0.05)
+    box = np.array([[0.0, 4.0]] * 3)
+    prior = weightspace.build(post, box)
+    assert prior is not None and prior.rank <= weightspace.RANK_RATIO * 2400
+    lo, hi, eps = _measured(prior, post, _nodes(post, box, np.random.default_rng(1), 100, 50))
+    eta = weightspace.LOW_RANK_ROUNDING
+    assert np.all(lo >= 1 - eta) and np.all(hi <= 1 + eta + eps)

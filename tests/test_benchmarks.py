@@ -32,6 +32,7 @@ EXPECTED = {
     "derivatives.py": "relative RMS error of the estimated xdot",
     "cancel_latency.py": "worst case per stage (goal <= 2 s)",
     "large_data.py": "verifies from the certificate alone True",
+    "low_rank.py": "holds at every node: True",
 }
 
 

@@ -39,10 +39,35 @@ def _thread_environment_restored():
 
     Importing or starting Dask sets MKL_NUM_THREADS=1 and the like in this process's environment
     (distributed's pre-spawn environment), and a certificate records those variables as part of
-    its numerical stack: a later test comparing stacks saw a "different" one."""
+    its numerical stack: a later test comparing stacks saw a "different" one.
+
+    The BLAS thread count too: a Monte-Carlo task run in a thread of this process (a threading
+    joblib backend, a Dask worker with processes=False) pins BLAS to one thread for good
+    (certify.bounds.montecarlo._pin_one_blas_thread, by design), so every later certificate of
+    the session was made with one thread (seen as a golden message's last digit and as replay
+    tests finding "the same stack" under OPENBLAS_NUM_THREADS=1)."""
     _set_thread_environment(_THREAD_ENV_AT_START)
+    _set_blas_threads(_BLAS_THREADS_AT_START)
     yield
     _set_thread_environment(_THREAD_ENV_AT_START)
+    _set_blas_threads(_BLAS_THREADS_AT_START)
+
+
+def _blas_threads() -> int:
+    from threadpoolctl import threadpool_info
+
+    return max((i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"), default=1)
+
+
+def _set_blas_threads(n: int) -> None:
+    from threadpoolctl import threadpool_limits
+
+    if _blas_threads() != n:
+        threadpool_limits(limits=n, user_api="blas")
+
+
+#: BLAS threads as the session found them (numpy is imported above).
+_BLAS_THREADS_AT_START = _blas_threads()
 
 
 @pytest.fixture(scope="session")

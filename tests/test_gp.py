@@ -159,3 +159,49 @@ def test_reused_pair_differences_give_the_same_lml(paper_data):
     b = gp.log_marginal_likelihood(theta, X, Y[:, 0], 0.01, gp.squared_differences(X))
     assert a[0] == pytest.approx(b[0], rel=1e-13)
     np.testing.assert_allclose(a[1], b[1], rtol=1e-11)
+
+
+@pytest.mark.slow
+def test_a_large_fit_starts_coarse_and_reaches_the_direct_optimum(monkeypatch):
+    """Above COARSE_FIT_ROWS rows every start is optimised on a random subset first and only
+    the best optimum is polished on all rows: the fit converges at the direct fit's optimum
+    (its LML on all rows, checked with scikit-learn, within 0.05 of the direct one, gradient
+    ≈ 0) with far fewer evaluations on all rows."""
+    from certify.control.systems import get_system
+
+    paper = get_system("paper")
+    X, Y = paper.generate_dataset(560, seed=4)
+    y = Y[:, 1]
+    width = np.ptp(np.asarray(paper.state, dtype=float), axis=1)
+    full_rows: list[int] = []
+    lml_of = gp.log_marginal_likelihood
+
+    def counting(theta, X_, *args, **kwargs):
+        if len(X_) == len(X):
+            full_rows.append(1)
+        return lml_of(theta, X_, *args, **kwargs)
+
+    monkeypatch.setattr(gp, "log_marginal_likelihood", counting)
+    coarse = gp.fit_hyperparameters(X, y, None, restarts=2, seed=1, box_width=width)
+    coarse_evals = len(full_rows)
+    monkeypatch.setattr(gp, "COARSE_FIT_ROWS", 10**9)
+    full_rows.clear()
+    direct = gp.fit_hyperparameters(X, y, None, restarts=2, seed=1, box_width=width)
+    print(f"evaluations on all rows: coarse-to-fine {coarse_evals}, direct {len(full_rows)}")
+    assert coarse.coarse_points == 250 and direct.coarse_points is None
+    assert coarse.log_marginal_likelihood >= direct.log_marginal_likelihood - 0.05
+    assert coarse.converged, coarse.message
+    assert coarse_evals < 0.6 * len(full_rows), (coarse_evals, len(full_rows))
+    theta = np.append(coarse.hyper.theta, np.log(coarse.noise_std / coarse.hyper.signal_std))
+    lml, grad = lml_of(theta, X, y, None)
+    free = ~np.array(coarse.at_bound)
+    assert np.all(np.abs(grad[free]) < 1e-2 * max(1.0, abs(lml))), grad
+    s, ls = coarse.hyper.signal_std, list(coarse.hyper.lengthscales)
+    ref = GaussianProcessRegressor(
+        ConstantKernel(s**2, "fixed") * RBF(ls, "fixed"),
+        alpha=coarse.noise_std**2,
+        optimizer=None,
+    ).fit(X, y)
+    assert coarse.log_marginal_likelihood == pytest.approx(
+        ref.log_marginal_likelihood_value_, rel=1e-8
+    )

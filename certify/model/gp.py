@@ -46,6 +46,12 @@ JITTER_LADDER = (0.0, 1e-12, 1e-10, 1e-8, 1e-6)
 NOISE_RATIO_BOUNDS = (1e-5, 1e3)
 #: Start of the learned ratio ρ in the first (data-driven) start.
 NOISE_RATIO_START = 0.1
+#: Coarse-to-fine fit above COARSE_FIT_ROWS rows (docs/method.md §2): every start on a random
+#: subset of max(COARSE_POINTS, rows // COARSE_FRACTION) rows; the distinct optima (COARSE_SAME
+#: apart) within COARSE_MARGIN of the best subset LML are then optimised on all rows, stopping at
+#: a gain below max(FINE_LML_TOL, FINE_ROUNDINGS · the LML's rounding, :func:`lml_rounding`).
+COARSE_FIT_ROWS, COARSE_POINTS, COARSE_FRACTION, COARSE_SAME, COARSE_MARGIN = 500, 250, 4, 0.1, 10.0
+FINE_ROUNDINGS, FINE_LML_TOL = 64.0, 1e-4
 
 
 @dataclass(frozen=True)
@@ -343,6 +349,8 @@ class FitReport:
     noise_log_sd: float | None = None
     #: the LML the optimiser reached on the rows it was given (the fit subset, if any)
     fit_log_marginal_likelihood: float = math.nan
+    #: a coarse-to-fine fit (more than COARSE_FIT_ROWS rows): the rows of its coarse stage
+    coarse_points: int | None = None
 
     @property
     def noise_interval(self) -> tuple[float, float] | None:
@@ -423,30 +431,108 @@ def _fit_starts(
     return _Starts(starts, lo, hi, movable, bounds)
 
 
-def _best_of_starts(
+Objective = Callable[[Array, float], tuple[float, Array]]
+ValueGrad = Callable[[Array], tuple[float, Array]]
+
+
+def _objectives(
+    X: Array, y: Array, noise_std: float | None, check: Check | None
+) -> tuple[ValueGrad, Objective]:
+    """The LML with its gradient on these rows, and the objective L-BFGS-B minimises: −LML
+    divided by a scale (1e300 where the LML cannot be evaluated)."""
+    # pair differences reused by every evaluation, unless they would take > 256 MB
+    Dsq = squared_differences(X) if X.shape[1] * len(X) ** 2 <= 32e6 else None
+
+    def value_grad(theta: Array) -> tuple[float, Array]:
+        return log_marginal_likelihood(theta, X, y, noise_std, Dsq, check)
+
+    def objective(theta: Array, scale: float) -> tuple[float, Array]:
+        value, grad = value_grad(theta)
+        if not np.isfinite(value):
+            return 1e300, np.zeros_like(theta)
+        return -value / scale, -grad / scale
+
+    return value_grad, objective
+
+
+def _optimise(
+    t0: Array,
     st: _Starts,
-    value_grad: Callable[[Array], tuple[float, Array]],
-    objective: Callable[[Array, float], tuple[float, Array]],
+    value_grad: ValueGrad,
+    objective: Objective,
+    lml_tol: float | None = None,
+) -> tuple[float, Array, bool, str]:
+    """L-BFGS-B from ``t0`` within the bounds: (−LML, θ, success, message) at its end.
+    ``lml_tol``: stop once an iteration gains less LML than this (None: L-BFGS-B's default)."""
+    # L-BFGS-B's first step is the whole (projected) gradient: with |∂LML/∂θ| in the
+    # hundreds it jumps to a corner of the bounds and may stay in a bad local optimum
+    # there. Dividing the objective by its initial gradient size makes that first step
+    # at most 1 in log space; the optimum is unchanged.
+    v0, g0 = value_grad(t0)
+    g0 = g0[st.movable]
+    scale = max(1.0, float(np.max(np.abs(g0)))) if np.all(np.isfinite(g0)) else 1.0
+    options: dict[str, float] = {}
+    if lml_tol is not None and np.isfinite(v0):
+        # L-BFGS-B: (f_k − f_k+1) / max(|f_k|, |f_k+1|, 1) ≤ ftol, f = −LML / scale
+        options["ftol"] = lml_tol / scale / max(abs(v0) / scale, 1.0)
+    res = scipy.optimize.minimize(
+        objective,
+        t0,
+        args=(scale,),
+        jac=True,
+        method="L-BFGS-B",
+        bounds=st.bounds,
+        options=options,
+    )
+    value, _ = value_grad(res.x)
+    fun = -value if np.isfinite(value) else 1e300
+    return fun, res.x, bool(res.success), str(res.message)
+
+
+def _best_of_starts(
+    st: _Starts, value_grad: ValueGrad, objective: Objective, lml_tol: float | None = None
 ) -> tuple[float, Array, bool, str]:
     """L-BFGS-B from every start; the best (−LML, θ, success, message)."""
     best: tuple[float, Array, bool, str] | None = None
     for t0 in st.starts:
-        # L-BFGS-B's first step is the whole (projected) gradient: with |∂LML/∂θ| in the
-        # hundreds it jumps to a corner of the bounds and may stay in a bad local optimum
-        # there. Dividing the objective by its initial gradient size makes that first step
-        # at most 1 in log space; the optimum is unchanged.
-        _, g0 = value_grad(t0)
-        g0 = g0[st.movable]
-        scale = max(1.0, float(np.max(np.abs(g0)))) if np.all(np.isfinite(g0)) else 1.0
-        res = scipy.optimize.minimize(
-            objective, t0, args=(scale,), jac=True, method="L-BFGS-B", bounds=st.bounds
-        )
-        value, _ = value_grad(res.x)
-        fun = -value if np.isfinite(value) else 1e300
-        if best is None or fun < best[0]:
-            best = (fun, res.x, bool(res.success), str(res.message))
+        run = _optimise(t0, st, value_grad, objective, lml_tol)
+        if best is None or run[0] < best[0]:
+            best = run
     assert best is not None
     return best
+
+
+def _coarse_starts(
+    st: _Starts, X: Array, y: Array, noise_std: float | None, seed: int, check: Check | None
+) -> tuple[_Starts, int]:
+    """The coarse stage of a large fit: every start optimised on a maximin subset; the best
+    optimum there and the distinct ones within COARSE_MARGIN of its LML are the starts on all
+    rows (best first). Returns them and the subset's size."""
+    k = max(COARSE_POINTS, len(X) // COARSE_FRACTION)
+    idx = np.sort(np.random.default_rng(seed).choice(len(X), size=k, replace=False))
+    value_grad, objective = _objectives(X[idx], y[idx], noise_std, check)
+    runs = sorted((_optimise(t0, st, value_grad, objective) for t0 in st.starts), key=_first)
+    kept: list[Array] = []
+    for fun, theta, _, _ in runs:
+        distinct = all(np.max(np.abs(theta - k)) > COARSE_SAME for k in kept)
+        if fun < min(1e300, runs[0][0] + COARSE_MARGIN) and distinct:
+            kept.append(theta)
+    return dataclasses.replace(st, starts=kept or list(st.starts)), len(idx)
+
+
+def lml_rounding(theta: Array, X: Array, y: Array, noise_std: float | None) -> float:
+    """An estimate of the rounding of the LML value at θ: ε·κ̂·|yᵀα|, with κ̂ = (max L_ii /
+    min L_ii)² standing for the condition number of K + σ_f² I (yᵀα's relative error is
+    ~ε·cond). It only decides when the optimiser stops, never a bound."""
+    n = X.shape[1]
+    hyper = Hyperparameters.from_theta(theta[: n + 1])
+    post = GPPosterior.condition(X, y, hyper, math.sqrt(noise_variance(theta, noise_std)))
+    d = np.diag(post.L)
+    return float(np.finfo(float).eps * (d.max() / d.min()) ** 2 * abs(y @ post.alpha))
+
+
+def _first(run: tuple[float, Array, bool, str]) -> float:
+    return run[0]
 
 
 def fit_hyperparameters(
@@ -470,23 +556,19 @@ def fit_hyperparameters(
     fit_noise = noise_std is None
     st = _fit_starts(X, y, fit_noise, restarts, seed, box_width, fixed)
     starts, lo, hi, movable = st.starts, st.lo, st.hi, st.movable
-
-    # pair differences reused by every evaluation, unless they would take > 256 MB
-    Dsq = squared_differences(X) if X.shape[1] * len(X) ** 2 <= 32e6 else None
-
-    def value_grad(theta: Array) -> tuple[float, Array]:
-        return log_marginal_likelihood(theta, X, y, noise_std, Dsq, check)
-
-    def objective(theta: Array, scale: float) -> tuple[float, Array]:
-        value, grad = value_grad(theta)
-        if not np.isfinite(value):
-            return 1e300, np.zeros_like(theta)
-        return -value / scale, -grad / scale
+    value_grad, objective = _objectives(X, y, noise_std, check)
+    coarse_points = None
 
     # One BLAS thread: the optimiser's path (hence θ, hence every later number) must not depend
     # on how many threads the process happens to have (a service worker vs the CLI).
     with threadpool_limits(limits=1, user_api="blas"):
-        best = _best_of_starts(st, value_grad, objective)
+        if fixed is None and len(X) > COARSE_FIT_ROWS:
+            st, coarse_points = _coarse_starts(st, X, y, noise_std, seed, check)
+        tol = None
+        if coarse_points is not None:
+            rounding = lml_rounding(st.starts[0], X, y, noise_std)
+            tol = max(FINE_LML_TOL, FINE_ROUNDINGS * rounding)
+        best = _best_of_starts(st, value_grad, objective, tol)
         theta = best[1]
         at_bound = tuple(
             bool(m and (np.isclose(t, a) or np.isclose(t, b)))
@@ -515,6 +597,7 @@ def fit_hyperparameters(
         noise_fitted=fit_noise,
         noise_log_sd=log_sd,
         fit_log_marginal_likelihood=-best[0],
+        coarse_points=coarse_points,
     )
 
 

@@ -136,6 +136,7 @@ def _gp_dimension(r: FitReport, s: SigmaBar, subset: bool) -> GPDimension:
         at_bound=list(r.at_bound),
         noise_std_interval=None if interval is None else list(interval),
         fit_log_marginal_likelihood=r.fit_log_marginal_likelihood if subset else None,
+        fit_coarse_points=r.coarse_points,
     )
 
 

@@ -105,6 +105,13 @@ class GPDimension(Section):
         exclude_if=_absent_if_none,
         description="with a fit subset: the LML the optimiser reached on the fit subset",
     )
+    fit_coarse_points: int | None = Field(
+        None,
+        exclude_if=_absent_if_none,
+        description="a fit on more than 500 rows is coarse-to-fine: every start is optimised "
+        "on a random subset of this many of its rows first, and the best optima there are "
+        "optimised on all of them (docs/method.md §2)",
+    )
 
 
 class RowChoiceSection(Section):

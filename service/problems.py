@@ -28,6 +28,7 @@ from certify.base.errors import (
     CanceledError,
     CertifyError,
     DuplicateKeyError,
+    ExportTooLargeError,
     FieldProblem,
     InfeasibleError,
     JSONDepthError,
@@ -131,6 +132,7 @@ class Problem:
 _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (SpecMismatchError, 422, "spec-mismatch", "The spec is not the certificate's"),
     (SpecError, 422, "spec-invalid", "The spec is invalid"),
+    (ExportTooLargeError, 422, "export-too-large", "The model is too large to export"),
     (InfeasibleError, 422, "infeasible", "No funnel controller exists for this task"),
     (BoxBoundUnresolvedError, 422, "box-bound-unresolved", "The box lower end is unresolved"),
     (BoxBoundError, 422, "box-bound-unavailable", "No box statement for this model"),

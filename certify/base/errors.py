@@ -15,6 +15,7 @@ __all__ = [
     "CertifyError",
     "ConvergenceWarning",
     "DuplicateKeyError",
+    "ExportTooLargeError",
     "FieldProblem",
     "InfeasibleError",
     "InvalidStatementError",
@@ -117,6 +118,10 @@ class StageError(CertifyError, RuntimeError):
 
 class InfeasibleError(CertifyError, ValueError):
     """The reach-avoid task admits no funnel controller with the given parameters."""
+
+
+class ExportTooLargeError(CertifyError, ValueError):
+    """A certificate's model is too large to embed in an exported controller (``certify export``)."""
 
 
 class CanceledError(CertifyError):

@@ -30,6 +30,7 @@ from certify.cli_commands import (
     cmd_submit,
     cmd_verify,
 )
+from certify.cli_export import DEFAULT_OUT, cmd_export
 from certify.cli_output import EXIT_INPUT, Console, dump_json, exit_code_for
 
 
@@ -135,6 +136,28 @@ def _replay_parser(sub: Any) -> None:
     s.set_defaults(func=cmd_replay)
 
 
+def _export_parser(sub: Any) -> None:
+    s = sub.add_parser(
+        "export",
+        help="the certified controller as C99 or Python code, with a runtime monitor",
+        description="Generate the controller of a verified certificate (the signature is "
+        "checked first) as C99 (fc_controller.h, fc_controller.c: fc_control, fc_margin) or "
+        "as a standard-library Python module (fc_controller.py: control, margin), with the "
+        "certificate's digest and assumptions in the header comment (docs/export.md).",
+    )
+    s.add_argument("cert")
+    s.add_argument("--lang", required=True, choices=("c", "python"), help="the language")
+    s.add_argument("--out", default=DEFAULT_OUT, help=f"directory (default: {DEFAULT_OUT}/)")
+    s.add_argument(
+        "--spec",
+        help="the certificate's spec (its digest must match): supplies the data where the "
+        "certificate holds only their digest",
+    )
+    s.add_argument("--key", help="public key PEM or JWKS .json (default: configured key)")
+    _common(s)
+    s.set_defaults(func=cmd_export)
+
+
 def _submit_parser(sub: Any) -> None:
     s = sub.add_parser("submit", help="certify through the service")
     s.add_argument("spec")
@@ -206,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
         _run_parser,
         _verify_parser,
         _replay_parser,
+        _export_parser,
         _submit_parser,
         _report_parser,
         _serve_parser,

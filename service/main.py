@@ -34,7 +34,17 @@ from service.middleware import (
     RequestContextMiddleware,
 )
 from service.openapi_doc import conform_responses
-from service.routes import certificates, datasets, docs, jobs, meta, replays, reports, verify
+from service.routes import (
+    certificates,
+    controllers,
+    datasets,
+    docs,
+    jobs,
+    meta,
+    replays,
+    reports,
+    verify,
+)
 from service.routes import certify as certify_routes
 from service.run import DEFAULT_CERTIFY_FN, CertifyFn, JobOutcome, JobTask
 from service.schemas import EnvelopePublic
@@ -113,7 +123,18 @@ def private_dir(path: Path) -> None:
 
 
 #: The routers, in the order their paths are matched and documented.
-ROUTERS = (certify_routes, datasets, jobs, certificates, reports, replays, verify, meta, docs)
+ROUTERS = (
+    certify_routes,
+    datasets,
+    jobs,
+    certificates,
+    reports,
+    controllers,
+    replays,
+    verify,
+    meta,
+    docs,
+)
 
 
 def create_app(

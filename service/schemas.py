@@ -164,6 +164,26 @@ class ReplayPublic(BaseModel):
     )
 
 
+class ControllerPublic(BaseModel):
+    """``GET /certificates/{id}/controller``: the certificate's controller as source files."""
+
+    lang: str = Field(examples=["c", "python"])
+    certificate_sha256: str = Field(
+        description="SHA-256 of the signed statement (the DSSE payload), embedded in the code"
+    )
+    keyid: str = Field(description="the key the certificate was verified against")
+    spec_digest: str
+    n: int = Field(description="states (FC_N)")
+    m: int = Field(description="inputs (FC_M)")
+    points: int = Field(description="data points embedded (FC_NDATA)")
+    flops_per_call: int = Field(description="n (N^2 + (3n + 2) N): one call's arithmetic")
+    embedded_doubles: int = Field(description="static data, in doubles")
+    files: dict[str, str] = Field(
+        description="file name → text: fc_controller.h and fc_controller.c (c), or "
+        "fc_controller.py (python)"
+    )
+
+
 class JWKSPublic(BaseModel):
     keys: list[dict[str, str]]
 

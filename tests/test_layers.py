@@ -34,7 +34,7 @@ LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"certify.model", "certify.control"}),
     frozenset({"certify.bounds"}),
     frozenset({"certify.statement"}),
-    frozenset({"certify.report", "certify.sdk"}),
+    frozenset({"certify.report", "certify.sdk", "certify.export"}),
     frozenset({"certify"}),
 )
 LAYER = {name: i for i, names in enumerate(LAYERS) for name in names}

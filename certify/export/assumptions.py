@@ -59,11 +59,13 @@ def guarantee_lines(law: ControlLaw) -> list[str]:
         "WHAT THE GUARANTEE REQUIRES.",
         f"- The plant is xdot = f(x) + g u with n = {n} states and m = {m} inputs and exactly",
         f"  this known input matrix g = {_matrix(law.g)};",
-        "  f is unknown and modelled as below. The control is applied continuously in time, with",
-        "  t = 0 at the moment the state was in X_a (sampling and actuator limits are not covered).",
+        "  f is unknown and modelled as below. The control is applied continuously in time,",
+        "  with t = 0 at the moment the state was in X_a (sampling and actuator limits are",
+        "  not covered).",
         "- The GP model: each f_i is a Gaussian process with zero prior mean and the squared-",
         "  exponential ARD kernel k_i(x, x') = s_i^2 exp(-1/2 sum_j (x_j - x'_j)^2 / l_ij^2),",
-        f"  conditioned on the N = {law.N} certified data points y = f(x) + w, w ~ N(0, sigma_f^2 I):",
+        f"  conditioned on the N = {law.N} certified data points y = f(x) + w,",
+        "  w ~ N(0, sigma_f^2 I):",
     ]
     for i, o in enumerate(law.outputs):
         lines.append(
@@ -78,8 +80,9 @@ def guarantee_lines(law: ControlLaw) -> list[str]:
         f"- The state set X = {_box(law.state)}: the band is only known on X.",
         f"- The start set X_a = {_box(law.initial)}; the target set X_b = {_box(law.target)}.",
         "",
-        "THE LAW (eq. (13), as certified): e = x - eta, rho_i(t) = rho0_i exp(-eps_i t) + rho_inf_i,",
-        "xhat_i = e_i / rho_i(t), xi_i = ln(d_i (c_i + xhat_i) / (c_i (d_i - xhat_i))),",
+        "THE LAW (eq. (13), as certified): e = x - eta,",
+        "rho_i(t) = rho0_i exp(-eps_i t) + rho_inf_i, xhat_i = e_i / rho_i(t),",
+        "xi_i = ln(d_i (c_i + xhat_i) / (c_i (d_i - xhat_i))),",
         "s_i = clip(e_i / phi_i, -1, 1) (sign(e_i) where phi_i = 0),",
         "u = -g^T (g g^T)^-1 (mu(x) + s o beta o sigma(x) + xi + eps_max e), with",
         f"eta = {_vec(law.eta)}, rho0 = {_vec(law.rho0)}, rho_inf = {_vec(law.rho_inf)},",
@@ -109,5 +112,6 @@ def header_lines(law: ControlLaw) -> list[str]:
         "",
         f"COST PER CALL: about {law.flops_per_call} flops and {law.N * law.n} exponentials",
         f"(n (N^2 + (3n + 2) N), N = {law.N}), a stack buffer of N doubles, no heap;",
-        f"{law.embedded_doubles} embedded doubles ({law.embedded_doubles * 8} bytes) of static data.",
+        f"{law.embedded_doubles} embedded doubles ({law.embedded_doubles * 8} bytes) of static",
+        "data.",
     ]

@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from certify.export.assumptions import header_lines
 from certify.export.law import SATURATION, ControlLaw
@@ -33,13 +34,13 @@ def _comment(lines: Iterable[str]) -> str:
     return "/*\n" + body.replace("*/", "* /") + "\n */\n"
 
 
-def _flat(values: np.ndarray, indent: str) -> str:
+def _flat(values: ArrayLike, indent: str) -> str:
     flat = [_num(v) for v in np.asarray(values, dtype=float).ravel()]
     rows = [", ".join(flat[i : i + PER_LINE]) for i in range(0, len(flat), PER_LINE)]
     return f"{{\n{indent}    " + f",\n{indent}    ".join(rows) + f"\n{indent}}}"
 
 
-def _array(name: str, values: np.ndarray, dims: str) -> str:
+def _array(name: str, values: ArrayLike, dims: str) -> str:
     """A static const array, one brace level per dimension (``-Wmissing-braces``)."""
     a = np.asarray(values, dtype=float)
     if a.ndim == 1:

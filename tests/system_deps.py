@@ -1,5 +1,6 @@
 """The system programs some tests need beyond Python: headless Chromium (the report and /docs in a
-real browser) and the PostgreSQL server binaries (the job store on PostgreSQL).
+real browser), the PostgreSQL server binaries (the job store on PostgreSQL) and a C compiler
+``cc`` (the exported C controller, tests/test_export.py).
 
 Without them those tests skip, all with the same one-line reason naming the command that
 installs them (pytest folds identical skips into one summary line). Where a skip would hide an
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import inspect
 import os
+import shutil
 
 import pytest
 
@@ -32,13 +34,17 @@ def _postgres() -> bool:
     return True
 
 
+def _cc() -> bool:
+    return shutil.which("cc") is not None
+
+
 def required() -> bool:
     return os.environ.get("CERTIFY_REQUIRE_SERVERS") == "1" or bool(os.environ.get("CI"))
 
 
 def _missing() -> None:
     # the same reason for every such test: pytest -ra then prints one line for all of them
-    checks = (("chromium", _chromium()), ("postgresql", _postgres()))
+    checks = (("chromium", _chromium()), ("postgresql", _postgres()), ("cc", _cc()))
     absent = [name for name, ok in checks if not ok]
     reason = f"needs {' and '.join(absent)}: {INSTALL} installs them"
     if required():
@@ -60,4 +66,9 @@ def require_chromium() -> None:
 
 def require_postgres() -> None:
     if not _postgres():
+        _missing()
+
+
+def require_cc() -> None:
+    if not _cc():
         _missing()

@@ -66,7 +66,7 @@ int main(void)
 """
 
 
-def law(N: int, seed: int = 0) -> tuple[ControlLaw, Controller]:
+def law(N: int, seed: int = 0) -> tuple[ControlLaw, Controller, GPModel]:
     system = get_system("paper")
     X, Y = system.generate_dataset(N, seed=seed)
     outputs = tuple(
@@ -78,7 +78,7 @@ def law(N: int, seed: int = 0) -> tuple[ControlLaw, Controller]:
     controller = Controller(params, model)
     origin = Provenance("0" * 64, "benchmark", "", "", "benchmark", "", 0.0, 1.0, 0.0, "grid",
                         params.reach_time, "")  # fmt: skip
-    return control_law(controller, system.state, origin), controller
+    return control_law(controller, system.state, origin), controller, model
 
 
 def long_double_sigma(post: GPPosterior, X: np.ndarray) -> np.ndarray:
@@ -112,12 +112,12 @@ def python_call(module_text: str, repeats: int) -> float:
 
 
 def row(N: int, d: Path, sigma_check: bool) -> None:
-    lw, controller = law(N)
+    lw, controller, model = law(N)
     for name, text in c_source.files(lw).items():
         (d / name).write_text(text)
     (d / "timer.c").write_text(TIMER)
     subprocess.run([*STRICT, "-o", "timer", "timer.c", "fc_controller.c", "-lm"], cwd=d, check=True)
-    data = np.asarray(controller.model.outputs[0].X)
+    data = np.asarray(model.outputs[0].X)
     stdin = "\n".join(" ".join(repr(float(v)) for v in x) for x in data)
     out = subprocess.run(
         [str(d / "timer")], input=stdin, capture_output=True, text=True, check=True
@@ -135,7 +135,7 @@ def row(N: int, d: Path, sigma_check: bool) -> None:
     u_lib = controller._u(data, 0.1, saturate=True)
     rel_u = np.max(np.abs(u_c - u_lib), axis=1) / np.max(np.abs(u_lib), axis=1)
     print(f"   u at the data points (t = 0.1), C vs library: max relative {rel_u.max():.1e}")
-    for i, post in enumerate(controller.model.outputs):
+    for i, post in enumerate(model.outputs):
         ref = long_double_sigma(post, data)
         lib = post.mean_std(data)[1]
         err_c = np.max(np.abs(sig_c[:, i] - ref) / ref)

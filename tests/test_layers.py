@@ -28,7 +28,7 @@ _spec.loader.exec_module(layers)
 #: Lowest first; the top level of ``certify`` (the pipeline, the CLI, the demo, replay, the
 #: settings, the Dask runner) is the last layer. The controller knows nothing of the GP: model
 #: and control are siblings; the statement (spec, certificate) sits on both the bounds and the
-#: controller; the report and the SDK are two views of a statement, side by side.
+#: controller; the report, the SDK and the exported code are views of a statement, side by side.
 LAYERS: tuple[frozenset[str], ...] = (
     frozenset({"certify.base"}),
     frozenset({"certify.model", "certify.control"}),

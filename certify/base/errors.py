@@ -121,7 +121,7 @@ class InfeasibleError(CertifyError, ValueError):
 
 
 class ExportTooLargeError(CertifyError, ValueError):
-    """A certificate's model is too large to embed in an exported controller (``certify export``)."""
+    """A certificate's model is too large to embed in an exported controller (certify export)."""
 
 
 class CanceledError(CertifyError):

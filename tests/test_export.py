@@ -524,3 +524,30 @@ def test_rest_controller_endpoint(signed, tmp_path) -> None:
         r = client.get(url, params={"lang": "c"}, headers={"Authorization": f"Bearer {other}"})
         assert r.status_code == 404
         assert client.get(url, params={"lang": "c"}).status_code == 401
+
+
+@pytest.mark.slow
+def test_sdk_controller_from_a_running_service_compiles(signed, tmp_path) -> None:
+    """``certify serve`` (real pipeline, process pool): certify the module's spec, fetch the
+    C through the SDK, compile it strictly; its digest is the stored certificate's."""
+    require_cc()
+    from certify.sdk.client import Client
+    from certify.statement.keys import write_keypair
+    from service.process import ServiceProcess
+
+    token = "export-sdk-token-" + "t" * 12
+    key = tmp_path / "signing.pem"
+    write_keypair(key, generate_private_key())
+    env = {"CERTIFY_N_JOBS": "1", "CERTIFY_SIGNING_KEY": str(key)}
+    with (
+        ServiceProcess(tmp_path / "data", tokens=f"submit:{token}", env=env) as svc,
+        Client(svc.url, token=token) as client,
+    ):
+        done = client.certify(signed["spec"], poll_interval=0.1)
+        cert_id = done.certificate_url.rsplit("/", 1)[1]
+        doc = client.controller(cert_id, "c")
+    payload = base64.b64decode(done.envelope["payload"])
+    assert doc["certificate_sha256"] == hashlib.sha256(payload).hexdigest()
+    for name, text in doc["files"].items():
+        (tmp_path / name).write_text(text)
+    subprocess.run(["cc", *STRICT, "-c", "fc_controller.c"], cwd=tmp_path, check=True)

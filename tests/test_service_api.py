@@ -492,6 +492,7 @@ def test_openapi_documents_the_contract(client) -> None:
         ("/certificates/{cert_id}", "get"),
         ("/certificates/{cert_id}", "delete"),
         ("/certificates/{cert_id}/replay", "post"),
+        ("/certificates/{cert_id}/controller", "get"),
         ("/verify", "post"),
         ("/keys", "get"),
         ("/healthz", "get"),

@@ -33,10 +33,13 @@ from certify.base.errors import (
     SignatureError,
     SpecMismatchError,
 )
+from certify.control.funnel import Controller, synthesize
 from certify.control.simulate import simulate
-from certify.control.systems import get_system
+from certify.control.systems import SYSTEMS, get_system
+from certify.export import c_source, py_source
 from certify.export import law as law_module
 from certify.export.exporter import export_controller, law_of
+from certify.model.gp import GPModel, GPPosterior, Hyperparameters
 from certify.pipeline import certify
 from certify.statement import attest
 from certify.statement.keys import generate_private_key
@@ -337,6 +340,58 @@ def test_sigma_near_the_data_where_it_cancels(signed, compared, exported) -> Non
         assert err_c <= bound and err_lib <= bound, (err_c, err_lib, bound)
         assert vs_lib <= bound and vs_lib_far <= 1e-9
     print("\n" + "\n".join(lines))
+
+
+@pytest.mark.parametrize("name", sorted(SYSTEMS))
+def test_every_built_in_system_exports_and_agrees(name: str, tmp_path) -> None:
+    """n = 3 states, m = 3 inputs with a non-square g: the law built from the library's
+    controller (a GP conditioned on 12 generated points, β = 3) exported, compiled and compared
+    on 500 points (status exactly, u to 1e-9 relative), the Python module as well."""
+    require_cc()
+    system = get_system(name)
+    X, Y = system.generate_dataset(12, seed=3)
+    width = system.state[:, 1] - system.state[:, 0]
+    outputs = tuple(
+        GPPosterior.condition(
+            X, Y[:, i], Hyperparameters(float(np.std(Y[:, i])) + 1.0, tuple(width / 3)), 0.01
+        )
+        for i in range(system.n)
+    )
+    params = synthesize(system.initial, system.target, beta=[3.0] * system.n, g=system.g)
+    controller = Controller(params, GPModel(outputs))
+    origin = law_module.Provenance(
+        "0" * 64, "test", "", "", "test", "", 0.5, 1.0, 0.99, "grid", params.reach_time, ""
+    )
+    law = law_module.control_law(controller, system.state, origin)
+    for text in (*c_source.files(law).items(), *py_source.files(law).items()):
+        (tmp_path / text[0]).write_text(text[1])
+    (tmp_path / "harness.c").write_text(HARNESS)
+    cmd = ["cc", *STRICT, "-o", "harness", "harness.c", "fc_controller.c", "-lm"]
+    subprocess.run(cmd, cwd=tmp_path, check=True)
+    rng = np.random.default_rng(SEED)
+    M = 500
+    t = rng.uniform(0.0, 1.5 * params.reach_time + 1.0, M)
+    x = params.eta + params.rho(t) * rng.uniform(-1.2 * params.c, 1.2 * params.d, (M, system.n))
+    x[: M // 5] = rng.uniform(
+        system.state[:, 0] - 0.5, system.state[:, 1] + 0.5, (M // 5, system.n)
+    )
+    np.savetxt(tmp_path / "p.txt", np.column_stack([t, x]), fmt="%.17g", header=str(M), comments="")
+    out = subprocess.run(
+        ["./harness", "p.txt"], cwd=tmp_path, capture_output=True, text=True, check=True
+    )
+    A = np.loadtxt(out.stdout.splitlines(), ndmin=2)
+    outside = np.any((x < system.state[:, 0]) | (x > system.state[:, 1]), axis=1)
+    verdict = np.where(outside, 2, np.where(controller.in_funnel(x, t), 0, 1))
+    assert np.array_equal(A[:, 0].astype(int), verdict)
+    lib_u = controller._u(x, t, saturate=True)
+    assert np.all(_rel(A[:, 1 : 1 + system.m], lib_u) <= 1e-9)
+    spec = importlib.util.spec_from_file_location(f"fc_{name}", tmp_path / "fc_controller.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    py = [module.control(ti, xi) for ti, xi in zip(t, x, strict=True)]
+    assert [s for _, s in py] == verdict.tolist()
+    assert np.all(_rel(np.array([u for u, _ in py]), lib_u) <= 1e-9)
 
 
 # --------------------------------------------------------------------------- the closed loop

@@ -138,8 +138,10 @@ def law_of(
         state = np.asarray(predicate["sets"]["state"], dtype=float)
     except (KeyError, TypeError, ValueError):
         raise InvalidStatementError("sets.state: the predicate has no state box X") from None
-    if state.shape != (controller.params.n, 2):
-        raise InvalidStatementError(f"sets.state: must be {controller.params.n} intervals")
+    if state.shape != (controller.params.n, 2) or not np.all(np.isfinite(state)):
+        raise InvalidStatementError(
+            f"sets.state: must be {controller.params.n} finite intervals [lo, hi]"
+        )
     digest = hashlib.sha256(verified.payload).hexdigest()
     origin = provenance(predicate, verified.statement.get("subject"), digest, verified.keyid)
     return control_law(controller, state, origin)

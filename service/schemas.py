@@ -176,7 +176,7 @@ class ControllerPublic(BaseModel):
     n: int = Field(description="states (FC_N)")
     m: int = Field(description="inputs (FC_M)")
     points: int = Field(description="data points embedded (FC_NDATA)")
-    flops_per_call: int = Field(description="n (N^2 + (3n + 2) N): one call's arithmetic")
+    flops_per_call: int = Field(description="n (N^2 + (4n + 6) N): one call's arithmetic")
     embedded_doubles: int = Field(description="static data, in doubles")
     files: dict[str, str] = Field(
         description="file name → text: fc_controller.h and fc_controller.c (c), or "

@@ -111,7 +111,7 @@ def header_lines(law: ControlLaw) -> list[str]:
         *guarantee_lines(law),
         "",
         f"COST PER CALL: about {law.flops_per_call} flops and {law.N * law.n} exponentials",
-        f"(n (N^2 + (3n + 2) N), N = {law.N}), a stack buffer of N doubles, no heap;",
+        f"(n (N^2 + (4n + 6) N), N = {law.N}), a stack buffer of N doubles, no heap;",
         f"{law.embedded_doubles} embedded doubles ({law.embedded_doubles * 8} bytes) of static",
         "data.",
     ]

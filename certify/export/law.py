@@ -11,8 +11,8 @@ the exported law is the library's controller of that certificate, number for num
 Size (docs/export.md): the embedded arrays hold n·(N(N+1)/2 + N) + N·n doubles (the packed
 factors, α, the inputs); at most :data:`MAX_EMBEDDED_DOUBLES` are exported
 (:class:`~certify.base.errors.ExportTooLargeError` above). One call costs, per output,
-N exponentials, about N·(3n + 2) flops for k(x, X) and μ, and N² flops for the triangular
-solve of σ: n·(N² + (3n + 2)·N) flops in all, with a stack buffer of N doubles.
+N exponentials, about N·(4n + 3) flops for k(x, X) and μ, and N² + 3N for the triangular
+solve of σ and |v|²: n·(N² + (4n + 6)·N) flops in all, with a stack buffer of N doubles.
 """
 
 from __future__ import annotations
@@ -109,9 +109,9 @@ class ControlLaw:
 
     @property
     def flops_per_call(self) -> int:
-        """n·(N² + (3n + 2)·N): the triangular solve, the kernel row and μ, per output."""
+        """n·(N² + (4n + 6)·N): the kernel row and μ, the triangular solve and |v|², per output."""
         N, n = self.N, self.n
-        return n * (N * N + (3 * n + 2) * N)
+        return n * (N * N + (4 * n + 6) * N)
 
 
 def embedded_doubles(N: int, n: int) -> int:

@@ -29,6 +29,7 @@ from certify.cli_commands import (
     cmd_serve,
     cmd_submit,
     cmd_verify,
+    cmd_verify_vsa,
 )
 from certify.cli_output import EXIT_INPUT, Console, dump_json, exit_code_for
 
@@ -52,6 +53,15 @@ def _gate_option(s: argparse.ArgumentParser) -> None:
         dest="min_probability",
         help="sequential gate: sets montecarlo.stop, stops once 'P >= this?' is decided; "
         "exit 1 on fail or undecided",
+    )
+
+
+def _junit_option(s: argparse.ArgumentParser) -> None:
+    s.add_argument(
+        "--junit",
+        metavar="FILE",
+        help="also write the checks as a JUnit XML file (one test case per check); with "
+        "GITHUB_STEP_SUMMARY set, a Markdown summary is appended to it in any case",
     )
 
 
@@ -95,6 +105,7 @@ def _run_parser(sub: Any) -> None:
         help="stop with an error (exit 2) when the run takes longer (default: no limit)",
     )
     _gate_option(s)
+    _junit_option(s)
     _common(s)
     s.set_defaults(func=cmd_run)
 
@@ -104,8 +115,41 @@ def _verify_parser(sub: Any) -> None:
     s.add_argument("cert")
     s.add_argument("--key", help="public key PEM or JWKS .json (default: configured key)")
     s.add_argument("--min-probability", type=float, dest="min_probability")
+    s.add_argument(
+        "--min-confidence",
+        type=float,
+        dest="min_confidence",
+        help="exit 1 unless the interval's confidence is at least this",
+    )
+    _junit_option(s)
+    s.add_argument(
+        "--vsa",
+        metavar="OUT",
+        help="write a signed verification summary attestation (SLSA VSA v1, DSSE) to OUT",
+    )
+    s.add_argument(
+        "--vsa-key",
+        metavar="PEM",
+        help="signing key of the VSA (default: CERTIFY_SIGNING_KEY or dev key)",
+    )
+    s.add_argument(
+        "--resource-uri",
+        metavar="URI",
+        help="the certificate's URI in the VSA (default: its file name)",
+    )
     _common(s)
     s.set_defaults(func=cmd_verify)
+
+
+def _verify_vsa_parser(sub: Any) -> None:
+    s = sub.add_parser(
+        "verify-vsa", help="verify a verification summary attestation of certify verify --vsa"
+    )
+    s.add_argument("vsa")
+    s.add_argument("--key", help="public key PEM or JWKS .json (default: configured key)")
+    s.add_argument("--cert", help="the certificate: its SHA-256 must be the VSA's subject")
+    _common(s)
+    s.set_defaults(func=cmd_verify_vsa)
 
 
 def _replay_parser(sub: Any) -> None:
@@ -148,6 +192,7 @@ def _submit_parser(sub: Any) -> None:
     s.add_argument("--out", default="out")
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
     _gate_option(s)
+    _junit_option(s)
     _common(s)
     s.set_defaults(func=cmd_submit)
 
@@ -205,6 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
         _demo_parser,
         _run_parser,
         _verify_parser,
+        _verify_vsa_parser,
         _replay_parser,
         _submit_parser,
         _report_parser,

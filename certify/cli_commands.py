@@ -66,25 +66,6 @@ def with_stop(spec: Mapping[str, Any], min_probability: float | None) -> dict[st
     return {**spec, "montecarlo": {**mc, "stop": {"min_probability": min_probability}}}
 
 
-def gate_failure(statement: Mapping[str, Any], min_probability: float | None) -> str | None:
-    """Why a certificate does not meet the gate, or None when it does.
-
-    With a sequential decision in the certificate, only ``pass`` meets it (``fail`` and
-    ``undecided`` do not); ``min_probability`` (if given) must also be ≤ the lower end.
-    """
-    pb = statement["predicate"]["probabilistic_bound"]
-    lo = float(pb["interval"][0])
-    decision = pb.get("decision")
-    if decision is not None and decision != "pass":
-        return (
-            f"the sequential test decided '{decision}' for P >= {pb['min_probability']:g} after "
-            f"{pb['realizations']} realizations (interval [{lo:.6f}, {pb['interval'][1]:.6f}])"
-        )
-    if min_probability is not None and lo < min_probability:
-        return f"certified lower bound {lo:.6f} is below --min-probability {min_probability}"
-    return None
-
-
 def cmd_run(args: argparse.Namespace, console: Console) -> int:
     from certify.pipeline import certify
     from certify.statement.spec import load_spec_file
@@ -133,18 +114,49 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         console.info(f"wrote {', '.join(paths.values())}")
     for note in result.warnings:
         console.warn(note)
-    return _gate_exit(result.statement, console)
+    sig = _signed_by(result.envelope, signer.public_key(), "the signing key of this run")
+    return _gate_exit(args, "run", result.statement, result.envelope, sig, console)
 
 
-def _gate_exit(statement: Mapping[str, Any], console: Console) -> int:
-    """run/submit with ``montecarlo.stop``: exit 1 unless the sequential decision is pass."""
-    if "decision" not in statement["predicate"]["probabilistic_bound"]:
+def _signed_by(envelope: Mapping[str, Any] | None, key: Any, against: str) -> Any:
+    """The signature check of an envelope just made, against the key that made it."""
+    from certify.base.errors import SignatureError
+    from certify.statement import attest
+    from certify.statement.checks import SignatureStatus
+
+    if envelope is None:
+        return SignatureStatus(False, against=against, error="the certificate is unsigned")
+    try:
+        keyid = attest.verify_envelope(envelope, [key]).keyid
+    except SignatureError as e:
+        return SignatureStatus(False, against=against, error=str(e))
+    return SignatureStatus(True, keyid=keyid, against=against)
+
+
+def _gate_exit(
+    args: argparse.Namespace,
+    command: str,
+    statement: Mapping[str, Any],
+    envelope: Mapping[str, Any] | None,
+    signature: Any,
+    console: Console,
+) -> int:
+    """run/submit: the CI outputs of the checks, then exit 1 when a gating check failed (with
+    ``montecarlo.stop``: unless the sequential decision is pass)."""
+    from certify.cli_ci import ci_outputs
+    from certify.statement.attest import envelope_to_json
+    from certify.statement.checks import certificate_checks
+
+    checks = certificate_checks(statement, signature)
+    # the bytes of certificate.dsse.json, as written
+    cert = None if envelope is None else envelope_to_json(envelope).encode("utf-8")
+    ci_outputs(args, command, checks, statement, cert, console)
+    failed = checks.gate_failures
+    if not failed:
         return EXIT_OK
-    message = gate_failure(statement, None)
-    if message is None:
-        return EXIT_OK
-    console.error(message)
-    return exit_code_for(BelowThresholdError(message))
+    for c in failed:
+        console.error(c.message)
+    return exit_code_for(BelowThresholdError(failed[0].message))
 
 
 def cmd_demo(args: argparse.Namespace, console: Console) -> int:
@@ -209,40 +221,104 @@ def _verification_keys(key: str | None) -> Any:
     )
 
 
+def _verify_checks(args: argparse.Namespace, raw: bytes, console: Console) -> tuple[Any, Any]:
+    """``certify verify``: the verified certificate and its checks. A signature that does not
+    verify still gets its CI outputs and VSA (FAILED) before the error propagates (exit 3)."""
+    from certify.base.errors import SignatureError
+    from certify.cli_ci import ci_outputs, write_vsa
+    from certify.statement import attest
+    from certify.statement.checks import SignatureStatus, certificate_checks
+
+    against = args.key or "the configured key"
+    limits = {"min_probability": args.min_probability, "min_confidence": args.min_confidence}
+    signer = _signer(args.vsa_key) if args.vsa else None  # a bad key: exit 2 before any output
+    try:
+        verified = attest.verify_envelope(raw, _verification_keys(args.key))
+    except SignatureError as e:
+        status = SignatureStatus(False, against=against, error=str(e))
+        checks = certificate_checks(None, status, **limits)
+        ci_outputs(args, "verify", checks, None, raw, console)
+        if args.vsa:
+            write_vsa(args, checks, raw, signer, console)
+        raise
+    _require_sections(verified.statement)
+    checks = certificate_checks(
+        verified.statement,
+        SignatureStatus(True, keyid=verified.keyid, against=against),
+        check_decision=False,  # as before: without --min-probability the decision is not gated
+        **limits,
+    )
+    ci_outputs(args, "verify", checks, verified.statement, raw, console)
+    if args.vsa:
+        write_vsa(args, checks, raw, signer, console)
+    return verified, checks
+
+
 def cmd_verify(args: argparse.Namespace, console: Console) -> int:
     from certify.base.stack import summary
-    from certify.statement import attest
 
     raw = _read_certificate(args.cert)
-    verified = attest.verify_envelope(raw, _verification_keys(args.key))
-    _require_sections(verified.statement)
+    verified, checks = _verify_checks(args, raw, console)
     statement = verified.statement
     lo = float(statement["predicate"]["probabilistic_bound"]["interval"][0])
-    gate = args.min_probability
-    message = None if gate is None else gate_failure(statement, gate)
-    ok = message is None
-    if message is not None:
-        console.error(message)
-    code = EXIT_OK if ok else exit_code_for(BelowThresholdError(message))
+    probability = checks.by_name("probability")
+    failed = checks.gate_failures
+    for c in failed:
+        console.error(c.message)
+    code = exit_code_for(BelowThresholdError(failed[0].message)) if failed else EXIT_OK
     if args.json:
         doc = {
             "valid": True,
             "keyid": verified.keyid,
-            "meets_min_probability": ok,
+            "meets_min_probability": probability.status != "failed",
             "min_probability": args.min_probability,
             "lower_bound": lo,
             "exit_code": code,
+            "checks": [c.to_json() for c in checks.checks],
+            "verdict": checks.verdict,
             # the numerical stack that computed it (issue 20; absent from older certificates)
             "software": statement["predicate"].get("software"),
             "stack": summary(statement["predicate"].get("software") or {}),
             "statement": statement,
         }
-        if message:
-            doc["error"], doc["message"] = "BelowThresholdError", message
+        if failed:
+            doc["error"], doc["message"] = "BelowThresholdError", failed[0].message
         print(dump_json(doc))
     else:
         print("\n".join(summary_lines(statement, verified.keyid)))
         print(f"stack       {summary(statement['predicate'].get('software') or {})}")
+    return code
+
+
+def cmd_verify_vsa(args: argparse.Namespace, console: Console) -> int:
+    """``certify verify-vsa VSA [--key PEM|JWKS] [--cert CERT]``: 0 PASSED, 1 FAILED, 3 a bad
+    signature or a VSA of another certificate than CERT, 2 bad input."""
+    from certify.cli_ci import vsa_lines
+    from certify.statement.vsa import verify_vsa
+
+    raw = _read_certificate(args.vsa)
+    cert = _read_certificate(args.cert) if args.cert else None
+    v = verify_vsa(raw, _verification_keys(args.key), certificate=cert)
+    code = EXIT_OK
+    if v.result != "PASSED":
+        checks = v.statement["predicate"].get("checks", [])
+        failed = [str(c.get("name")) for c in checks if c.get("status") == "failed"]
+        message = f"the VSA says FAILED (failed checks: {', '.join(failed) or 'not named'})"
+        console.error(message)
+        code = exit_code_for(BelowThresholdError(message))
+    if args.json:
+        doc = {
+            "valid": True,
+            "keyid": v.keyid,
+            "verificationResult": v.result,
+            "certificate_sha256": v.certificate_sha256,
+            "certificate_checked": cert is not None,
+            "exit_code": code,
+            "statement": v.statement,
+        }
+        print(dump_json(doc))
+    else:
+        print("\n".join(vsa_lines(v, cert is not None)))
     return code
 
 
@@ -442,7 +518,11 @@ def cmd_submit(args: argparse.Namespace, console: Console) -> int:
         print(dump_json({"job": done.job_id, "statement": done.statement}))
     else:
         print("\n".join(summary_lines(done.statement, done.keyid)))
-    return _gate_exit(done.statement, console)
+    from certify.statement.checks import SignatureStatus
+
+    # the SDK verified the envelope against the service's /keys
+    status = SignatureStatus(True, keyid=done.keyid, against=f"{args.server}/keys")
+    return _gate_exit(args, "submit", done.statement, done.envelope, status, console)
 
 
 def _by_reference(client: Any, spec: dict[str, Any], console: Console) -> dict[str, Any]:

@@ -434,22 +434,34 @@ def _ecdsa_verifies(key: PublicKey, sig: bytes, message: bytes) -> bool:
     return True
 
 
-def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeySource) -> Verified:
-    """Verify a certificate and return what it states.
+@dataclass(frozen=True)
+class VerifiedPayload:
+    """The authenticated bytes of a DSSE envelope and the keyid of the key that verified them."""
 
-    Succeeds if any signature verifies with any of `public_keys` (key rotation: old and new keys
-    may both be given, and an envelope may carry several signatures). Checks, in order: envelope
-    structure (MalformedEnvelopeError), payloadType (PayloadTypeError), signatures present
-    (MissingSignatureError), each signature's encoding (MalformedSignatureError if none is
-    well-formed), the signatures themselves (SignatureMismatchError), and only then the
-    authenticated payload (InvalidStatementError).
+    keyid: str
+    payload_type: str
+    payload: bytes
+
+
+def verify_payload(
+    envelope: str | bytes | Mapping[str, Any],
+    public_keys: KeySource,
+    payload_type: str = PAYLOAD_TYPE,
+    *,
+    what: str = "certificate",
+) -> VerifiedPayload:
+    """Verify the DSSE signatures of ``envelope`` and return its authenticated payload bytes
+    (not parsed: the caller decodes them, only now that they are authenticated).
+
+    The checks of :func:`verify_envelope` up to the signatures, in the same order and with the
+    same errors; ``payload_type`` is the one accepted and ``what`` names the document in them
+    ("certificate", "VSA").
     """
     env = envelope_from_bytes(envelope)
     payload = _payload_bytes(env)
-    if env["payloadType"] != PAYLOAD_TYPE:
+    if env["payloadType"] != payload_type:
         raise PayloadTypeError(
-            f"payloadType is {env['payloadType']!r}; a funnel-certify certificate has "
-            f"{PAYLOAD_TYPE!r}"
+            f"payloadType is {env['payloadType']!r}; a funnel-certify {what} has {payload_type!r}"
         )
     trust = trusted_keys(public_keys)
     candidates = trust.accepted
@@ -470,12 +482,7 @@ def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeyS
         order += [k for k in candidates if k is not hinted]
         for key in order:
             if _ecdsa_verifies(key, sig, message):
-                return Verified(
-                    keyid=_keys.keyid(key),
-                    statement=_decode_statement(payload),
-                    payload_type=env["payloadType"],
-                    payload=payload,
-                )
+                return VerifiedPayload(_keys.keyid(key), env["payloadType"], payload)
     if len(malformed) == len(env["signatures"]):
         raise MalformedSignatureError(
             "no signature is a base64 DER ECDSA signature: " + "; ".join(malformed)
@@ -485,12 +492,31 @@ def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeyS
     for key in trust.revoked:
         if any(_ecdsa_verifies(key, sig, message) for sig in well_formed):
             raise RevokedKeyError(
-                f"the certificate is signed by key {_keys.keyid(key)}, which is revoked; it is "
-                "not trusted (ask its issuer for a certificate signed by a current key)"
+                f"the {what} is signed by key {_keys.keyid(key)}, which is revoked; it is "
+                f"not trusted (ask its issuer for a {what} signed by a current key)"
             )
     raise SignatureMismatchError(
         f"no signature verifies with the {len(candidates)} given key(s) "
-        f"({', '.join(sorted(by_id))}): the certificate was changed or signed by another key"
+        f"({', '.join(sorted(by_id))}): the {what} was changed or signed by another key"
+    )
+
+
+def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeySource) -> Verified:
+    """Verify a certificate and return what it states.
+
+    Succeeds if any signature verifies with any of `public_keys` (key rotation: old and new keys
+    may both be given, and an envelope may carry several signatures). Checks, in order: envelope
+    structure (MalformedEnvelopeError), payloadType (PayloadTypeError), signatures present
+    (MissingSignatureError), each signature's encoding (MalformedSignatureError if none is
+    well-formed), the signatures themselves (SignatureMismatchError), and only then the
+    authenticated payload (InvalidStatementError).
+    """
+    v = verify_payload(envelope, public_keys)
+    return Verified(
+        keyid=v.keyid,
+        statement=_decode_statement(v.payload),
+        payload_type=v.payload_type,
+        payload=v.payload,
     )
 
 

@@ -1,6 +1,7 @@
-"""The handlers of ``certify``'s subcommands (run, demo, verify, replay, report, keygen, plot,
-submit, serve) and what they share: the signing and verification keys, the certificate file,
-the sequential gate.
+"""The handlers of ``certify``'s subcommands (run, demo, verify, verify-vsa, replay, report,
+keygen, plot, submit, serve) and what they share: the signing and verification keys, the
+certificate file, the gate (its checks: :mod:`certify.statement.checks`; their CI outputs:
+:mod:`certify.cli_ci`).
 
 Each handler takes the parsed arguments and the :class:`~certify.cli_output.Console` and returns
 an exit code; a library error propagates to :func:`certify.cli.main`, which maps it. Everything
@@ -156,6 +157,10 @@ def _gate_exit(
         return EXIT_OK
     for c in failed:
         console.error(c.message)
+    if any(c.name == "signature" for c in failed):
+        from certify.base.errors import SignatureMismatchError
+
+        return exit_code_for(SignatureMismatchError(failed[0].message))  # exit 3, as verify
     return exit_code_for(BelowThresholdError(failed[0].message))
 
 

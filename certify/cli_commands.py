@@ -281,6 +281,8 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
             "exit_code": code,
             "checks": [c.to_json() for c in checks.checks],
             "verdict": checks.verdict,
+            "junit": args.junit,
+            "vsa": args.vsa,
             # the numerical stack that computed it (issue 20; absent from older certificates)
             "software": statement["predicate"].get("software"),
             "stack": summary(statement["predicate"].get("software") or {}),

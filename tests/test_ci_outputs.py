@@ -185,6 +185,7 @@ def test_verify_junit_pass_then_fail_as_the_gate(signed, tmp_path, monkeypatch, 
                  "--junit", str(tmp_path / "fail.xml"), "--json"])  # fmt: skip
     doc = json.loads(capsys.readouterr().out)
     assert code == 1 == doc["exit_code"] and doc["meets_min_probability"] is False
+    assert doc["verdict"] == "FAILED" and doc["junit"] == str(tmp_path / "fail.xml")
     suite = junit(tmp_path / "fail.xml")
     (failed,) = [c for c in suite.findall("testcase") if c.find("failure") is not None]
     assert failed.get("name") == "probability"

@@ -99,10 +99,21 @@ def _run_parser(sub: Any) -> None:
     s.set_defaults(func=cmd_run)
 
 
+def _revoked_option(s: Any) -> None:
+    s.add_argument(
+        "--revoked",
+        action="append",
+        metavar="FILE",
+        help="refuse the keys this file revokes, whatever --key is: a JWKS (its status revoked "
+        "entries), a PEM key, or key ids one per line (repeatable)",
+    )
+
+
 def _verify_parser(sub: Any) -> None:
     s = sub.add_parser("verify", help="verify a certificate")
     s.add_argument("cert")
     s.add_argument("--key", help="public key PEM or JWKS .json (default: configured key)")
+    _revoked_option(s)
     s.add_argument("--min-probability", type=float, dest="min_probability")
     _common(s)
     s.set_defaults(func=cmd_verify)
@@ -115,6 +126,7 @@ def _replay_parser(sub: Any) -> None:
     s.add_argument("cert")
     s.add_argument("--spec", help="the certificate's spec (default: spec.json beside CERT)")
     s.add_argument("--key", help="public key PEM or JWKS .json (default: configured key)")
+    _revoked_option(s)
     s.add_argument("--jobs", type=int, help="Monte-Carlo worker processes")
     s.add_argument(
         "--truth",
@@ -156,6 +168,7 @@ def _report_parser(sub: Any) -> None:
     s = sub.add_parser("report", help="a self-contained HTML report of a certificate")
     s.add_argument("cert")
     s.add_argument("--key", help="public key PEM or JWKS .json (without: NOT verified)")
+    _revoked_option(s)
     s.add_argument("--min-probability", type=float, dest="min_probability")
     s.add_argument("--out", default="report.html")
     s.add_argument(
@@ -189,6 +202,7 @@ def _plot_parser(sub: Any) -> None:
     s.add_argument("cert")
     s.add_argument("--out", default="figures")
     s.add_argument("--key", help="verify with this public key first")
+    _revoked_option(s)
     _common(s)
     s.set_defaults(func=cmd_plot)
 

@@ -176,7 +176,17 @@ def cmd_demo(args: argparse.Namespace, console: Console) -> int:
     return EXIT_OK
 
 
-def _verification_keys(key: str | None) -> Any:
+def _verification_keys(key: str | None, revoked: list[str] | None = None) -> Any:
+    """The keys ``--key`` names (a PEM, a JWKS .json, default the configured ones), with the key
+    ids of each ``--revoked FILE`` revoked whatever the key source (e.g. a PEM key that a JWKS
+    lists as revoked)."""
+    from certify.statement.revocation import load_revocation_file
+
+    ids = frozenset().union(*(load_revocation_file(p) for p in revoked or ()))
+    return _given_keys(key).revoking(ids)
+
+
+def _given_keys(key: str | None) -> Any:
     from certify.config import Settings
     from certify.statement.keys import (
         DEV_KEY_RELPATH,
@@ -191,7 +201,7 @@ def _verification_keys(key: str | None) -> Any:
         path = Path(key)
         if path.suffix.lower() == ".json":
             return jwks_file_keys(path)
-        return (load_public_key(path),)
+        return TrustedKeys((load_public_key(path),))
     settings = Settings()
     if settings.signing_key:
         candidates = [settings.signing_key]
@@ -214,7 +224,7 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
     from certify.statement import attest
 
     raw = _read_certificate(args.cert)
-    verified = attest.verify_envelope(raw, _verification_keys(args.key))
+    verified = attest.verify_envelope(raw, _verification_keys(args.key, args.revoked))
     _require_sections(verified.statement)
     statement = verified.statement
     lo = float(statement["predicate"]["probabilistic_bound"]["interval"][0])
@@ -268,7 +278,7 @@ def cmd_replay(args: argparse.Namespace, console: Console) -> int:
 
     raw = _read_certificate(args.cert)
     spec = _spec_for_replay(args.cert, args.spec)
-    keys = _verification_keys(args.key)
+    keys = _verification_keys(args.key, args.revoked)
     truth = None
     if args.truth:
         from certify.control.systems import get_system
@@ -348,7 +358,7 @@ def cmd_report(args: argparse.Namespace, console: Console) -> int:
     from certify.report.render import lower_text, read_certificate, report_for, write_report
 
     raw = _read_certificate(args.cert)
-    keys = _verification_keys(args.key) if args.key else None
+    keys = _verification_keys(args.key, args.revoked) if args.key else None
     statement, sig = read_certificate(raw, keys, against=args.key)
     report = report_for(
         statement, sig, min_probability=args.min_probability, box_curve=args.box_curve
@@ -405,7 +415,7 @@ def cmd_plot(args: argparse.Namespace, console: Console) -> int:
     obj = jsonio.loads(raw)
     if "payload" in obj:
         statement = (
-            attest.verify_envelope(raw, _verification_keys(args.key)).statement
+            attest.verify_envelope(raw, _verification_keys(args.key, args.revoked)).statement
             if args.key
             else attest.statement_from_envelope(raw)
         )

@@ -18,6 +18,10 @@ import numpy as np
 import pytest
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric.utils import (
+    decode_dss_signature,
+    encode_dss_signature,
+)
 from securesystemslib.dsse import Envelope as SslEnvelope
 from securesystemslib.exceptions import VerificationError
 from securesystemslib.signer import CryptoSigner, SSlibKey
@@ -217,35 +221,106 @@ def test_envelope_shape_and_round_trip(key: Key, statement: dict[str, Any]) -> N
     assert attest.statement_from_envelope(env) == statement
 
 
-def test_url_safe_unpadded_base64_accepted(key: Key) -> None:
-    # Find a statement and signature whose standard base64 has '+' or '/' and padding, so the
-    # URL-safe unpadded form really differs.
+def _envelope_with_padding_and_plus_slash(key: Key) -> tuple[dict[str, Any], dict[str, Any]]:
+    """A statement and its envelope whose payload and signature both have '+' or '/' and '='
+    padding in standard base64, so the URL-safe and unpadded forms really differ."""
+
     def differs(text: str) -> bool:
         return text.endswith("=") and any(c in text for c in "+/")
 
-    for n in range(200):
+    for n in range(400):
         st = attest.build_statement(
             data=DATA, spec=SPEC, predicate={"note": "?>~" * (n % 7) + "x" * n}, created=CREATED
         )
         env = attest.sign_statement(st, key)
         if differs(env["payload"]) and differs(env["signatures"][0]["sig"]):
-            break
-    else:
-        pytest.fail("no envelope with '+'/'/' and padding found")
+            return st, env
+    pytest.fail("no envelope with '+'/'/' and padding found")
 
-    def url(text: str) -> str:
-        return base64.urlsafe_b64encode(_decode(text)).decode().rstrip("=")
 
-    for padded in (False, True):
-        env2 = copy.deepcopy(env)
-        env2["payload"] = url(env["payload"]) + ("=" * (-len(url(env["payload"])) % 4) * padded)
-        env2["signatures"][0]["sig"] = url(env["signatures"][0]["sig"])
-        assert env2["payload"] != env["payload"]
-        assert attest.verify_envelope(env2, [key.public_key()]).statement == st
-    # Standard base64 without padding, too.
-    env3 = copy.deepcopy(env)
-    env3["payload"] = env["payload"].rstrip("=")
-    assert attest.verify_envelope(env3, [key.public_key()]).statement == st
+def _url(text: str) -> str:
+    return base64.urlsafe_b64encode(_decode(text)).decode()
+
+
+def _bump_pad_bits(text: str) -> str:
+    """The same bytes with a non-zero pad bit: the last data character before '=' + 1."""
+    body, pad = text.rstrip("="), text[len(text.rstrip("=")) :]
+    alphabet = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/"
+    return body[:-1] + alphabet[alphabet.index(body[-1]) + 1] + pad
+
+
+NON_CANONICAL = {
+    "url-safe": (_url, "URL-safe base64"),
+    "url-safe-unpadded": (lambda t: _url(t).rstrip("="), "URL-safe base64"),
+    "unpadded": (lambda t: t.rstrip("="), "not padded to a multiple of 4"),
+    "extra-padding": (lambda t: t + "====", "not base64"),
+    "pad-bits": (_bump_pad_bits, "not the canonical base64"),
+    "newline": (lambda t: t[:8] + "\n" + t[8:], "not"),
+}
+
+
+@pytest.mark.parametrize("form", sorted(NON_CANONICAL))
+def test_non_canonical_base64_is_refused_naming_the_field(key: Key, form: str) -> None:
+    # issue 23 item 5: every form decoded to the same bytes, so two byte strings verified as
+    # one certificate; the contract's base64 is standard, padded, and now the only form
+    st, env = _envelope_with_padding_and_plus_slash(key)
+    assert attest.verify_envelope(env, [key.public_key()]).statement == st
+    change, words = NON_CANONICAL[form]
+    payload = change(env["payload"])
+    assert payload != env["payload"]
+    if form != "extra-padding" and form != "newline":
+        assert base64.urlsafe_b64decode(payload + "==") == _decode(env["payload"])  # same bytes
+    with pytest.raises(MalformedEnvelopeError, match=f"payload: .*{words}"):
+        attest.verify_envelope({**env, "payload": payload}, [key.public_key()])
+    sig = change(env["signatures"][0]["sig"])
+    bad_sig = {**env, "signatures": [{**env["signatures"][0], "sig": sig}]}
+    with pytest.raises(MalformedSignatureError, match=rf"signatures\[0\]\.sig: .*{words}"):
+        attest.verify_envelope(bad_sig, [key.public_key()])
+
+
+def _high_s(sig_b64: str) -> str:
+    r, s = decode_dss_signature(_decode(sig_b64))
+    return _b64(encode_dss_signature(r, attest.P256_ORDER - s))
+
+
+def test_high_s_signatures_are_refused_and_the_signer_emits_low_s(
+    key: Key, statement: dict[str, Any]
+) -> None:
+    n = attest.P256_ORDER
+    # n is the P-256 group order: n·G = O, checked as (n − 1)·G = −G (same x, y negated)
+    g = ec.derive_private_key(1, ec.SECP256R1()).public_key().public_numbers()
+    minus_g = ec.derive_private_key(n - 1, ec.SECP256R1()).public_key().public_numbers()
+    assert (minus_g.x, minus_g.y) == (g.x, (-g.y) % (2**256 - 2**224 + 2**192 + 2**96 - 1))
+    for _ in range(40):  # a raw ECDSA signer gives high S half of the time; ours never
+        env = attest.sign_statement(statement, key)
+        r, s = decode_dss_signature(_decode(env["signatures"][0]["sig"]))
+        assert 0 < s <= n // 2
+        flipped = {
+            **env,
+            "signatures": [{**env["signatures"][0], "sig": _high_s(env["signatures"][0]["sig"])}],
+        }
+        # (r, n − s) is mathematically valid: cryptography accepts it ...
+        key.public_key().verify(
+            _decode(flipped["signatures"][0]["sig"]),
+            attest.pae(env["payloadType"], _decode(env["payload"])),
+            ec.ECDSA(hashes.SHA256()),
+        )
+        # ... but it is a second byte string for the same certificate: refused by name
+        with pytest.raises(MalformedSignatureError, match=r"signatures\[0\]\.sig: high-S"):
+            attest.verify_envelope(flipped, [key.public_key()])
+    assert attest.low_s(_decode(flipped["signatures"][0]["sig"])) == _decode(
+        env["signatures"][0]["sig"]
+    )
+
+
+def test_non_minimal_der_is_refused(key: Key, statement: dict[str, Any]) -> None:
+    env = attest.sign_statement(statement, key)
+    der = _decode(env["signatures"][0]["sig"])
+    # the same SEQUENCE with a long-form length byte (BER, not DER)
+    ber = bytes([0x30, 0x81, der[1]]) + der[2:]
+    bad = {**env, "signatures": [{**env["signatures"][0], "sig": _b64(ber)}]}
+    with pytest.raises(MalformedSignatureError, match=r"signatures\[0\]\.sig: "):
+        attest.verify_envelope(bad, [key.public_key()])
 
 
 def test_unknown_fields_ignored(key: Key, statement: dict[str, Any]) -> None:
@@ -368,11 +443,25 @@ def test_malformed_envelope_rejected(key: Key, statement: dict[str, Any], mutate
 
 
 def _sign_raw(payload: bytes, key: ec.EllipticCurvePrivateKey) -> dict[str, Any]:
-    """An envelope signed with securesystemslib (independent signer), any payload."""
+    """An envelope signed with securesystemslib (independent signer), any payload, its
+    signature put in low-S form (securesystemslib does not normalise S)."""
     signer = CryptoSigner(key, _sslib_key(key.public_key(), keys.keyid(key)))
     env = SslEnvelope(payload, attest.PAYLOAD_TYPE, {})
     env.sign(signer)
-    return env.to_dict()
+    return _low_s_envelope(env.to_dict())
+
+
+def _low_s_envelope(env: dict[str, Any]) -> dict[str, Any]:
+    """``env`` with each signature (r, s) replaced by (r, min(s, n − s)), computed here."""
+    out = copy.deepcopy(env)
+    for sig in out["signatures"]:
+        r, s = decode_dss_signature(_decode(sig["sig"]))
+        sig["sig"] = _b64(encode_dss_signature(r, min(s, attest.P256_ORDER - s)))
+    return out
+
+
+def _is_high_s(env: dict[str, Any]) -> bool:
+    return decode_dss_signature(_decode(env["signatures"][0]["sig"]))[1] > attest.P256_ORDER // 2
 
 
 @pytest.mark.parametrize(
@@ -498,8 +587,12 @@ def test_we_verify_securesystemslib_envelopes(key: Key, statement: dict[str, Any
         signer = CryptoSigner(key, _sslib_key(key.public_key(), sslib_keyid))
         ssl_env = SslEnvelope(payload, attest.PAYLOAD_TYPE, {})
         ssl_env.sign(signer)
-        env = ssl_env.to_dict()
-        assert env["signatures"][0]["keyid"] == signer.public_key.keyid
+        raw = ssl_env.to_dict()
+        assert raw["signatures"][0]["keyid"] == signer.public_key.keyid
+        if _is_high_s(raw):  # securesystemslib does not normalise S: its high-S half is refused
+            with pytest.raises(MalformedSignatureError, match="high-S"):
+                attest.verify_envelope(raw, [key.public_key()])
+        env = _low_s_envelope(raw)
         # Round trip through JSON text, as it would travel.
         v = attest.verify_envelope(json.dumps(env), [key.public_key()])
         assert v.statement == statement
@@ -511,6 +604,7 @@ def test_we_verify_securesystemslib_envelopes(key: Key, statement: dict[str, Any
     pub = serialization.load_pem_public_key(gen.public_key.keyval["public"].encode())
     assert isinstance(pub, ec.EllipticCurvePublicKey)
     assert gen.public_key.keyid != keys.keyid(pub)
-    assert attest.verify_envelope(ssl_env.to_dict(), [pub]).keyid == keys.keyid(pub)
+    env = _low_s_envelope(ssl_env.to_dict())
+    assert attest.verify_envelope(env, [pub]).keyid == keys.keyid(pub)
     with pytest.raises(SignatureMismatchError):
-        attest.verify_envelope(ssl_env.to_dict(), [key.public_key()])
+        attest.verify_envelope(env, [key.public_key()])

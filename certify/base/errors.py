@@ -239,5 +239,10 @@ class UnsupportedKeyError(KeyLoadError):
     """The key is readable but is not an ECDSA P-256 key."""
 
 
+class KeyUseError(KeyLoadError):
+    """A JWK is not a signature-verification key: its ``use`` is not ``sig`` or its ``key_ops``
+    lack ``verify`` (e.g. an encryption key), so it never verifies a certificate."""
+
+
 class KeyFileExistsError(KeyLoadError, FileExistsError):
     """A key file would be overwritten; refusing unless asked to."""

@@ -9,7 +9,7 @@ I/O lives in :mod:`certify.sdk.core`.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Awaitable, Callable, Mapping
+from collections.abc import Awaitable, Callable, Iterable, Mapping
 from typing import Any, Literal, overload
 
 import httpx
@@ -57,8 +57,14 @@ class AsyncClient:
         retry: RetryPolicy | None = None,
         transport: httpx.AsyncBaseTransport | None = None,
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+        revoked: Iterable[str] = (),
     ) -> None:
+        from certify.statement.revocation import parse_keyids
+
         self.base_url = base_url.rstrip("/")
+        #: key ids this client holds revoked (a revocation list): refused in every certificate
+        #: it verifies, locally against ``GET /keys`` and in ``POST /verify?revoked=``
+        self.revoked = parse_keyids(revoked, "revoked")
         self.retry = retry or RetryPolicy()
         self._sleep = sleep
         self._jwks: dict[str, Any] | None = None
@@ -111,7 +117,7 @@ class AsyncClient:
         if r.status_code == 201:
             url = r.headers.get("location", "")
             jwks = await self.keys()
-            return verified(job_id_from_location(url), url, json_of(r), jwks)
+            return verified(job_id_from_location(url), url, json_of(r), jwks, self.revoked)
         return JobInfo.from_json(json_of(r))
 
     @overload
@@ -233,7 +239,7 @@ class AsyncClient:
         url = job.certificate_url or f"/certificates/{job.id}"
         envelope = await self._json("GET", url)
         jwks = await self.keys()
-        return verified(job.id, url, envelope, jwks)
+        return verified(job.id, url, envelope, jwks, self.revoked)
 
     async def delete_certificate(self, cert_id: str) -> None:
         await self.request("DELETE", f"/certificates/{cert_id}")
@@ -260,7 +266,9 @@ class AsyncClient:
 
     async def verify(self, envelope: Mapping[str, Any]) -> VerifyResult:
         """Ask the service (POST /verify). To trust nobody, use attest.verify_envelope locally."""
-        return verify_result(await self._json("POST", "/verify", json=dict(envelope)))
+        params = {"revoked": ",".join(sorted(self.revoked))} if self.revoked else None
+        body = await self._json("POST", "/verify", json=dict(envelope), params=params)
+        return verify_result(body)
 
     async def keys(self, refresh: bool = False) -> dict[str, Any]:
         """The service's JWKS (cached per client; ``refresh`` to reload after a rotation)."""

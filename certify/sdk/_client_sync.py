@@ -7,7 +7,7 @@ Do not edit: edit the async source and run `python tools/unasync.py`.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any, Literal, overload
 
 import httpx
@@ -55,8 +55,14 @@ class Client:
         retry: RetryPolicy | None = None,
         transport: httpx.BaseTransport | None = None,
         sleep: Callable[[float], None] = time.sleep,
+        revoked: Iterable[str] = (),
     ) -> None:
+        from certify.statement.revocation import parse_keyids
+
         self.base_url = base_url.rstrip("/")
+        #: key ids this client holds revoked (a revocation list): refused in every certificate
+        #: it verifies, locally against ``GET /keys`` and in ``POST /verify?revoked=``
+        self.revoked = parse_keyids(revoked, "revoked")
         self.retry = retry or RetryPolicy()
         self._sleep = sleep
         self._jwks: dict[str, Any] | None = None
@@ -109,7 +115,7 @@ class Client:
         if r.status_code == 201:
             url = r.headers.get("location", "")
             jwks = self.keys()
-            return verified(job_id_from_location(url), url, json_of(r), jwks)
+            return verified(job_id_from_location(url), url, json_of(r), jwks, self.revoked)
         return JobInfo.from_json(json_of(r))
 
     @overload
@@ -225,7 +231,7 @@ class Client:
         url = job.certificate_url or f"/certificates/{job.id}"
         envelope = self._json("GET", url)
         jwks = self.keys()
-        return verified(job.id, url, envelope, jwks)
+        return verified(job.id, url, envelope, jwks, self.revoked)
 
     def delete_certificate(self, cert_id: str) -> None:
         self.request("DELETE", f"/certificates/{cert_id}")
@@ -252,7 +258,9 @@ class Client:
 
     def verify(self, envelope: Mapping[str, Any]) -> VerifyResult:
         """Ask the service (POST /verify). To trust nobody, use attest.verify_envelope locally."""
-        return verify_result(self._json("POST", "/verify", json=dict(envelope)))
+        params = {"revoked": ",".join(sorted(self.revoked))} if self.revoked else None
+        body = self._json("POST", "/verify", json=dict(envelope), params=params)
+        return verify_result(body)
 
     def keys(self, refresh: bool = False) -> dict[str, Any]:
         """The service's JWKS (cached per client; ``refresh`` to reload after a rotation)."""

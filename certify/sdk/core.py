@@ -24,7 +24,7 @@ import json
 import random
 import time
 import uuid
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -353,10 +353,18 @@ def finished(job: JobInfo) -> JobInfo:
     return job
 
 
-def verified(job_id: str, url: str, envelope: dict[str, Any], jwks: Mapping[str, Any]) -> Certified:
+def verified(
+    job_id: str,
+    url: str,
+    envelope: dict[str, Any],
+    jwks: Mapping[str, Any],
+    revoked: Iterable[str] = (),
+) -> Certified:
+    """The envelope verified against ``jwks`` (``GET /keys``), with the key ids ``revoked``
+    (the caller's revocation list) refused too; SignatureError subclasses if it does not."""
     from certify.statement import attest
 
-    v = attest.verify_envelope(envelope, jwks)  # SignatureError subclasses if it does not verify
+    v = attest.verify_envelope(envelope, jwks, revoked=revoked)
     return Certified(job_id, envelope, v.statement, v.keyid, url)
 
 

@@ -9,6 +9,10 @@ and base64; `keyid` is the hex SHA-256 of the signer's DER SubjectPublicKeyInfo.
 Verification authenticates the raw payload bytes before parsing them; the keyid of an envelope's
 signature is only a hint (DSSE): every given key is tried, and the keyid reported is the one
 computed from the key that verified.
+
+The envelope has one accepted byte form (no malleability): payload and signatures in standard
+padded base64 (RFC 4648 §4) and low-S DER signatures (s ≤ n/2); the signer emits exactly that
+and the verifier refuses anything else naming the field.
 """
 
 from __future__ import annotations
@@ -28,7 +32,10 @@ from typing import Any
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.hazmat.primitives.asymmetric.utils import decode_dss_signature
+from cryptography.hazmat.primitives.asymmetric.utils import (
+    decode_dss_signature,
+    encode_dss_signature,
+)
 
 from certify.base import jsonio
 from certify.base import stack as _stack
@@ -45,6 +52,7 @@ from certify.base.errors import (
 )
 from certify.statement import keys as _keys
 from certify.statement.keys import KeyRing, PrivateKey, PublicKey, TrustedKeys
+from certify.statement.revocation import parse_keyids
 
 PAYLOAD_TYPE = "application/vnd.in-toto+json"
 STATEMENT_TYPE = "https://in-toto.io/Statement/v1"
@@ -59,6 +67,11 @@ RESERVED_PREDICATE_FIELDS = ("spec_digest", "software", "created")
 MAX_SIGNATURES = 16
 
 _HEX64 = re.compile(r"[0-9a-f]{64}")
+
+#: The order n of the P-256 group (SEC 2 §2.4.2). A signature (r, s) verifies exactly as
+#: (r, n − s) does; only the low-S one (s ≤ n/2) is accepted and emitted, so a certificate has
+#: one signature byte string per signing, not two.
+P256_ORDER = 0xFFFFFFFF00000000FFFFFFFFFFFFFFFFBCE6FAADA7179E84F3B9CAC2FC632551
 
 
 # ----------------------------------------------------------------------------------------------
@@ -218,7 +231,8 @@ def _b64encode(data: bytes) -> str:
 
 
 def b64decode_any(text: str) -> bytes:
-    """Decode standard or URL-safe base64, with or without padding (DSSE accepts either).
+    """Decode standard or URL-safe base64, with or without padding (lenient; for display only:
+    verification reads only :func:`b64decode_canonical`).
 
     Raises ValueError on anything else (characters outside the alphabets, bad length).
     """
@@ -232,6 +246,57 @@ def b64decode_any(text: str) -> bytes:
         return base64.b64decode(standard + "=" * (-len(standard) % 4), validate=True)
     except binascii.Error as exc:
         raise ValueError(f"not base64: {exc}") from None
+
+
+def b64decode_canonical(text: object, field: str) -> bytes:
+    """Decode the contract's base64, the one form the signer writes: RFC 4648 §4, standard
+    alphabet (``+``, ``/``) with ``=`` padding to a multiple of 4 characters, zero pad bits.
+
+    Anything else that some decoder would accept (URL-safe ``-``/``_``, missing or extra
+    padding, non-zero pad bits, whitespace) is refused with a ValueError naming ``field``, so
+    two different byte strings never verify as the same certificate (no malleability).
+    """
+    if not isinstance(text, str):
+        raise ValueError(f"{field}: expected a base64 string, got {type(text).__name__}")
+    fix = "use standard base64 (RFC 4648 §4: alphabet A-Z a-z 0-9 + /, '=' padding)"
+    if "-" in text or "_" in text:
+        raise ValueError(f"{field}: URL-safe base64 ('-' or '_') is not accepted; {fix}")
+    if len(text) % 4:
+        raise ValueError(
+            f"{field}: base64 of {len(text)} characters is not padded to a multiple of 4; {fix}"
+        )
+    try:
+        data = base64.b64decode(text, validate=True)
+    except binascii.Error as exc:
+        raise ValueError(f"{field}: not base64 ({exc}); {fix}") from None
+    if base64.b64encode(data).decode("ascii") != text:
+        raise ValueError(f"{field}: not the canonical base64 of its bytes (pad bits); {fix}")
+    return data
+
+
+def low_s(sig: bytes) -> bytes:
+    """The DER ECDSA P-256 signature ``sig`` with s replaced by n − s when s > n/2 (both verify;
+    the low-S one is the canonical form, BIP 62 / RFC 6979 practice)."""
+    r, s = decode_dss_signature(sig)
+    return encode_dss_signature(r, P256_ORDER - s) if s > P256_ORDER // 2 else sig
+
+
+def check_signature_encoding(sig: bytes, field: str) -> None:
+    """Raise ValueError naming ``field`` unless ``sig`` is the canonical DER of a low-S ECDSA
+    P-256 signature: DER SEQUENCE {r, s} as it re-encodes, 0 < r, s < n, and s ≤ n/2."""
+    try:
+        r, s = decode_dss_signature(sig)
+    except ValueError:
+        raise ValueError(f"{field}: not a DER ECDSA signature SEQUENCE {{r, s}}") from None
+    if encode_dss_signature(r, s) != sig:
+        raise ValueError(f"{field}: not the canonical (minimal) DER of its (r, s)")
+    if not (0 < r < P256_ORDER and 0 < s < P256_ORDER):
+        raise ValueError(f"{field}: r and s must lie in [1, n − 1] of P-256")
+    if s > P256_ORDER // 2:
+        raise ValueError(
+            f"{field}: high-S ECDSA signature (s > n/2) refused: (r, n − s) is the same "
+            "signature in its canonical low-S form; re-sign with a low-S signer (e.g. certify)"
+        )
 
 
 def _signing_keys(keys: PrivateKey | KeyRing | Iterable[PrivateKey]) -> tuple[PrivateKey, ...]:
@@ -254,10 +319,14 @@ def sign_payload(
     keys: PrivateKey | KeyRing | Iterable[PrivateKey],
     payload_type: str = PAYLOAD_TYPE,
 ) -> dict[str, Any]:
-    """A DSSE envelope of arbitrary `payload` bytes, one ECDSA P-256 signature per key."""
+    """A DSSE envelope of arbitrary `payload` bytes, one ECDSA P-256 signature per key (low-S,
+    standard padded base64: the one form :func:`verify_envelope` accepts)."""
     message = pae(payload_type, payload)
     signatures = [
-        {"keyid": _keys.keyid(k), "sig": _b64encode(k.sign(message, ec.ECDSA(hashes.SHA256())))}
+        {
+            "keyid": _keys.keyid(k),
+            "sig": _b64encode(low_s(k.sign(message, ec.ECDSA(hashes.SHA256())))),
+        }
         for k in _signing_keys(keys)
     ]
     return {"payloadType": payload_type, "payload": _b64encode(payload), "signatures": signatures}
@@ -348,9 +417,9 @@ def envelope_from_bytes(data: str | bytes | Mapping[str, Any]) -> dict[str, Any]
 
 def _payload_bytes(env: Mapping[str, Any]) -> bytes:
     try:
-        return b64decode_any(env["payload"])
+        return b64decode_canonical(env["payload"], "payload")
     except ValueError as exc:
-        raise MalformedEnvelopeError(f"the envelope's payload is not base64: {exc}") from None
+        raise MalformedEnvelopeError(f"the envelope's {exc}") from None
 
 
 def _decode_statement(payload: bytes) -> dict[str, Any]:
@@ -399,18 +468,15 @@ def trusted_keys(keys: KeySource) -> TrustedKeys:
             else list(keys)
         )
         accepted: list[PublicKey] = []
-        revoked: list[PublicKey] = []
         for k in items:
-            if isinstance(k, Mapping):
-                bucket = revoked if _keys.jwk_status(k) == "revoked" else accepted
-                bucket.append(_keys.jwk_to_public_key(k))
-            elif isinstance(k, ec.EllipticCurvePrivateKey):
+            if isinstance(k, ec.EllipticCurvePrivateKey):
                 accepted.append(k.public_key())
             elif isinstance(k, ec.EllipticCurvePublicKey):
                 accepted.append(k)
-            else:
+            elif not isinstance(k, Mapping):
                 raise KeyLoadError(f"not a verification key: {type(k).__name__}")
-        trust = TrustedKeys(tuple(accepted), tuple(revoked))
+        from_jwks = _keys.jwk_list_trusted_keys([k for k in items if isinstance(k, Mapping)])
+        trust = TrustedKeys((*accepted, *from_jwks.accepted), from_jwks.revoked)
     if not trust.accepted and not trust.revoked:
         raise KeyLoadError("no public key given to verify with")
     return trust
@@ -434,8 +500,19 @@ def _ecdsa_verifies(key: PublicKey, sig: bytes, message: bytes) -> bool:
     return True
 
 
-def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeySource) -> Verified:
+def verify_envelope(
+    envelope: str | bytes | Mapping[str, Any],
+    public_keys: KeySource,
+    *,
+    revoked: Iterable[str] = (),
+) -> Verified:
     """Verify a certificate and return what it states.
+
+    ``revoked``: key ids (hex SHA-256 of the DER public key) the caller holds revoked, whatever
+    the key source (a PEM key, a JWKS, a key ring): a signature by one of them is refused with
+    RevokedKeyError like one by a key a JWKS marks revoked (see
+    :func:`certify.statement.keys.load_revocation_file`). The CLI's ``--revoked``, ``POST
+    /verify?revoked=`` and the SDK's ``revoked=`` all end here.
 
     Succeeds if any signature verifies with any of `public_keys` (key rotation: old and new keys
     may both be given, and an envelope may carry several signatures). Checks, in order: envelope
@@ -451,7 +528,7 @@ def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeyS
             f"payloadType is {env['payloadType']!r}; a funnel-certify certificate has "
             f"{PAYLOAD_TYPE!r}"
         )
-    trust = trusted_keys(public_keys)
+    trust = trusted_keys(public_keys).revoking(parse_keyids(revoked, "revoked"))
     candidates = trust.accepted
     by_id = {_keys.keyid(k): k for k in candidates}
     message = pae(env["payloadType"], payload)
@@ -459,10 +536,10 @@ def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeyS
     well_formed: list[bytes] = []
     for i, s in enumerate(env["signatures"]):
         try:
-            sig = b64decode_any(s.get("sig"))
-            decode_dss_signature(sig)  # DER SEQUENCE {r, s}; ValueError otherwise
-        except (ValueError, TypeError) as exc:
-            malformed.append(f"signatures[{i}]: {exc}")
+            sig = b64decode_canonical(s.get("sig"), f"signatures[{i}].sig")
+            check_signature_encoding(sig, f"signatures[{i}].sig")
+        except ValueError as exc:
+            malformed.append(str(exc))
             continue
         well_formed.append(sig)
         hinted = by_id.get(s.get("keyid", ""))
@@ -478,7 +555,7 @@ def verify_envelope(envelope: str | bytes | Mapping[str, Any], public_keys: KeyS
                 )
     if len(malformed) == len(env["signatures"]):
         raise MalformedSignatureError(
-            "no signature is a base64 DER ECDSA signature: " + "; ".join(malformed)
+            "no signature is a canonical base64 DER low-S ECDSA signature: " + "; ".join(malformed)
         )
     # No trusted key verifies. Say so by name when a revoked one does: the signature is
     # genuine, but its key must not be trusted any more (certify.statement.keys, key status).

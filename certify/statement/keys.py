@@ -16,7 +16,10 @@ Key status (the ``status`` member of the service's JWKs; :data:`KEY_STATUSES`):
   wins over any other listing of the same key.
 
 The rule is applied in one place, :class:`TrustedKeys`, which the CLI, the SDK (``GET /keys``)
-and ``POST /verify`` all hand to :func:`certify.statement.attest.verify_envelope`.
+and ``POST /verify`` all hand to :func:`certify.statement.attest.verify_envelope`. A revocation
+list (:mod:`certify.statement.revocation`: key ids, or the revoked entries of a JWKS) revokes
+keys whatever their source, e.g. a PEM key given alone. Only JWKs for signatures verify
+(``use`` ``sig``, ``key_ops`` with ``verify``; :func:`check_jwk_use`).
 """
 
 from __future__ import annotations
@@ -37,7 +40,12 @@ from cryptography.exceptions import UnsupportedAlgorithm
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 
-from certify.base.errors import KeyFileExistsError, KeyLoadError, UnsupportedKeyError
+from certify.base.errors import (
+    KeyFileExistsError,
+    KeyLoadError,
+    KeyUseError,
+    UnsupportedKeyError,
+)
 from certify.base.userfiles import MAX_JWKS_BYTES, MAX_KEY_BYTES, UserFileError, read_bounded_file
 
 logger = logging.getLogger(__name__)
@@ -307,6 +315,25 @@ def jwk_to_public_key(jwk: Mapping[str, Any]) -> PublicKey:
         raise KeyLoadError(f"{where}: the point (x, y) is not on the P-256 curve.") from None
 
 
+def check_jwk_use(jwk: Mapping[str, Any]) -> None:
+    """Raise KeyUseError unless the JWK may verify signatures (RFC 7517 §4.2–4.3): ``use``
+    absent or ``"sig"``, and ``key_ops`` absent or a list containing ``"verify"``. An
+    encryption key (``"use": "enc"``) never verifies a certificate, whatever its material."""
+    where = f"JWK {jwk.get('kid', '?')}"
+    use = jwk.get("use", "sig")
+    if use != "sig":
+        raise KeyUseError(
+            f"{where}.use: {use!r}; only keys with use 'sig' verify signatures (an encryption "
+            "key is not a signing key): give the signer's JWKS (GET /keys) or its PEM"
+        )
+    ops = jwk.get("key_ops")
+    if ops is not None and (not isinstance(ops, list) or "verify" not in ops):
+        raise KeyUseError(
+            f"{where}.key_ops: {ops!r} does not include 'verify'; only keys whose key_ops allow "
+            "'verify' verify signatures"
+        )
+
+
 def jwk_status(jwk: Mapping[str, Any]) -> str:
     """The JWK's ``status`` (absent: ``current``); anything but :data:`KEY_STATUSES` is refused
     rather than guessed, so an unknown word never makes a key trusted."""
@@ -337,9 +364,15 @@ class TrustedKeys:
 
     accepted: tuple[PublicKey, ...]
     revoked: tuple[PublicKey, ...] = ()
+    #: Key ids revoked by a revocation list, without their key material (a given key with one
+    #: of these ids moves from ``accepted`` to ``revoked``).
+    revoked_keyids: frozenset[str] = frozenset()
 
     def __post_init__(self) -> None:
-        revoked = _dedupe(self.revoked)
+        listed = frozenset(self.revoked_keyids)
+        moved = (k for k in self.accepted if keyid(k) in listed)
+        revoked = _dedupe((*self.revoked, *moved))
+        object.__setattr__(self, "revoked_keyids", listed)
         object.__setattr__(self, "revoked", revoked)
         object.__setattr__(
             self, "accepted", _dedupe(self.accepted, exclude=(keyid(k) for k in revoked))
@@ -347,7 +380,14 @@ class TrustedKeys:
 
     @property
     def revoked_ids(self) -> frozenset[str]:
-        return frozenset(keyid(k) for k in self.revoked)
+        return frozenset(keyid(k) for k in self.revoked) | self.revoked_keyids
+
+    def revoking(self, keyids: Iterable[str]) -> TrustedKeys:
+        """These keys with the key ids ``keyids`` revoked too (a revocation list)."""
+        extra = frozenset(keyids)
+        if extra <= self.revoked_keyids:
+            return self
+        return TrustedKeys(self.accepted, self.revoked, self.revoked_keyids | extra)
 
 
 def jwks_trusted_keys(jwks: Mapping[str, Any]) -> TrustedKeys:
@@ -364,6 +404,8 @@ def jwk_list_trusted_keys(jwks: Iterable[Mapping[str, Any]]) -> TrustedKeys:
     revoked: list[PublicKey] = []
     for j in jwks:
         status = jwk_status(j)
+        if status != "revoked":  # a revoked key is refused whatever its use
+            check_jwk_use(j)
         (revoked if status == "revoked" else accepted).append(jwk_to_public_key(j))
     return TrustedKeys(tuple(accepted), tuple(revoked))
 

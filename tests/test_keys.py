@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import hashlib
+import json
 import logging
 import os
 import stat
@@ -335,3 +336,76 @@ def test_a_data_directory_the_dev_key_creates_is_private(tmp_path: Path) -> None
     assert _mode(tmp_path / "certify-data" / "keys") == 0o700
     assert _mode(existing) == 0o755
     assert _mode(existing / "a") == _mode(existing / "a" / "b") == 0o700
+
+
+# --- key use and revocation lists (issue 23 item 5) -----------------------------------------
+
+
+def _signed_envelope(key: ec.EllipticCurvePrivateKey) -> dict[str, Any]:
+    from certify.statement import attest
+
+    statement = attest.build_statement(
+        data={"x": [[0.0]], "y": [[1.0]]}, spec={"version": 1}, predicate={"p": 1}
+    )
+    return attest.sign_statement(statement, key)
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"use": "enc"}, "use"),
+        ({"use": "SIG"}, "use"),
+        ({"key_ops": ["encrypt"]}, "key_ops"),
+        ({"key_ops": "verify"}, "key_ops"),  # a string, not the list RFC 7517 §4.3 asks for
+    ],
+)
+def test_a_jwk_that_is_not_for_signatures_never_verifies(change, field) -> None:
+    from certify.base.errors import KeyUseError
+    from certify.statement import attest
+
+    key = keys.generate_private_key()
+    env = _signed_envelope(key)
+    jwk = {**keys.public_jwk(key), **change}
+    for source in ({"keys": [jwk]}, [jwk]):
+        with pytest.raises(KeyUseError, match=rf"JWK {keys.keyid(key)}\.{field}: "):
+            attest.verify_envelope(env, source)
+    # the same key material as a sig key (or with key_ops allowing verify) verifies
+    for ok in ({}, {"use": "sig"}, {"key_ops": ["verify"]}, {"key_ops": ["sign", "verify"]}):
+        jwk = {**keys.public_jwk(key), **ok}
+        assert attest.verify_envelope(env, {"keys": [jwk]}).keyid == keys.keyid(key)
+    # a revoked entry is refused whatever its use (it never verifies anyway)
+    revoked = {**keys.public_jwk(key), "use": "enc", "status": "revoked"}
+    assert keys.jwks_trusted_keys({"keys": [revoked]}).revoked_ids == {keys.keyid(key)}
+
+
+def test_revocation_lists_refuse_a_key_whatever_its_source(tmp_path: Path) -> None:
+    from certify.base.errors import RevokedKeyError
+    from certify.statement import attest
+    from certify.statement.revocation import load_revocation_file
+
+    key, other = keys.generate_private_key(), keys.generate_private_key()
+    env = _signed_envelope(key)
+    kid = keys.keyid(key)
+    jwks = {"keys": [{**keys.public_jwk(other)}, {**keys.public_jwk(key), "status": "revoked"}]}
+    (tmp_path / "keys.json").write_text(json.dumps(jwks))
+    (tmp_path / "ids.txt").write_text(f"# leaked\n\n{kid.upper()}  # upper case is the same id\n")
+    _, pub = keys.write_keypair(tmp_path / "k.pem", key)
+    for name in ("keys.json", "ids.txt", "k.pub.pem"):
+        assert load_revocation_file(tmp_path / name) == {kid}, name
+    # a PEM key (or a bare public key) alone verifies; with the list it is refused by name
+    assert attest.verify_envelope(env, keys.load_public_key(pub)).keyid == kid
+    for source in (
+        key.public_key(),
+        [key],
+        keys.KeyRing(key),
+        keys.TrustedKeys((key.public_key(),)),
+    ):
+        with pytest.raises(RevokedKeyError, match=f"key {kid}, which is revoked"):
+            attest.verify_envelope(env, source, revoked=[kid])
+    assert attest.verify_envelope(env, key.public_key(), revoked=[keys.keyid(other)]).keyid == kid
+    for bad, where in ((["xyz"], r"revoked\[0\]"), ([kid, 7], r"revoked\[1\]")):
+        with pytest.raises(KeyLoadError, match=where):
+            attest.verify_envelope(env, key.public_key(), revoked=bad)
+    (tmp_path / "bad.txt").write_text(f"{kid}\nnot-a-key-id\n")
+    with pytest.raises(KeyLoadError, match=r"--revoked .*bad.txt\[1\]: 'not-a-key-id'"):
+        load_revocation_file(tmp_path / "bad.txt")

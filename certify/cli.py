@@ -114,7 +114,18 @@ def _verify_parser(sub: Any) -> None:
     s.add_argument("cert")
     s.add_argument("--key", help="public key PEM or JWKS .json (default: configured key)")
     _revoked_option(s)
-    s.add_argument("--min-probability", type=float, dest="min_probability")
+    s.add_argument(
+        "--min-probability",
+        type=float,
+        dest="min_probability",
+        help="exit 1 unless the certified lower bound is >= this",
+    )
+    s.add_argument(
+        "--min-confidence",
+        type=float,
+        dest="min_confidence",
+        help="exit 1 unless the interval's confidence is >= this (default with a gate: 0.5)",
+    )
     _common(s)
     s.set_defaults(func=cmd_verify)
 

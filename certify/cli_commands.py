@@ -66,14 +66,30 @@ def with_stop(spec: Mapping[str, Any], min_probability: float | None) -> dict[st
     return {**spec, "montecarlo": {**mc, "stop": {"min_probability": min_probability}}}
 
 
-def gate_failure(statement: Mapping[str, Any], min_probability: float | None) -> str | None:
+def gate_failure(
+    statement: Mapping[str, Any],
+    min_probability: float | None,
+    min_confidence: float | None = None,
+) -> str | None:
     """Why a certificate does not meet the gate, or None when it does.
 
-    With a sequential decision in the certificate, only ``pass`` meets it (``fail`` and
-    ``undecided`` do not); ``min_probability`` (if given) must also be ≤ the lower end.
+    The interval's confidence must be ≥ ``min_confidence`` (default the spec's floor,
+    :data:`certify.statement.spec_ranges.CONFIDENCE_FLOOR`): a lower bound that holds with
+    probability below it proves nothing, however high. With a sequential decision in the
+    certificate, only ``pass`` meets it (``fail`` and ``undecided`` do not);
+    ``min_probability`` (if given) must also be ≤ the lower end.
     """
+    from certify.statement.spec_ranges import CONFIDENCE_FLOOR
+
     pb = statement["predicate"]["probabilistic_bound"]
     lo = float(pb["interval"][0])
+    floor = CONFIDENCE_FLOOR if min_confidence is None else min_confidence
+    confidence = float(pb["confidence"])
+    if not confidence >= floor:
+        return (
+            f"the certified interval's confidence {confidence:.6g} is below --min-confidence "
+            f"{floor:g}: its lower bound {lo:.6f} holds with probability < {floor:g}"
+        )
     decision = pb.get("decision")
     if decision is not None and decision != "pass":
         return (
@@ -229,7 +245,8 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
     statement = verified.statement
     lo = float(statement["predicate"]["probabilistic_bound"]["interval"][0])
     gate = args.min_probability
-    message = None if gate is None else gate_failure(statement, gate)
+    gated = gate is not None or args.min_confidence is not None
+    message = gate_failure(statement, gate, args.min_confidence) if gated else None
     ok = message is None
     if message is not None:
         console.error(message)
@@ -240,7 +257,9 @@ def cmd_verify(args: argparse.Namespace, console: Console) -> int:
             "keyid": verified.keyid,
             "meets_min_probability": ok,
             "min_probability": args.min_probability,
+            "min_confidence": args.min_confidence,
             "lower_bound": lo,
+            "confidence": statement["predicate"]["probabilistic_bound"].get("confidence"),
             "exit_code": code,
             # the numerical stack that computed it (issue 20; absent from older certificates)
             "software": statement["predicate"].get("software"),

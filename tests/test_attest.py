@@ -293,7 +293,7 @@ def test_high_s_signatures_are_refused_and_the_signer_emits_low_s(
     assert (minus_g.x, minus_g.y) == (g.x, (-g.y) % (2**256 - 2**224 + 2**192 + 2**96 - 1))
     for _ in range(40):  # a raw ECDSA signer gives high S half of the time; ours never
         env = attest.sign_statement(statement, key)
-        r, s = decode_dss_signature(_decode(env["signatures"][0]["sig"]))
+        _r, s = decode_dss_signature(_decode(env["signatures"][0]["sig"]))
         assert 0 < s <= n // 2
         flipped = {
             **env,

@@ -113,6 +113,32 @@ def test_verify_ok_and_threshold(certified, keypair):
     assert json.loads(r.stdout)["exit_code"] == 1 and "below" in r.stderr
 
 
+def test_verify_gate_includes_the_confidence(certified, keypair, workdir):
+    # issue 23: a validly signed certificate whose interval holds with probability 5e-324
+    # passed --min-probability; the gate now needs confidence >= --min-confidence (0.5)
+    from certify.statement import attest
+    from certify.statement.keys import load_private_key
+
+    env = json.loads((certified / "certificate.dsse.json").read_text())
+    st = json.loads(base64.b64decode(env["payload"]))
+    lo = st["predicate"]["probabilistic_bound"]["interval"][0]
+    st["predicate"]["probabilistic_bound"]["confidence"] = 5e-324
+    weak = workdir / "weak.json"
+    weak.write_text(json.dumps(attest.sign_statement(st, load_private_key(keypair[0]))))
+    key = ("--key", str(keypair[1]))
+    r = run("verify", str(weak), *key, "--min-probability", str(lo), "--json")
+    assert r.returncode == 1, r.stderr
+    assert "confidence 4.94066e-324 is below --min-confidence 0.5" in r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["valid"] is True and doc["meets_min_probability"] is False
+    assert run("verify", str(weak), *key).returncode == 0  # no gate: the signature is good
+    good = str(certified / "certificate.dsse.json")
+    conf = json.loads(base64.b64decode(env["payload"]))["predicate"]["probabilistic_bound"]
+    assert run("verify", good, *key, "--min-confidence", str(conf["confidence"])).returncode == 0
+    r = run("verify", good, *key, "--min-confidence", str(min(1.0, conf["confidence"] + 1e-12)))
+    assert r.returncode == 1 and "--min-confidence" in r.stderr
+
+
 def test_verify_bad_signature_exit_3(certified, keypair, workdir):
     env = json.loads((certified / "certificate.dsse.json").read_text())
     st = json.loads(base64.b64decode(env["payload"]))

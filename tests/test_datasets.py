@@ -112,6 +112,10 @@ _RUN = {
         ({"trajectories": [_RUN, _RUN]}, ("trajectories", 2 * len(_RUN["t"]), 1, 1, "json")),
         ({"csv": "run,t,x1,u1\n" + "".join(f"a,{0.01 * k},{k},0\n" for k in range(9))},
          ("trajectories", 9, 1, 1, "csv")),
+        # a UTF-8 byte-order mark (spreadsheets' "CSV UTF-8") is not part of the first header
+        ({"csv": "\ufeffx1,x2,y1,y2\n1,2,3,4\n5,6,7,8\n-1,0,1,2\n"}, ("x_y", 3, 2, 0, "csv")),
+        ({"csv": "\ufeffrun,t,x1,u1\n" + "".join(f"a,{0.01 * k},{k},0\n" for k in range(9))},
+         ("trajectories", 9, 1, 1, "csv")),
     ],
 )  # fmt: skip
 def test_every_data_form_is_recognised(client, data: dict, shape: tuple) -> None:

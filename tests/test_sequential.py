@@ -158,7 +158,9 @@ def test_spec_rejects_stop_with_probability_mode_and_bad_values():
     assert parse_spec(gate_spec()).montecarlo.stop_min_probability is None
     with pytest.raises(SpecError, match=r"montecarlo\.stop: cannot be combined with bound\.prob"):
         parse_spec({**spec, "bound": {"probability": 0.9}})
-    with pytest.raises(SpecError, match=r"montecarlo\.confidence: must exceed"):
+    # the confidence sequence needs > 1 − 2/e ≈ 0.264; every spec's floor of 0.5 (issue 23)
+    # refuses 0.2 first
+    with pytest.raises(SpecError, match=r"montecarlo\.confidence: 0\.2 is outside .*\[0\.5, 1\)"):
         parse_spec(gate_spec(stop={"min_probability": 0.9}, confidence=0.2))
     for bad in ({"min_probability": 1.0}, {"min_probability": "x"}, {}, {"p": 0.9}):
         with pytest.raises(SpecError, match=r"montecarlo\.stop"):

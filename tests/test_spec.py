@@ -92,6 +92,11 @@ def test_bound_is_a_tagged_union(bound, expected):
         ("noise_std", 0.0, "noise_std"),
         ("noise_std", DELETE, "noise_std"),
         ("version", 2, "version"),
+        ("version", True, "version"),  # issue 23: True == 1 in Python, not in the contract
+        ("version", 1.0, "version"),
+        ("version", "1", "version"),
+        ("montecarlo.confidence", 5e-324, "montecarlo.confidence"),  # issue 23: the 0.5 floor
+        ("montecarlo.confidence", 0.4999999, "montecarlo.confidence"),
         ("montecarlo.confidence", 1.0, "montecarlo.confidence"),
         ("montecarlo.confidence", 0.0, "montecarlo.confidence"),
         ("montecarlo.realizations", 0, "montecarlo.realizations"),
@@ -151,6 +156,18 @@ def test_bound_is_a_tagged_union(bound, expected):
 def test_rule_names_field(path, value, field):
     fields = fields_of(with_(path, value))
     assert field in fields, fields
+
+
+def test_version_and_confidence_messages_name_the_field_and_the_range():
+    with pytest.raises(SpecError, match=r"version: must be the integer 1, not bool True") as e:
+        parse_spec(with_("version", True))
+    assert [p.field for p in e.value.problems] == ["version"]
+    with pytest.raises(SpecError, match=r"version: must be the integer 1, not float 1\.0"):
+        parse_spec(with_("version", 1.0))
+    floor = r"montecarlo\.confidence: 4\.94066e-324 is outside .*\[0\.5, 1\)"
+    with pytest.raises(SpecError, match=floor):
+        parse_spec(with_("montecarlo.confidence", 5e-324))
+    assert parse_spec(with_("montecarlo.confidence", 0.5)).montecarlo.confidence == 0.5
 
 
 def test_reversed_interval_is_never_swapped():
@@ -233,6 +250,28 @@ def test_csv_data_equals_arrays(tmp_path):
     (tmp_path / "spec.json").write_text(json.dumps(spec))
     c = parse_spec(load_spec_file(tmp_path / "spec.json"))
     np.testing.assert_array_equal(a.data.y, c.data.y)
+
+
+def test_csv_with_a_utf8_byte_order_mark_reads_as_without(tmp_path):
+    # issue 23: the BOM was read as part of "x1" and the header refused as if misnamed
+    import codecs
+
+    from certify.sdk.core import load_data
+
+    text = "x1,x2,y1,y2\n0,0,0,0\n1,1,1,1\n-1,2,2,1\n"
+    plain = parse_spec(with_("data", {"csv": text}))
+    (tmp_path / "d.csv").write_bytes(codecs.BOM_UTF8 + text.encode())
+    (tmp_path / "spec.json").write_text(json.dumps(with_("data", {"file": "d.csv"})))
+    loaded = load_spec_file(tmp_path / "spec.json")
+    assert loaded["data"] == {"csv": text}  # the file's BOM is dropped as it is read
+    inline = parse_spec(with_("data", {"csv": "\ufeff" + text}))  # a BOM inside JSON text
+    via_sdk = parse_spec(with_("data", load_data(tmp_path / "d.csv")))
+    for other in (parse_spec(loaded), inline, via_sdk):
+        np.testing.assert_array_equal(plain.data.x, other.data.x)
+        np.testing.assert_array_equal(plain.data.y, other.data.y)
+    # a spec file saved with a BOM reads too
+    (tmp_path / "bom.json").write_bytes(codecs.BOM_UTF8 + json.dumps(base()).encode())
+    assert parse_spec(load_spec_file(tmp_path / "bom.json")).N == plain.N
 
 
 @pytest.mark.parametrize(

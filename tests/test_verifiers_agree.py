@@ -26,8 +26,8 @@ from specs import paper_spec
 
 from certify import cli
 from certify.base.errors import CertifyError
-from certify.sdk.client import Client
 from certify.sdk import core as sdk_core
+from certify.sdk.client import Client
 from certify.statement import attest
 from certify.statement.keys import generate_private_key, keyid, public_jwk, write_keypair
 from service.process import ServiceProcess

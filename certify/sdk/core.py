@@ -312,7 +312,7 @@ def load_data(data: DataLike) -> dict[str, Any]:
     if not isinstance(data, str | Path):
         return dict(data)
     path = Path(data)
-    text = path.read_text(encoding="utf-8")
+    text = path.read_text(encoding="utf-8-sig")  # a byte-order mark (spreadsheets) dropped
     if path.suffix.lower() == ".csv":
         return {"csv": text}
     obj = jsonio.loads(text)  # the one strict parser, as the service reads it

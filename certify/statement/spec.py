@@ -127,9 +127,10 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
 
 
 def _decode_text(raw: bytes, field: str, name: str) -> str:
-    """UTF-8 text of a file; the error cites the byte offset, never the bytes."""
+    """UTF-8 text of a file (a leading byte-order mark, as spreadsheets write it, dropped);
+    the error cites the byte offset, never the bytes."""
     try:
-        return raw.decode("utf-8")
+        return raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
         raise SpecError(
             FieldProblem(

@@ -37,6 +37,7 @@ from certify.base.errors import FieldProblem
 from certify.control.funnel import FIXED_STEP, FunnelParameters, integration_steps, loop_gain
 
 __all__ = [
+    "CONFIDENCE_FLOOR",
     "MAGNITUDE_MAX",
     "MAGNITUDE_MIN",
     "MAX_INTEGRATION_STEPS",
@@ -149,6 +150,12 @@ def _scale(field: str, fix: str = _UNITS, hi: float = MAGNITUDE_MAX) -> NumberRa
     return NumberRange(field, MAGNITUDE_MIN, hi, _SCALE, fix)
 
 
+#: The least ``montecarlo.confidence`` a spec may ask for, and the default of the CI gate's
+#: ``certify verify --min-confidence`` (issue 23): a "certified" interval that holds with
+#: probability below one half means nothing.
+CONFIDENCE_FLOOR = 0.5
+
+
 def _fraction(field: str, why: str) -> NumberRange:
     return NumberRange(field, 0.0, 1.0, why, "give a number strictly between 0 and 1", True, True)
 
@@ -209,7 +216,15 @@ RANGES: tuple[NumberRange, ...] = (
     _scale("bound.band[*]", "give the band in the units of the data (> 0)"),
     _fraction("bound.probability", "a probability; with 1 no finite sample certifies it"),
     _count("montecarlo.realizations", 1, "max_realizations", "see the realizations rule"),
-    _fraction("montecarlo.confidence", "1 − δ of the interval; δ must be > 0"),
+    NumberRange(
+        "montecarlo.confidence",
+        CONFIDENCE_FLOOR,
+        1.0,
+        "1 − δ of the interval; below 0.5 the interval misses more often than it holds, so "
+        "the certificate would state nothing",
+        "give a confidence ≥ 0.5 and < 1, e.g. 0.99 or 0.9999999999",
+        hi_open=True,
+    ),
     _count("montecarlo.grid[*]", 2, "max_grid_points", "both ends of each axis (linspace)"),
     NumberRange("montecarlo.seed", 0, SAFE_INTEGER, _SEED, "use a smaller seed"),
     _fraction("montecarlo.stop.min_probability", "the gate's probability"),

@@ -329,6 +329,11 @@ class Spec(_Model):
     @field_validator("version", mode="before")
     @classmethod
     def _version(cls, v: Any) -> Any:
+        # strict: an integer, and bool is not one (True == 1 and 1.0 == 1 in Python)
+        if type(v) is not int:
+            raise ValueError(
+                f'must be the integer 1, not {type(v).__name__} {v!r}; set `"version": 1`'
+            )
         if v != 1:
             raise ValueError('only version 1 exists; set `"version": 1`')
         return v

@@ -43,12 +43,22 @@ _CSV_FORMS = (
 )
 
 
+#: A UTF-8 byte-order mark as text: spreadsheet programs write it at the start of "CSV UTF-8"
+#: files; it is not part of the first column's name, so every CSV reader here drops it.
+BOM = "\ufeff"
+
+
+def _csv_text(text: str) -> str:
+    """``text`` without a leading byte-order mark and surrounding blank space."""
+    return text.removeprefix(BOM).strip()
+
+
 def _csv_rows(text: str) -> list[list[str]]:
     """The rows of CSV text; a malformed line is named by its number, never quoted.
 
     Errors of the CSV forms cite line and column numbers, never the values: the text may come
     from a file the user did not mean to share (see :mod:`certify.base.userfiles`)."""
-    reader = csv.reader(io.StringIO(text.strip()))
+    reader = csv.reader(io.StringIO(_csv_text(text)))
     try:
         rows = list(reader)
     except csv.Error as e:
@@ -105,7 +115,7 @@ def _csv_header(rows: list[list[str]]) -> list[str]:
 
 def is_trajectory_csv(text: str) -> bool:
     """A CSV whose header names a ``run`` or ``t`` column is the trajectory form."""
-    first = next(csv.reader(io.StringIO(text.strip())), [])
+    first = next(csv.reader(io.StringIO(_csv_text(text))), [])
     return any(h.strip().lower() in _CSV_NAMED for h in first)
 
 

@@ -18,6 +18,8 @@ Prints, per stage, every latency and the worst one (goal: ≤ 2 s everywhere).
     .venv/bin/python benchmarks/cancel_latency.py                  # both paths, N = 5000 fit
     .venv/bin/python benchmarks/cancel_latency.py --quick          # library, fit and simulate
     .venv/bin/python benchmarks/cancel_latency.py --mode service --stages fit simulate
+    .venv/bin/python benchmarks/cancel_latency.py --timeouts-only --cli --repeats 3 \\
+        --fit-n 1500 --stages fit sigma_bar montecarlo        # how late a time limit is
 """
 
 from __future__ import annotations
@@ -144,13 +146,51 @@ def run_library(stages: list[str], offsets: list[float], fit_n: int) -> dict[str
     return worst
 
 
-def run_timeouts(stages: list[str], fit_n: int) -> None:
+def cli_timeout(spec: dict[str, Any], limit: float) -> tuple[int, float]:
+    """(exit code, wall seconds) of ``certify run SPEC --timeout limit`` as a process: the
+    limit's clock starts after the pipeline's import (as a service worker's), so the wall also
+    holds the interpreter's start, that import and the exit."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "spec.json")
+        with open(path, "w", encoding="utf-8") as fh:
+            json.dump(spec, fh)
+        env = {**os.environ, "CERTIFY_DATA_DIR": tmp}
+        argv = [sys.executable, "-m", "certify.cli", "run", path, "--out", tmp, "--timeout"]
+        t0 = time.perf_counter()
+        r = subprocess.run([*argv, str(limit)], capture_output=True, env=env, check=False)
+        return r.returncode, time.perf_counter() - t0
+
+
+LIMITS = {"fit": 4.0, "sigma_bar": 2.0, "montecarlo": 3.0, "box_bound": 8.0, "simulate": 6.0}
+
+
+def run_timeouts(stages: list[str], fit_n: int, repeats: int = 1, cli: bool = False) -> None:
     print("library: Checkpoint.within(limit): seconds past the limit when TimedOutError came")
-    limits = {"fit": 4.0, "sigma_bar": 2.0, "montecarlo": 3.0, "box_bound": 8.0, "simulate": 6.0}
     for stage in stages:
-        where, late = library_timeout(stage_spec(stage, fit_n), limits[stage])
-        limit = limits[stage]
-        print(f"  {stage:10s} limit {limit:4.1f} s: timed out in {where}, {late:.2f} s late")
+        limit = LIMITS[stage]
+        for _ in range(repeats):
+            where, late = library_timeout(stage_spec(stage, fit_n), limit)
+            print(
+                f"  {stage:10s} limit {limit:4.1f} s: timed out in {where}, {late:.2f} s late "
+                f"({100 * late / limit:.0f} %)",
+                flush=True,
+            )
+    if cli:
+        print("cli: certify run --timeout (a process): wall seconds, and over the limit")
+        for stage in stages:
+            limit = LIMITS[stage]
+            for _ in range(repeats):
+                code, wall = cli_timeout(stage_spec(stage, fit_n), limit)
+                print(
+                    f"  {stage:10s} --timeout {limit:4.1f}: exit {code}, wall {wall:.2f} s "
+                    f"({100 * (wall - limit) / limit:.0f} % over)",
+                    flush=True,
+                )
 
 
 def run_service(stages: list[str], offsets: list[float], fit_n: int) -> dict[str, float]:
@@ -173,11 +213,21 @@ def main() -> None:
     ap.add_argument("--offsets", nargs="+", type=float, default=[0.3, 1.1, 2.7])
     ap.add_argument("--fit-n", type=int, default=5000)
     ap.add_argument("--no-timeouts", action="store_true", help="skip the time-limit runs")
+    ap.add_argument(
+        "--timeouts-only",
+        action="store_true",
+        help="only the time-limit runs (library, and with --cli the certify run process)",
+    )
+    ap.add_argument("--cli", action="store_true", help="time limits of `certify run` too")
+    ap.add_argument("--repeats", type=int, default=1, help="runs per time limit")
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
     offsets, fit_n = ([0.5], 1000) if a.quick else (a.offsets, a.fit_n)
     if a.quick:
         a.mode, a.stages, a.no_timeouts = "library", ["fit", "simulate"], True
+    if a.timeouts_only:
+        run_timeouts(a.stages, fit_n, a.repeats, a.cli)
+        return
     runs: list[tuple[str, Callable[[], dict[str, float]]]] = []
     if a.mode in ("library", "both"):
         runs.append(("library", lambda: run_library(a.stages, offsets, fit_n)))
@@ -188,7 +238,7 @@ def main() -> None:
         for stage, v in fn().items():
             worst[stage] = max(worst.get(stage, 0.0), v)
     if a.mode in ("library", "both") and not a.no_timeouts:
-        run_timeouts(a.stages, fit_n)
+        run_timeouts(a.stages, fit_n, a.repeats, a.cli)
     figures = ", ".join(f"{k} {v:.2f} s" for k, v in worst.items())
     print(f"worst case per stage (goal <= 2 s): {figures}")
 

@@ -181,16 +181,30 @@ def run_timeouts(stages: list[str], fit_n: int, repeats: int = 1, cli: bool = Fa
                 flush=True,
             )
     if cli:
-        print("cli: certify run --timeout (a process): wall seconds, and over the limit")
+        print("cli: certify run --timeout (a process): wall seconds = limit + the rest (the")
+        print("     interpreter's start, the library's import before the clock, the exit)")
         for stage in stages:
             limit = LIMITS[stage]
             for _ in range(repeats):
+                start = import_seconds()
                 code, wall = cli_timeout(stage_spec(stage, fit_n), limit)
                 print(
-                    f"  {stage:10s} --timeout {limit:4.1f}: exit {code}, wall {wall:.2f} s "
-                    f"({100 * (wall - limit) / limit:.0f} % over)",
+                    f"  {stage:10s} --timeout {limit:4.1f}: exit {code}, wall {wall:.2f} s = "
+                    f"limit + {wall - limit:.2f} s (start and import alone just before: "
+                    f"{start:.2f} s)",
                     flush=True,
                 )
+
+
+def import_seconds() -> float:
+    """Wall seconds of a process that only starts and imports the CLI and the pipeline."""
+    import subprocess
+    import sys
+
+    t0 = time.perf_counter()
+    code = "import certify.cli, certify.pipeline"
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+    return time.perf_counter() - t0
 
 
 def run_service(stages: list[str], offsets: list[float], fit_n: int) -> dict[str, float]:

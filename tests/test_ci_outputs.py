@@ -133,13 +133,18 @@ def test_checks_are_the_gate_and_say_what_they_skipped() -> None:
     status = {c.name: c.status for c in passed.checks}
     assert status == {
         "probability": "passed",
-        "confidence": "skipped",
+        "confidence": "passed",  # a gate needs the spec's floor 0.5 (issue 23 §6)
         "calibration": "skipped",
         "validation": "passed",
         "fields": "passed",
         "signature": "passed",
     }
     assert passed.by_name("calibration").message == CALIBRATION_MISSING
+    assert certificate_checks(st, ok).by_name("confidence").status == "skipped"  # no gate
+    weak = copy.deepcopy(st)
+    weak["predicate"]["probabilistic_bound"]["confidence"] = 0.4
+    gated = certificate_checks(weak, ok, min_probability=LOWER)
+    assert gated.by_name("confidence").status == "failed" and not gated.passed
     # the probability check fails exactly when the gate does, with the gate's message
     for p in (LOWER - 1e-9, LOWER, LOWER + 1e-9, 0.99):
         check = certificate_checks(st, ok, min_probability=p).by_name("probability")
@@ -174,7 +179,7 @@ def test_verify_junit_pass_then_fail_as_the_gate(signed, tmp_path, monkeypatch, 
     suite = junit(tmp_path / "ok.xml")
     by = cases(suite)
     assert list(by) == list(CHECK_NAMES)
-    assert suite.get("failures") == "0" and suite.get("skipped") == "2"
+    assert suite.get("failures") == "0" and suite.get("skipped") == "1"  # calibration
     assert by["calibration"].find("skipped").get("message") == CALIBRATION_MISSING  # type: ignore[union-attr]
     digest = hashlib.sha256(signed["cert"].read_bytes()).hexdigest()
     props = {p.get("name"): p.get("value") for p in suite.iter("property")}

@@ -7,7 +7,9 @@ The checks, in this order (:data:`CHECK_NAMES`):
 - ``probability``: the certified lower bound is ≥ ``--min-probability`` and a sequential
   decision in the certificate is ``pass`` (:func:`gate_failure`, the gate ``certify run``,
   ``submit`` and ``verify`` exit 1 on); skipped when neither a threshold nor a decision exists;
-- ``confidence``: the interval's confidence is ≥ ``--min-confidence`` (skipped without one);
+- ``confidence``: the interval's confidence is ≥ ``--min-confidence`` (with a
+  ``--min-probability`` and no ``--min-confidence``: ≥ 0.5, the spec's floor; skipped without
+  either);
 - ``calibration``: the certificate's held-out calibration section; skipped, saying so, while
   the certificate has none;
 - ``validation``: the closed-loop simulation reached X_b from every start without leaving the
@@ -233,7 +235,13 @@ def certificate_checks(
 ) -> Checks:
     """Every check of :data:`CHECK_NAMES` on ``statement`` (None: its signature did not verify,
     so nothing it says is checked and the other checks are skipped). ``check_decision``: see
-    :func:`probability_check`."""
+    :func:`probability_check`. With a ``min_probability`` and no ``min_confidence`` the
+    confidence must still reach the spec's floor (CONFIDENCE_FLOOR, 0.5): a lower bound that
+    holds with a probability below it proves nothing, however high (issue 23 §6)."""
+    from certify.statement.spec_ranges import CONFIDENCE_FLOOR
+
+    if min_confidence is None and min_probability is not None:
+        min_confidence = CONFIDENCE_FLOOR
     if statement is None or not signature.verified:
         skipped = tuple(
             Check(name, "skipped", "not checked: the signature did not verify")

@@ -23,6 +23,7 @@ __all__ = [
     "RequestTimeoutError",
     "ServiceError",
     "StoreUnavailableError",
+    "TenantQuotaError",
     "UnsupportedMediaTypeError",
     "WorkerLostError",
 ]
@@ -89,12 +90,46 @@ class NotFoundError(ServiceError):
 
 
 class QueueFullError(ServiceError):
-    """Too many unfinished jobs; try again after ``retry_after`` seconds."""
+    """Too many unfinished jobs (of every client together); try again after ``retry_after``
+    seconds. ``quota`` and ``setting`` name the limit that was hit."""
+
+    quota = "queue"
+    setting = "CERTIFY_QUEUE_SIZE"
 
     def __init__(self, pending: int, limit: int, retry_after: int) -> None:
         self.pending, self.limit, self.retry_after = pending, limit, retry_after
         super().__init__(
-            f"{pending} jobs are queued or running (limit {limit}); retry after {retry_after} s"
+            f"the service's queue is full: {pending} jobs are queued or running (limit {limit}, "
+            f"{self.setting}); retry after {retry_after} s"
+        )
+
+    def retry_in(self, seconds: int) -> QueueFullError:
+        """The same error with another ``retry_after``."""
+        return QueueFullError(self.pending, self.limit, seconds)
+
+
+class TenantQuotaError(QueueFullError):
+    """This client already has ``limit`` jobs queued (its own quota; other clients are not
+    affected). ``pending`` is its queued jobs, ``running`` its running ones, ``tenants`` the
+    clients with unfinished jobs (for the Retry-After)."""
+
+    quota = "tenant_queued"
+    setting = "CERTIFY_TENANT_MAX_QUEUED"
+
+    def __init__(
+        self, queued: int, limit: int, retry_after: int, *, running: int = 0, tenants: int = 1
+    ) -> None:
+        self.pending, self.limit, self.retry_after = queued, limit, retry_after
+        self.running, self.tenants = running, tenants
+        ServiceError.__init__(
+            self,
+            f"this client has {queued} jobs queued, its quota ({self.setting} = {limit}); retry "
+            f"after {retry_after} s, when one of them has started, or cancel one",
+        )
+
+    def retry_in(self, seconds: int) -> TenantQuotaError:
+        return TenantQuotaError(
+            self.pending, self.limit, seconds, running=self.running, tenants=self.tenants
         )
 
 

@@ -59,7 +59,9 @@ from service.errors import (
     RequestTimeoutError,
     ServiceError,
     StoreUnavailableError,
+    TenantQuotaError,
     UnsupportedMediaTypeError,
+    WorkerLostError,
 )
 from service.health import UnhealthyError
 
@@ -82,7 +84,9 @@ __all__ = [
     "RequestTimeoutError",
     "ServiceError",
     "StoreUnavailableError",
+    "TenantQuotaError",
     "UnsupportedMediaTypeError",
+    "WorkerLostError",
     "install",
     "problem_for",
 ]
@@ -156,12 +160,15 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (AuthRequiredError, 401, "unauthorized", "A valid bearer token is required"),
     (ForbiddenError, 403, "forbidden", "This token's role may not do this"),
     (NotFoundError, 404, "not-found", "Not found"),
+    (TenantQuotaError, 429, "tenant-quota", "This client has too many jobs waiting"),
     (QueueFullError, 429, "queue-full", "Too many jobs are waiting"),
     (ReplayBusyError, 429, "replay-busy", "Another replay is running"),
     (IdempotencyConflictError, 422, "idempotency-conflict", "Idempotency-Key reused"),
     (JobFinishedError, 409, "job-finished", "The job has already finished"),
     (StoreUnavailableError, 503, "store-unavailable", "The job store is unavailable"),
     (UnhealthyError, 503, "unhealthy", "The service cannot work right now"),
+    # a job's error only (never an answer): its runs were lost with their workers or replicas
+    (WorkerLostError, 500, "worker-lost", "The job's runs were lost"),
 )
 
 # Messages of these may carry server paths or internals: the body gets a fixed text instead.
@@ -211,6 +218,7 @@ def problem_for(exc: BaseException) -> Problem:
     if isinstance(exc, QueueFullError):
         headers["Retry-After"] = str(exc.retry_after)
         extra = {"retry_after": exc.retry_after, "pending": exc.pending, "limit": exc.limit}
+        extra.update({"quota": exc.quota, "setting": exc.setting})
     if isinstance(exc, ReplayBusyError):
         headers["Retry-After"] = str(exc.retry_after)
         extra = {"retry_after": exc.retry_after}

@@ -435,7 +435,7 @@ def test_a_store_of_issue_13s_own_numbering_is_adopted(
             return db.execute("PRAGMA user_version").fetchone()[0], names
 
     assert schema(path) == schema(tmp_path / "fresh.db")
-    assert schema(path)[0] == SCHEMA_VERSION == 6
+    assert schema(path)[0] == SCHEMA_VERSION == 7
 
 
 def test_a_jobs_warnings_are_kept(store: Store) -> None:

@@ -4,7 +4,8 @@ The factory :func:`service.store.open_store` gives a ``SqliteStore`` (``sqlite:/
 the embedded default: one file in WAL mode, one machine) or a ``PostgresStore``
 (``postgresql://...``: shared by any number of API replicas and workers). Everything that
 decides what happens to a job — idempotency, the queue bound, claiming, leases, attempt
-fencing, cancel — is in this module; the schema is :mod:`service.store.schema` (written once),
+fencing, cancel — is in this module and :mod:`service.store.queue` (quotas, the fair claim,
+lost runs); the schema is :mod:`service.store.schema` (written once),
 the records :mod:`service.store.records`, the URLs :mod:`service.store.urls`. A backend
 (``service.store.sqlite``, ``service.store.postgres``, which import these modules and nothing
 of each other) supplies connections, transactions and a :class:`Dialect` (a few SQL
@@ -13,9 +14,10 @@ fragments and the column types the migrations leave open). This module imports n
 Guarantees, on both backends:
 
 - A job row is committed before ``202`` is answered, so an accepted job is never lost.
-- **Claiming is exclusive.** :meth:`Store.claim_next` runs in a write transaction that only one
-  claimer holds at a time for a given row (``BEGIN IMMEDIATE`` on SQLite, ``SELECT ... FOR
-  UPDATE SKIP LOCKED`` on PostgreSQL), and starts a new *attempt*.
+- **Claiming is exclusive and fair.** :meth:`Store.claim_next` runs in a serialized write
+  transaction (``BEGIN IMMEDIATE`` on SQLite, the advisory lock and ``SELECT ... FOR UPDATE``
+  on PostgreSQL), takes tenants round-robin within their running quota, and starts a new
+  *attempt*.
 - **Fencing.** A run writes progress and results only while its attempt is the job's current
   one and the job is ``running``, so a run orphaned by a crash never overwrites the re-run.
 - **Leases.** A running job carries a lease (``lease_expires``, on the database's clock, so
@@ -23,10 +25,12 @@ Guarantees, on both backends:
   expired — its replica died, hung, or could not reach the store — can no longer be renewed,
   tells its run to stop (:meth:`Store.should_stop` answers ``"expired"``), and makes the job
   claimable again by any replica, which re-runs it under the next attempt number. After
-  ``max_attempts`` lost runs a job fails instead of being re-run for ever.
-- Idempotency keys and the queue bound are checked and the job inserted in one serialized
-  transaction (``BEGIN IMMEDIATE``; on PostgreSQL a transaction-level advisory lock), so they
-  hold across replicas too.
+  ``max_attempts`` lost runs a job fails instead of being re-run for ever. A run whose worker
+  process died (:meth:`Store.requeue_lost`) is re-queued after a back-off, under the same bound;
+  every lost run is logged on the job (``attempt_log``).
+- Idempotency keys, the tenant's queued quota and the queue bound are checked and the job
+  inserted in one serialized transaction (``BEGIN IMMEDIATE``; on PostgreSQL a
+  transaction-level advisory lock), so they hold across replicas too.
 - A driver error that means "the store cannot be used right now" (connection refused, server
   shut down, database locked or read-only, disk full or I/O error, the SQLite file deleted) is
   raised as :class:`StoreUnavailableError` (HTTP 503); anything else is a bug and propagates as
@@ -49,13 +53,9 @@ from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager
 from typing import Any, Literal
 
-from service.errors import (
-    DatasetQuotaError,
-    IdempotencyConflictError,
-    QueueFullError,
-    ServiceError,
-)
+from service.errors import DatasetQuotaError, IdempotencyConflictError, ServiceError
 from service.errors import StoreUnavailableError as StoreUnavailableError  # re-exported
+from service.store import queue
 from service.store.records import (
     DATASET_COLUMNS,
     JOB_COLUMNS,
@@ -205,10 +205,12 @@ class Store(ABC):
         idempotency_key: str | None,
         max_pending: int,
         retry_after: int,
+        tenant_max_queued: int = 0,
     ) -> tuple[JobRecord, bool]:
         """Insert a queued job; ``(job, True)``. An Idempotency-Key already used by ``owner``
         with the same body returns ``(that job, False)``; with another body it raises
-        IdempotencyConflictError. With ``max_pending`` unfinished jobs it raises QueueFullError.
+        IdempotencyConflictError. With ``tenant_max_queued`` jobs of ``owner`` queued it raises
+        TenantQuotaError, with ``max_pending`` unfinished jobs in all QueueFullError.
         """
         with self._write(serialize=True) as db:
             if idempotency_key is not None:
@@ -226,12 +228,13 @@ class Store(ABC):
                             "for a new spec"
                         )
                     return job, False
-            pending = db.execute(
-                "SELECT COUNT(*) FROM jobs WHERE status IN ('queued','running')"
-            ).fetchone()
-            assert pending is not None
-            if pending[0] >= max_pending:
-                raise QueueFullError(pending[0], max_pending, retry_after)
+            queue.check_quotas(
+                db,
+                owner,
+                max_pending=max_pending,
+                tenant_max_queued=tenant_max_queued,
+                retry_after=retry_after,
+            )
             job_id = str(uuid.uuid4())
             db.execute(
                 self._q(
@@ -302,59 +305,56 @@ class Store(ABC):
         lease_s: float,
         max_attempts: int,
         lost_error: Mapping[str, Any] | None = None,
+        tenant_max_running: int = 0,
     ) -> JobRecord | None:
-        """The oldest claimable job, now ``running`` under a new attempt with a lease of
-        ``lease_s`` seconds held by ``owner``; None if there is none.
+        """The next claimable job, now ``running`` under a new attempt with a lease of
+        ``lease_s`` seconds held by ``owner`` (the replica); None if there is none.
 
-        Claimable: ``queued``, or ``running`` with an expired lease. An expired job whose
-        cancel was requested becomes ``canceled``; one that already had ``max_attempts`` runs
-        becomes ``failed`` with ``lost_error``; neither is handed out.
+        Claimable: ``running`` with an expired lease (first), or ``queued`` past its back-off,
+        of a tenant with fewer than ``tenant_max_running`` jobs running (0: no cap), tenants
+        served round-robin (:mod:`service.store.queue`). An expired job whose cancel was
+        requested becomes ``canceled``; one that already had ``max_attempts`` runs becomes
+        ``failed`` with ``lost_error``; neither is handed out. Serialized across replicas, so
+        the running cap is exact.
         """
+        with self._write(serialize=True) as db:
+            job_id = queue.claim(
+                db,
+                self.dialect,
+                replica=owner,
+                lease_s=lease_s,
+                max_attempts=max_attempts,
+                tenant_max_running=tenant_max_running,
+                lost_error=lost_error,
+            )
+            return None if job_id is None else self._select_job(db, job_id)
+
+    def requeue_lost(
+        self,
+        job_id: str,
+        attempt: int,
+        *,
+        reason: str,
+        replica: str | None,
+        max_attempts: int,
+        backoff_s: float,
+        lost_error: Mapping[str, Any],
+    ) -> Literal["queued", "failed", "canceled"] | None:
+        """The run ``attempt`` died with its worker: the job is queued again after a back-off,
+        or fails with ``lost_error`` after ``max_attempts`` runs (see
+        :func:`service.store.queue.requeue_lost`); the lost run is logged on the job."""
         with self._write() as db:
-            while True:
-                row = db.execute(
-                    self._q(
-                        "SELECT id, status, attempt, cancel_requested, lease_owner FROM jobs "
-                        "WHERE status='queued' OR (status='running' AND (lease_expires IS NULL "
-                        "OR lease_expires < {now})) ORDER BY created, {seq} LIMIT 1{claim_lock}"
-                    )
-                ).fetchone()
-                if row is None:
-                    return None
-                job_id, status, attempt, cancel, previous = row
-                if status == "running" and cancel:
-                    db.execute(
-                        self._q("UPDATE jobs SET status='canceled', finished={now} WHERE id=?"),
-                        (job_id,),
-                    )
-                    logger.info("job canceled (its run was lost)", extra={"job_id": job_id})
-                    continue
-                if status == "running" and attempt >= max_attempts:
-                    db.execute(
-                        self._q(
-                            "UPDATE jobs SET status='failed', finished={now}, error=? WHERE id=?"
-                        ),
-                        (json.dumps(dict(lost_error or {})), job_id),
-                    )
-                    logger.error(
-                        "job failed: its runs were lost too often",
-                        extra={"job_id": job_id, "attempts": attempt},
-                    )
-                    continue
-                if status == "running":
-                    logger.warning(
-                        "re-claiming a job whose lease expired",
-                        extra={"job_id": job_id, "attempt": attempt, "previous_owner": previous},
-                    )
-                db.execute(
-                    self._q(
-                        "UPDATE jobs SET status='running', attempt=attempt+1, started={now}, "
-                        "stage=NULL, done=0, total=0, error=NULL, progress_detail=NULL, "
-                        "lease_owner=?, lease_expires={now} + ? WHERE id=?"
-                    ),
-                    (owner, float(lease_s), job_id),
-                )
-                return self._select_job(db, job_id)
+            return queue.requeue_lost(
+                db,
+                self.dialect,
+                job_id,
+                attempt,
+                reason=reason,
+                replica=replica,
+                max_attempts=max_attempts,
+                backoff_s=backoff_s,
+                lost_error=lost_error,
+            )
 
     def renew_lease(self, job_id: str, attempt: int, lease_s: float) -> bool:
         """Extend the lease of run ``attempt`` to ``lease_s`` seconds from now; False if that
@@ -382,6 +382,8 @@ class Store(ABC):
                 ),
                 (job_id, attempt),
             )
+            if cur.rowcount == 1:
+                queue.log_attempt(db, self.dialect, job_id, attempt, "released at shutdown", None)
             return cur.rowcount == 1
 
     def expire_leases(self, is_dead: Callable[[str], bool]) -> list[str]:

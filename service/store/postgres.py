@@ -4,10 +4,10 @@ Selected with ``CERTIFY_DATABASE_URL=postgresql://USER:PASSWORD@HOST:PORT/DB``; 
 ``postgres`` extra (``pip install 'funnel-certify[postgres]'``). Each process keeps one
 connection pool (``CERTIFY_DATABASE_POOL_SIZE`` connections at most); a connection is checked
 before it is handed out, so the pool recovers by itself when the server comes back after an
-outage. Claims lock the row they take with ``FOR UPDATE SKIP LOCKED`` (replicas claiming at
-once take different jobs and never wait on each other); the transactions that check the
-queue bound and the Idempotency-Key take a transaction-level advisory lock, so both hold
-across replicas. Times (``created``, leases) come from the server's clock.
+outage. The transactions that claim a job (fair across tenants, within their running quota)
+and those that check the quotas and the Idempotency-Key take a transaction-level advisory
+lock, so all of them hold across replicas; a claim also locks its row (``FOR UPDATE``).
+Times (``created``, leases) come from the server's clock.
 """
 
 from __future__ import annotations

@@ -50,6 +50,10 @@ class JobRecord:
     #: The stage's own report (with montecarlo.stop: the running confidence sequence), kept
     #: until replaced and cleared when a new attempt starts.
     progress_detail: dict[str, Any] | None = None
+    #: The runs of this job that were lost (worker died, lease expired, released at shutdown),
+    #: oldest first: ``{"attempt", "reason", "at", "replica"}`` each (``at``: epoch seconds).
+    attempt_log: tuple[dict[str, Any], ...] = ()
+    not_before: float | None = None  # a re-queued job is not claimed before (back-off)
 
     @property
     def terminal(self) -> bool:
@@ -113,7 +117,7 @@ JOB_COLUMNS = (
     "j.id, j.owner, j.status, j.spec, j.body_digest, j.realizations, j.idempotency_key, "
     "j.created, j.started, j.finished, j.attempt, j.stage, j.done, j.total, j.cancel_requested, "
     "j.error, j.timings, (SELECT c.id FROM certificates c WHERE c.job_id = j.id LIMIT 1), "
-    "j.warnings, j.lease_owner, j.lease_expires, j.progress_detail"
+    "j.warnings, j.lease_owner, j.lease_expires, j.progress_detail, j.attempt_log, j.not_before"
 )
 
 
@@ -141,4 +145,6 @@ def job_from_row(row: Sequence[Any]) -> JobRecord:
         lease_owner=row[19],
         lease_expires=row[20],
         progress_detail=json.loads(row[21]) if row[21] else None,
+        attempt_log=tuple(json.loads(row[22])) if row[22] else (),
+        not_before=row[23],
     )

@@ -17,8 +17,11 @@ from typing import Any, Protocol
 #: one at a higher version is refused. 1: jobs and certificates; 2: warnings; 3: leases;
 #: 4: progress_detail (a stage's own report: with montecarlo.stop, the running confidence
 #: sequence); 5: datasets (uploaded data, per owner, addressed by content); 6: specs (the
-#: spec of each certificate, by its digest, for replay) and certificates.spec_digest.
-SCHEMA_VERSION = 6
+#: spec of each certificate, by its digest, for replay) and certificates.spec_digest; 7: the
+#: attempt log (runs lost to a dead worker or an expired lease), the back-off of a re-queued
+#: job (not_before), the order of claims (claim_seq) and the per-owner indexes of quotas and
+#: fair claims.
+SCHEMA_VERSION = 7
 
 
 class StoreSchemaError(RuntimeError):
@@ -115,8 +118,17 @@ _V6 = (
     "CREATE INDEX IF NOT EXISTS certificates_spec ON certificates(spec_digest)",
 )
 
+_V7 = (
+    "ALTER TABLE jobs ADD COLUMN attempt_log TEXT",  # JSON list, one entry per lost run
+    "ALTER TABLE jobs ADD COLUMN not_before {real}",  # a re-queued job waits until then
+    "ALTER TABLE jobs ADD COLUMN claim_seq {bigint}",  # order of claims (fair scheduling)
+    "CREATE INDEX IF NOT EXISTS jobs_owner_status ON jobs(owner, status)",
+    "CREATE INDEX IF NOT EXISTS jobs_owner_claim ON jobs(owner, claim_seq)",
+    "CREATE INDEX IF NOT EXISTS jobs_claim ON jobs(claim_seq)",
+)
+
 #: migrations[v]: the statements from schema version v to v + 1, with a dialect's type slots.
-MIGRATIONS: tuple[tuple[str, ...], ...] = (_V1, _V2, _V3, _V4, _V5, _V6)
+MIGRATIONS: tuple[tuple[str, ...], ...] = (_V1, _V2, _V3, _V4, _V5, _V6, _V7)
 
 
 @dataclass(frozen=True)

@@ -48,14 +48,18 @@ logger = logging.getLogger("service.jobs")
 # Dispatcher (runs in the server process)
 
 
-def lost_problem(max_attempts: int) -> dict[str, Any]:
-    """The error of a job whose runs were lost ``max_attempts`` times (no further re-run)."""
-    problem = problem_for(RuntimeError()).to_dict()
+def lost_problem(max_attempts: int, last: str | None = None) -> dict[str, Any]:
+    """The error of a job whose runs were lost ``max_attempts`` times (no further re-run);
+    ``last``: how the last one was lost, when known. Not the spec's fault: ``worker-lost``."""
+    how = f"; the last time: {last}" if last else ""
+    problem = problem_for(WorkerLostError("lost")).to_dict()
     problem["detail"] = (
-        f"the job's run was lost {max_attempts} times (its replica or worker died, or could "
-        "not reach the store, each time); it is not re-run again. Submit it again, or raise "
+        f"the job's run was lost {max_attempts} times, the most allowed (CERTIFY_MAX_ATTEMPTS): "
+        f"its worker process or replica died, or could not reach the store, each time{how}. "
+        "This is not the spec's fault; it is not re-run again. Submit it again, or raise "
         "CERTIFY_MAX_ATTEMPTS"
     )
+    problem["attempts"] = max_attempts
     return problem
 
 
@@ -81,7 +85,11 @@ class JobManager:
     (``job_timeout_s``) and polls for that itself; one that has not stopped ``stop_grace_s``
     seconds later is killed through the executor (``kill``), so a stuck run never holds a
     worker. A killed run's job ends ``canceled``, or ``failed`` as timed out; one whose lease
-    was lost is left to its new owner.
+    was lost is left to its new owner. A run whose worker process died by itself (the OOM
+    killer, a crash) is not the spec's fault: its job is queued again after a back-off
+    (``retry_backoff_s``, doubled per attempt) and fails ``worker-lost`` only after
+    ``max_attempts`` runs. Claims are fair across tenants, each within ``tenant_max_running``
+    (see :mod:`service.store.queue`).
     """
 
     def __init__(
@@ -98,6 +106,8 @@ class JobManager:
         replica: str | None = None,
         job_timeout_s: float | None = None,
         stop_grace_s: float = 10.0,
+        tenant_max_running: int = 0,
+        retry_backoff_s: float = 2.0,
     ) -> None:
         self.store, self.executor, self.task_for, self.workers = store, executor, task_for, workers
         self.on_finished = on_finished or (lambda outcome: None)
@@ -109,6 +119,7 @@ class JobManager:
         self._flight = threading.Lock()  # guards _in_flight (never held around a store call)
         self._in_flight: dict[tuple[str, int], _Run] = {}  # (job id, attempt)
         self.job_timeout_s, self.stop_grace_s = job_timeout_s, stop_grace_s
+        self.tenant_max_running, self.retry_backoff_s = tenant_max_running, retry_backoff_s
         self._stopping = threading.Event()
         self._wakeup = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -194,6 +205,7 @@ class JobManager:
                     lease_s=self.lease_s,
                     max_attempts=self.max_attempts,
                     lost_error=self._lost_problem,
+                    tenant_max_running=self.tenant_max_running,
                 )
                 if job is None:
                     return asked
@@ -294,6 +306,8 @@ class JobManager:
             except StoreUnavailableError:
                 logger.error("kill not recorded; the job is re-run", extra={"job_id": job.id})
                 outcome = JobOutcome(job.id, job.attempt, "superseded")
+        elif isinstance(exc, WorkerLostError):  # died by itself: OOM killer, a crash
+            outcome = self._worker_lost(job, str(exc))
         elif isinstance(exc, StoreUnavailableError):
             # the run could not read or write the store: its lease runs out and it is re-run
             logger.error("job run lost: the store is unavailable", extra={"job_id": job.id})
@@ -313,6 +327,30 @@ class JobManager:
             self.on_finished(outcome)
         finally:
             self.wake()
+
+    def _worker_lost(self, job: JobRecord, reason: str) -> JobOutcome:
+        """The worker running ``job`` died: not the spec's fault, so the job is queued again
+        after a back-off, on whichever worker claims it, until ``max_attempts`` runs."""
+        problem = lost_problem(self.max_attempts, reason)
+        problem["instance"] = f"/jobs/{job.id}"
+        try:
+            status = self.store.requeue_lost(
+                job.id,
+                job.attempt,
+                reason=reason,
+                replica=self.replica,
+                max_attempts=self.max_attempts,
+                backoff_s=self.retry_backoff_s,
+                lost_error=problem,
+            )
+        except StoreUnavailableError:  # the lease runs out and the job is re-claimed
+            logger.error("worker loss not recorded; the job is re-run", extra={"job_id": job.id})
+            return JobOutcome(job.id, job.attempt, "superseded")
+        extra = {"job_id": job.id, "attempt": job.attempt, "reason": reason, "outcome": status}
+        logger.warning("job run lost with its worker", extra=extra)
+        if status in ("failed", "canceled"):
+            return JobOutcome(job.id, job.attempt, status)
+        return JobOutcome(job.id, job.attempt, "superseded")  # queued again (or fenced out)
 
     def stop(self, grace_s: float = 5.0) -> None:
         """Stop claiming, stop the runs (between batches), and give their jobs back to the

@@ -148,6 +148,8 @@ def create_app(
         max_attempts=settings.max_attempts,
         job_timeout_s=settings.job_timeout,
         stop_grace_s=settings.stop_grace_s,
+        tenant_max_running=settings.tenant_max_running,
+        retry_backoff_s=settings.retry_backoff_s,
     )
     app = FastAPI(
         title="funnel-certify",

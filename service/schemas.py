@@ -52,6 +52,14 @@ class ProgressPublic(BaseModel):
     sequential: SequentialPublic | None = None
 
 
+class AttemptPublic(BaseModel):
+    """One lost run of a job."""
+
+    attempt: int = Field(description="the run's attempt number", examples=[1])
+    reason: str = Field(examples=["the worker process was killed by SIGKILL"])
+    at: str = Field(description="when it was found lost (RFC 3339)")
+
+
 class JobPublic(BaseModel):
     id: str
     status: Literal["queued", "running", "succeeded", "failed", "canceled"]
@@ -63,6 +71,11 @@ class JobPublic(BaseModel):
     started: str | None = None
     finished: str | None = None
     attempts: int = Field(description="runs started (more than 1 after a restart)")
+    attempt_log: list[AttemptPublic] = Field(
+        default_factory=list,
+        description="the runs of this job that were lost (its worker process died, its "
+        "replica's lease expired, the service stopped), oldest first",
+    )
     cancel_requested: bool = False
     warnings: list[str] = Field(
         default_factory=list,
@@ -198,6 +211,10 @@ def job_public(job: JobRecord) -> dict[str, Any]:
         "started": rfc3339(job.started),
         "finished": rfc3339(job.finished),
         "attempts": job.attempt,
+        "attempt_log": [
+            {"attempt": a["attempt"], "reason": a["reason"], "at": rfc3339(a["at"])}
+            for a in job.attempt_log
+        ],
         "cancel_requested": job.cancel_requested,
         "warnings": list(job.warnings),
     }

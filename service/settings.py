@@ -133,7 +133,22 @@ class ServiceSettings(Settings):
         100, gt=0, description="most datasets one client keeps (POST /datasets); one more → 409"
     )
     queue_size: int = Field(
-        64, gt=0, description="most unfinished (queued + running) jobs; one more → 429"
+        64,
+        gt=0,
+        description="most unfinished (queued + running) jobs of all clients; one more → 429 "
+        "queue-full",
+    )
+    tenant_max_queued: int = Field(
+        32,
+        ge=0,
+        description="most queued jobs of one client (token); one more → 429 tenant-quota, "
+        "while other clients still get in (0: no per-client limit)",
+    )
+    tenant_max_running: int = Field(
+        0,
+        ge=0,
+        description="most running jobs of one client; its other jobs wait queued even with "
+        "workers free (0: no cap; clients with queued jobs get the workers round-robin)",
     )
     max_wait_s: float = Field(60.0, ge=0, description="cap of `Prefer: wait=N`")
     retry_after_s: int = Field(5, gt=0, description="Retry-After when no job duration is known")
@@ -165,7 +180,18 @@ class ServiceSettings(Settings):
         "lease) may take to stop by itself before its worker process is killed",
     )
     max_attempts: int = Field(
-        5, ge=1, le=100, description="runs of one job before a lost run fails it for good"
+        5,
+        ge=1,
+        le=100,
+        description="runs of one job before a lost run (its worker process or replica died) "
+        "fails it for good",
+    )
+    retry_backoff_s: float = Field(
+        2.0,
+        ge=0,
+        le=300,
+        description="a job whose worker process died is queued again after this many seconds, "
+        "doubled at each further attempt (at most 300 s)",
     )
     database_pool_size: int = Field(
         10, ge=1, le=1000, description="most PostgreSQL connections of the server process"

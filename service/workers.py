@@ -216,6 +216,12 @@ class ProcessJobExecutor:
             slot = next((s for s in self._slots if s.key() == (job_id, attempt)), None)
             return None if slot is None else slot.started
 
+    def pid_of(self, job_id: str, attempt: int) -> int | None:
+        """The pid of the worker process running (job_id, attempt); None if none runs it."""
+        with self._lock:
+            slot = next((s for s in self._slots if s.key() == (job_id, attempt)), None)
+            return None if slot is None or slot.process is None else slot.process.pid
+
     def shutdown(self, grace_s: float = 5.0) -> None:
         """Ask every run to stop (they stay ``running`` in the store; the manager releases
         them), wait up to ``grace_s`` seconds, kill what is left, and end the processes."""
@@ -277,7 +283,7 @@ class ProcessJobExecutor:
             return
         if message is None:
             code = slot.process.exitcode if slot.process is not None else None
-            why = f"killed ({killed})" if killed else f"exited with code {code}"
+            why = f"killed ({killed})" if killed else _exit_text(code)
             future.set_exception(WorkerLostError(f"the worker process {why}", killed))
         elif message[0] == "done":
             slot.failures, slot.ran = 0, slot.ran + 1
@@ -291,12 +297,12 @@ class ProcessJobExecutor:
         with contextlib.suppress(OSError, ValueError, EOFError):
             while slot.conn is not None and slot.conn.poll():  # an answer sent before dying
                 self._finish(slot, slot.conn.recv())
+        if slot.process is not None:
+            slot.process.join(1.0)  # first: the run's error names the exit code
         if slot.busy:
             self._finish(slot, None)
-        if slot.process is not None:
-            slot.process.join(1.0)
-            if slot.process.exitcode not in (0, None, -signal.SIGKILL):
-                slot.failures += 1
+        if slot.process is not None and slot.process.exitcode not in (0, None, -signal.SIGKILL):
+            slot.failures += 1
         if slot.conn is not None:
             slot.conn.close()
         slot.process, slot.conn = None, None
@@ -373,6 +379,18 @@ class ProcessJobExecutor:
                 self._reap(slot)
         for conn in (self._wake_r, self._wake_w):
             conn.close()
+
+
+def _exit_text(code: int | None) -> str:
+    """How a worker process ended by itself, for the job's attempt log."""
+    if code is not None and code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        oom = " (out of memory? the OOM killer sends it)" if code == -signal.SIGKILL else ""
+        return f"was killed by {name}{oom}"
+    return f"exited with code {code}"
 
 
 def _kill_group(pid: int) -> None:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 
 def polling_task(stop: Callable[[], None], seconds: float) -> str:
@@ -17,7 +19,9 @@ def polling_task(stop: Callable[[], None], seconds: float) -> str:
 
 def stuck_or_quick(spec, *, signer, progress, cancel, limits, **_):  # type: ignore[no-untyped-def]
     """A pipeline for service tests: ``montecarlo.seed`` 1 hangs and never polls (a stuck
-    run), 3 sleeps 4 s without polling, any other seed returns a small signed statement."""
+    run), 3 sleeps 4 s without polling, 5 hangs (polling cancel) on its first run only (the
+    file named by CERTIFY_TEST_ONCE marks that it ran), any other seed returns a small signed
+    statement."""
     from types import SimpleNamespace
 
     from certify.statement import attest
@@ -28,6 +32,12 @@ def stuck_or_quick(spec, *, signer, progress, cancel, limits, **_):  # type: ign
     if problem.montecarlo.seed == 1:
         while True:
             time.sleep(3600)  # deaf to cancel, delete and the time limit
+    if problem.montecarlo.seed == 5:
+        marker = Path(os.environ["CERTIFY_TEST_ONCE"])
+        if not marker.exists():
+            marker.write_text("ran")
+            while not cancel():
+                time.sleep(0.05)
     if problem.montecarlo.seed == 3:
         time.sleep(4.0)  # deaf for a while, then done (its result must be fenced out)
     statement = attest.build_statement(

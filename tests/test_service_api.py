@@ -371,10 +371,36 @@ def test_queue_full_is_429_with_retry_after(make_client, fake) -> None:
     r = c.post("/certify", json=toy_spec(seed=3), headers=auth(SUBMIT))
     body = assert_problem(r, 429, "queue-full")
     assert int(r.headers["retry-after"]) >= 1 and body["limit"] == 2
+    assert (body["quota"], body["setting"]) == ("queue", "CERTIFY_QUEUE_SIZE")
     fake.gate.set()
     for i in ids:
         assert wait_for(c, i)["status"] == "succeeded"
     assert c.post("/certify", json=toy_spec(seed=3), headers=auth(SUBMIT)).status_code == 202
+
+
+def test_a_tenant_at_its_quota_gets_429_naming_it_and_another_tenant_gets_in(
+    make_client, fake
+) -> None:
+    """Issue 23.3: one client filling its queued quota does not lock the others out."""
+    c = make_client(queue_size=8, tenant_max_queued=2, retry_after_s=7)
+    fake.gate.clear()
+    first = c.post("/certify", json=toy_spec(seed=1), headers=auth(SUBMIT)).json()["id"]
+    assert fake.in_batches.wait(10)  # running: it does not count against the queued quota
+    for seed in (2, 3):
+        assert c.post("/certify", json=toy_spec(seed=seed), headers=auth(SUBMIT)).status_code == 202
+    r = c.post("/certify", json=toy_spec(seed=4), headers=auth(SUBMIT))
+    body = assert_problem(r, 429, "tenant-quota")
+    assert (body["quota"], body["setting"], body["limit"]) == (
+        "tenant_queued",
+        "CERTIFY_TENANT_MAX_QUEUED",
+        2,
+    )
+    assert r.headers["retry-after"] == "7" == str(body["retry_after"])  # no durations known yet
+    assert "CERTIFY_TENANT_MAX_QUEUED" in body["detail"]
+    other = c.post("/certify", json=toy_spec(seed=5), headers=auth(OTHER))
+    assert other.status_code == 202, other.text  # another client's first job gets in
+    fake.gate.set()
+    assert wait_for(c, first)["status"] == "succeeded"
 
 
 def test_idempotency_replay_conflict_and_scope(client, fake) -> None:

@@ -19,7 +19,7 @@ from certify.statement.attest import canonical_json
 from certify.statement.spec import parse_spec
 from service.datasets import resolve_dataset
 from service.deps import AppState, Caller, State, json_body
-from service.problems import PROBLEM_JSON, QueueFullError
+from service.problems import PROBLEM_JSON, QueueFullError, TenantQuotaError
 from service.schemas import EnvelopePublic, JobPublic, ProblemPublic, job_public
 from service.store.base import JobRecord
 
@@ -56,14 +56,21 @@ def prefer_wait(prefer: str | None, cap: float) -> float | None:
     return None if m is None else min(float(m.group(1)), cap)
 
 
-def retry_after(state: AppState, pending: int) -> int:
-    """Seconds until a slot is likely free: median recent job time × jobs ahead per worker."""
+def retry_after(state: AppState, exc: QueueFullError) -> int:
+    """Seconds until the limit ``exc`` names likely lets a job in, from the median recent job
+    time: the global queue, when enough jobs ahead have finished (jobs ahead per worker); a
+    tenant's queued quota, when one of its queued jobs gets a worker — its fair share of the
+    workers (round-robin among the tenants with work, within its running quota)."""
     durations = state.store.recent_durations()
     if not durations:
         return state.settings.retry_after_s
-    workers = state.settings.workers
-    ahead = max(1, pending - workers + 1)
-    return max(1, min(600, math.ceil(statistics.median(durations) * ahead / workers)))
+    median, workers = statistics.median(durations), state.settings.workers
+    if isinstance(exc, TenantQuotaError):
+        share = min(workers / max(1, exc.tenants), state.settings.tenant_max_running or workers)
+        seconds = median / max(share, 1e-9)
+    else:
+        seconds = median * max(1, exc.pending - workers + 1) / workers
+    return max(1, min(600, math.ceil(seconds)))
 
 
 def accept(
@@ -83,6 +90,7 @@ def accept(
         idempotency_key=idempotency_key,
         max_pending=state.settings.queue_size,
         retry_after=state.settings.retry_after_s,
+        tenant_max_queued=state.settings.tenant_max_queued,
     )
 
 
@@ -121,7 +129,11 @@ _PROBLEM = {"model": ProblemPublic, "content": {PROBLEM_JSON: {}}}
             "description": "spec problems, each naming its field (an unknown "
             "`data.dataset` too); or an Idempotency-Key reused with another body",
         },
-        429: {**_PROBLEM, "description": "the queue is full; see Retry-After"},
+        429: {
+            **_PROBLEM,
+            "description": "the queue is full (`queue-full`), or this client has its quota of "
+            "queued jobs (`tenant-quota`); `quota` names the limit; see Retry-After",
+        },
     },
     openapi_extra={
         "requestBody": {
@@ -159,10 +171,14 @@ async def create_certification(
         job, created = await run_in_threadpool(
             accept, state, body, caller.identity, idempotency_key
         )
-    except QueueFullError as e:
-        retry_s = await run_in_threadpool(retry_after, state, e.pending)
-        logger.warning("queue full", extra={"pending": e.pending, "retry_after": retry_s})
-        raise QueueFullError(e.pending, e.limit, retry_s) from None
+    except QueueFullError as e:  # the global queue, or this client's queued quota
+        retry_s = await run_in_threadpool(retry_after, state, e)
+        logger.warning(
+            "queue full",
+            extra={"quota": e.quota, "owner": caller.identity, "pending": e.pending,
+                   "retry_after": retry_s},
+        )  # fmt: skip
+        raise e.retry_in(retry_s) from None
     headers = {"Location": f"/jobs/{job.id}"}
     if created:
         logger.info(

@@ -172,13 +172,7 @@ async def create_certification(
             accept, state, body, caller.identity, idempotency_key
         )
     except QueueFullError as e:  # the global queue, or this client's queued quota
-        retry_s = await run_in_threadpool(retry_after, state, e)
-        logger.warning(
-            "queue full",
-            extra={"quota": e.quota, "owner": caller.identity, "pending": e.pending,
-                   "retry_after": retry_s},
-        )  # fmt: skip
-        raise e.retry_in(retry_s) from None
+        raise await run_in_threadpool(_refusal, state, e, caller.identity) from None
     headers = {"Location": f"/jobs/{job.id}"}
     if created:
         logger.info(
@@ -193,6 +187,14 @@ async def create_certification(
         return JSONResponse(job_public(job), status_code=202, headers=headers)
     headers["Preference-Applied"] = f"wait={wait_s:g}"
     return await _answer_after_waiting(state, job, wait_s, headers)
+
+
+def _refusal(state: AppState, exc: QueueFullError, owner: str) -> QueueFullError:
+    """The 429 of a full queue or quota, with the Retry-After of its limit (logged)."""
+    retry_s = retry_after(state, exc)
+    extra = {"quota": exc.quota, "owner": owner, "pending": exc.pending, "retry_after": retry_s}
+    logger.warning("queue full", extra=extra)
+    return exc.retry_in(retry_s)
 
 
 async def _answer_after_waiting(

@@ -22,11 +22,14 @@ inside its transactions (``db``) with the backend's :class:`~service.store.schem
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Mapping
 from typing import Any, Literal
 
 from service.errors import QueueFullError, TenantQuotaError
 from service.store.schema import Connection, Dialect, render
+
+logger = logging.getLogger("service.store")
 
 #: Entries kept in a job's attempt log (the newest; max_attempts is at most 100).
 MAX_LOG = 100
@@ -90,9 +93,15 @@ def claim(
         job_id, status, attempt, cancel, previous = row
         if status == "running":
             log_attempt(db, dialect, job_id, attempt, "its lease expired", previous)
+            extra = {"job_id": job_id, "attempt": attempt, "previous_owner": previous}
             if cancel or attempt >= max_attempts:
                 _end_lost(db, dialect, job_id, None if cancel else lost_error)
+                logger.warning(
+                    "job canceled (its run was lost)" if cancel else "job failed: its runs "
+                    "were lost too often", extra=extra,
+                )  # fmt: skip
                 continue
+            logger.warning("re-claiming a job whose lease expired", extra=extra)
         db.execute(
             render(
                 dialect,

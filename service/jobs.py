@@ -331,7 +331,7 @@ class JobManager:
     def _worker_lost(self, job: JobRecord, reason: str) -> JobOutcome:
         """The worker running ``job`` died: not the spec's fault, so the job is queued again
         after a back-off, on whichever worker claims it, until ``max_attempts`` runs."""
-        problem = lost_problem(self.max_attempts, reason)
+        problem = lost_problem(max(job.attempt, self.max_attempts), reason)  # used if final
         problem["instance"] = f"/jobs/{job.id}"
         try:
             status = self.store.requeue_lost(

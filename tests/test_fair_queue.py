@@ -197,3 +197,32 @@ def test_a_sigkilled_worker_is_retried_then_fails_worker_lost(tmp_path, monkeypa
         assert job["status"] == "failed" and job["error"]["type"].endswith("/worker-lost"), job
         assert "2 times" in job["error"]["detail"] and job["attempts"] == 2
         assert [a["attempt"] for a in job["attempt_log"]] == [1, 2]
+
+
+def test_retry_after_fits_the_limit_that_was_hit(tmp_path) -> None:
+    """The global queue: median job time × jobs ahead per worker (the issue's 551 s); a
+    tenant's quota: until one of its jobs gets its fair share of the workers."""
+    import sqlite3
+    from types import SimpleNamespace
+
+    from service.routes.certify import retry_after
+    from service.settings import ServiceSettings
+
+    store = open_store(f"sqlite:///{tmp_path / 's.db'}")
+    for _ in range(3):
+        _create(store, "alice")
+        job = _claim(store)
+        store.finish_unsuccessful(job.id, job.attempt, "failed", None)
+        with sqlite3.connect(tmp_path / "s.db") as db:  # succeeded in 40 s
+            db.execute("UPDATE jobs SET status='succeeded', finished=started+40 WHERE id=?",
+                       (job.id,))  # fmt: skip
+    settings = ServiceSettings(no_auth=True, workers=4, data_dir=tmp_path)
+    state: Any = SimpleNamespace(settings=settings, store=store)
+    assert retry_after(state, QueueFullError(58, 58, 0)) == 40 * (58 - 4 + 1) / 4 == 550
+    assert retry_after(state, TenantQuotaError(32, 32, 0, tenants=2)) == 40 / (4 / 2)
+    assert retry_after(state, TenantQuotaError(32, 32, 0, tenants=8)) == 40 / (4 / 8)
+    capped: Any = SimpleNamespace(
+        settings=settings.model_copy(update={"tenant_max_running": 1}), store=store
+    )
+    assert retry_after(capped, TenantQuotaError(32, 32, 0, tenants=2)) == 40 / 1
+    store.close()

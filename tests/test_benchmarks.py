@@ -34,6 +34,7 @@ EXPECTED = {
     "large_data.py": "verifies from the certificate alone True",
     "low_rank.py": "holds at every node: True",
     "export.py": "u at the data points (t = 0.1), C vs library",
+    "fit.py": "ratio direct / coarse-to-fine",
 }
 
 

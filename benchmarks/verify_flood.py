@@ -7,17 +7,20 @@ object padded with an array of numbers, as costly to parse per byte as a certifi
 Meanwhile a thread polls ``GET /healthz`` every 50 ms. Prints, per flood, the answers by
 status, the healthz latency (max, p95; goal ≤ 1 s), and the server's RSS (peak sampled during
 the flood, and the kernel's high-water mark VmHWM). Two floods: without a token (anyone can
-send it) and with a submit token (``--no-auth-flood`` skips the second).
+send it), again without one but with bodies under the open cap (``--open-mib``), and with a
+submit token (``--no-auth-flood`` skips that one).
 
     .venv/bin/python benchmarks/verify_flood.py                     # 16 clients × 2 × 7.5 MiB
     .venv/bin/python benchmarks/verify_flood.py --clients 12 --rounds 1
     .venv/bin/python benchmarks/verify_flood.py --quick             # 4 clients × 2 MiB
+    PYTHONPATH=/path/to/old/checkout .venv/bin/python benchmarks/verify_flood.py   # "before"
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import tempfile
 import threading
@@ -26,6 +29,7 @@ import uuid
 from collections import Counter
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlparse
 
 import httpx
 import numpy as np
@@ -54,6 +58,15 @@ def rss_mb(pid: int, field: str = "VmRSS") -> float:
     return float("nan")
 
 
+def children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (its job workers and body-parsing workers)."""
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        with contextlib.suppress(OSError):
+            out += [int(c) for c in (task / "children").read_text().split()]
+    return out
+
+
 class Watcher(threading.Thread):
     """Polls /healthz (one request at a time, timeout 30 s) and samples the server's RSS."""
 
@@ -63,6 +76,7 @@ class Watcher(threading.Thread):
         self.latencies: list[float] = []
         self.statuses: Counter[int] = Counter()
         self.rss_peak = 0.0
+        self.rss_children_peak = 0.0
         self.done = threading.Event()
 
     def run(self) -> None:
@@ -75,26 +89,50 @@ class Watcher(threading.Thread):
                     self.statuses[0] += 1
                 self.latencies.append(time.perf_counter() - t0)
                 self.rss_peak = max(self.rss_peak, rss_mb(self.pid))
+                kids = sum(rss_mb(c) for c in children(self.pid))
+                self.rss_children_peak = max(self.rss_children_peak, kids)
                 self.done.wait(0.05)
 
 
+async def post(url: str, body: bytes, token: str | None) -> int | str:
+    """``POST /verify`` on a connection of its own, reading the answer while sending, as a
+    client must to see an answer that comes before the whole body (413, 503): the status, or
+    the name of the error that ended the connection first."""
+    u = urlparse(url)
+    reader, writer = await asyncio.open_connection(u.hostname, u.port)
+    auth = f"Authorization: Bearer {token}\r\n" if token else ""
+    head = (
+        f"POST /verify HTTP/1.1\r\nHost: {u.hostname}\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {len(body)}\r\nConnection: close\r\n{auth}\r\n"
+    )
+
+    async def send() -> None:
+        writer.write(head.encode())
+        for i in range(0, len(body), 256 * 1024):
+            writer.write(body[i : i + 256 * 1024])
+            await writer.drain()
+
+    sender = asyncio.ensure_future(send())
+    try:
+        line = await asyncio.wait_for(reader.readline(), 120)
+        return int(line.split()[1]) if line else "closed"
+    except (OSError, IndexError, ValueError) as e:
+        return type(e).__name__
+    finally:
+        sender.cancel()
+        with contextlib.suppress(BaseException):
+            await sender
+        writer.close()
+
+
 async def flood(url: str, body: bytes, clients: int, rounds: int, token: str | None) -> Counter:
-    headers = {"Content-Type": "application/json"}
-    if token:
-        headers["Authorization"] = f"Bearer {token}"
     answers: Counter[Any] = Counter()
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as http:
 
-        async def client() -> None:
-            for _ in range(rounds):
-                try:
-                    r = await http.post("/verify", content=body, headers=headers)
-                    answers[r.status_code] += 1
-                except httpx.HTTPError as e:
-                    answers[type(e).__name__] += 1
+    async def client() -> None:
+        for _ in range(rounds):
+            answers[await post(url, body, token)] += 1
 
-        await asyncio.gather(*(client() for _ in range(clients)))
+    await asyncio.gather(*(client() for _ in range(clients)))
     return answers
 
 
@@ -120,6 +158,7 @@ def run_flood(
         "healthz_ms_p95": float(np.percentile(lat, 95)),
         "rss_mb_peak_sampled": watcher.rss_peak,
         "rss_mb_hwm": rss_mb(svc.proc.pid, "VmHWM"),
+        "rss_mb_children_peak_sampled": watcher.rss_children_peak,
     }
 
 
@@ -130,7 +169,8 @@ def summary(name: str, r: dict) -> str:
         f"  healthz latency ms: max {r['healthz_ms_max']:.0f}  p95 {r['healthz_ms_p95']:.0f}  "
         f"({r['healthz_polls']} polls, statuses {r['healthz_statuses']}; goal max <= 1000)\n"
         f"  server RSS MB: peak sampled {r['rss_mb_peak_sampled']:.0f}, high-water mark "
-        f"{r['rss_mb_hwm']:.0f}"
+        f"{r['rss_mb_hwm']:.0f}; its child processes (job and body workers) together, peak "
+        f"sampled {r['rss_mb_children_peak_sampled']:.0f}"
     )
 
 
@@ -139,12 +179,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clients", type=int, default=16, help="concurrent clients (1..64)")
     p.add_argument("--rounds", type=int, default=2, help="bodies each client sends in turn")
     p.add_argument("--mib", type=float, default=7.5, help="size of each body (below 8 MiB)")
+    p.add_argument(
+        "--open-mib",
+        type=float,
+        default=3.5,
+        help="size of the second flood without a token (under CERTIFY_MAX_OPEN_BODY_BYTES, 4 MiB)",
+    )
     p.add_argument("--no-auth-flood", action="store_true", help="skip the flood with a token")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quick", action="store_true", help="a smoke run: 4 clients × 1 × 2 MiB")
     args = p.parse_args(argv)
     if args.quick:
-        args.clients, args.rounds, args.mib = 4, 1, 2.0
+        args.clients, args.rounds, args.mib, args.open_mib = 4, 1, 2.0, 1.0
     if not (1 <= args.clients <= 64 and 1 <= args.rounds <= 20 and 0 < args.mib < 8):
         p.error("--clients must be in 1..64, --rounds in 1..20, --mib in (0, 8)")
     body = flood_body(int(args.mib * MIB))
@@ -158,6 +204,9 @@ def main(argv: list[str] | None = None) -> int:
         assert svc.proc is not None
         out["rss_mb_idle"] = rss_mb(svc.proc.pid)
         out["anonymous"] = run_flood(svc, body, args, None)
+        out["anonymous_under_cap"] = run_flood(
+            svc, flood_body(int(args.open_mib * MIB)), args, None
+        )
         if not args.no_auth_flood:
             out["with_token"] = run_flood(svc, body, args, token)
     if args.json:
@@ -168,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
         f"(POST /verify); server RSS idle {out['rss_mb_idle']:.0f} MB"
     )
     print(summary("without a token", out["anonymous"]))
+    print(summary(f"without a token, {args.open_mib:g} MiB bodies", out["anonymous_under_cap"]))
     if "with_token" in out:
         print(summary("with a submit token", out["with_token"]))
     return 0

@@ -21,6 +21,7 @@ __all__ = [
     "QueueFullError",
     "ReplayBusyError",
     "RequestTimeoutError",
+    "ServerBusyError",
     "ServiceError",
     "StoreUnavailableError",
     "UnsupportedMediaTypeError",
@@ -61,11 +62,32 @@ class UnsupportedMediaTypeError(ServiceError):
 
 
 class PayloadTooLargeError(ServiceError):
-    """The request body exceeds ``max_body_bytes``."""
+    """The request body exceeds ``limit`` bytes (the setting ``setting``)."""
 
-    def __init__(self, limit: int) -> None:
-        self.limit = limit
-        super().__init__(f"the request body exceeds {limit} bytes; send a smaller spec")
+    def __init__(self, limit: int, setting: str = "CERTIFY_MAX_BODY_BYTES") -> None:
+        self.limit, self.setting = limit, setting
+        super().__init__(
+            f"the request body exceeds {limit} bytes ({setting}); send a smaller body"
+            + (", or send a bearer token" if setting == OPEN_BODY_SETTING else "")
+        )
+
+
+#: The limit of a body sent without a valid bearer token (``POST /verify`` answers anyone).
+OPEN_BODY_SETTING = "CERTIFY_MAX_OPEN_BODY_BYTES"
+
+
+class ServerBusyError(ServiceError):
+    """Too many large request bodies are being read at once (``max_large_bodies``); try again
+    after ``retry_after`` seconds. Refused before the body is read."""
+
+    setting = "CERTIFY_MAX_LARGE_BODIES"
+
+    def __init__(self, limit: int, retry_after: int) -> None:
+        self.limit, self.retry_after = limit, retry_after
+        super().__init__(
+            f"{limit} large request bodies are being read already (the most at once, "
+            f"{self.setting}); retry after {retry_after} s"
+        )
 
 
 class HeadersTooLargeError(ServiceError):

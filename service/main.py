@@ -23,8 +23,10 @@ from certify.statement.spec import Limits
 from certify.statement.spec_schema import Spec
 from service import problems
 from service.auth import Authenticator
+from service.bodies import BodyGate
 from service.deps import AppState
 from service.executors import DaskJobExecutor, JobExecutor, ThreadJobExecutor
+from service.health import HealthChecker
 from service.jobs import JobManager
 from service.metrics import ServiceMetrics
 from service.middleware import (
@@ -41,6 +43,7 @@ from service.schemas import EnvelopePublic
 from service.settings import InsecureSettingsError, ServiceSettings
 from service.store import open_service_store
 from service.store.base import JobRecord, Store
+from service.store.watchdog import StoreTimeouts
 from service.workers import ProcessJobExecutor
 
 logger = logging.getLogger("service")
@@ -134,7 +137,12 @@ def create_app(
     private_dir(settings.data_dir)
     keyring = load_keyring(settings.signing_key, settings.data_dir)
     store = open_service_store(
-        settings.store_url(), settings.data_dir, pool_size=settings.database_pool_size
+        settings.store_url(),
+        settings.data_dir,
+        pool_size=settings.database_pool_size,
+        timeouts=StoreTimeouts(
+            settings.database_connect_timeout_s, settings.database_statement_timeout_s
+        ),
     )
     limits = settings.limits()
     metrics = ServiceMetrics(store.counts)
@@ -169,6 +177,8 @@ def create_app(
         metrics=metrics,
         auth=auth,
         limits=limits,
+        bodies=BodyGate(settings.max_large_bodies),
+        health=HealthChecker(store, settings.data_dir),
     )
     problems.install(app)
     _add_middleware(app, settings, metrics)
@@ -240,6 +250,8 @@ def _lifespan(
             yield
         finally:
             manager.stop()
+            app.state.certify.bodies.close()
+            app.state.certify.health.close()
             store.close()
             logger.info("service stopped")
 

@@ -9,7 +9,7 @@ generated document once, in place, so that a client generated from it (or schema
 
 - every 4xx/5xx response: ``application/problem+json`` with the ``ProblemPublic`` schema;
 - every operation: ``431`` (headers over CERTIFY_MAX_HEADER_BYTES) and ``503`` (the job store
-  is unreachable; ``Retry-After``);
+  is unreachable, or too many large bodies are being read; ``Retry-After``);
 - an operation that reads a body: ``400`` (not JSON), ``408`` (body too slow), ``413`` (too
   large), ``415`` (not JSON media type), ``422`` (wrong shape or content);
 - an operation behind a bearer token: ``401``.
@@ -37,7 +37,8 @@ _BODY_ERRORS = {
 _AUTH_ERRORS = {"401": "no or unknown bearer token"}
 _EVERY_OPERATION = {
     "431": "the request line and headers exceed CERTIFY_MAX_HEADER_BYTES",
-    "503": "the job store is unavailable; retry after Retry-After seconds",
+    "503": "the job store is unavailable (or, for a body, too many large bodies are being "
+    "read at once); retry after Retry-After seconds",
 }
 #: FastAPI's own validation-error schemas, never sent by this service.
 _FASTAPI_SCHEMAS = ("HTTPValidationError", "ValidationError")

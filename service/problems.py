@@ -57,6 +57,7 @@ from service.errors import (
     QueueFullError,
     ReplayBusyError,
     RequestTimeoutError,
+    ServerBusyError,
     ServiceError,
     StoreUnavailableError,
     UnsupportedMediaTypeError,
@@ -80,6 +81,7 @@ __all__ = [
     "QueueFullError",
     "ReplayBusyError",
     "RequestTimeoutError",
+    "ServerBusyError",
     "ServiceError",
     "StoreUnavailableError",
     "UnsupportedMediaTypeError",
@@ -161,6 +163,7 @@ _TABLE: tuple[tuple[type[BaseException], int, str, str], ...] = (
     (IdempotencyConflictError, 422, "idempotency-conflict", "Idempotency-Key reused"),
     (JobFinishedError, 409, "job-finished", "The job has already finished"),
     (StoreUnavailableError, 503, "store-unavailable", "The job store is unavailable"),
+    (ServerBusyError, 503, "server-busy", "Too many large request bodies at once"),
     (UnhealthyError, 503, "unhealthy", "The service cannot work right now"),
 )
 
@@ -216,8 +219,13 @@ def problem_for(exc: BaseException) -> Problem:
         extra = {"retry_after": exc.retry_after}
     if isinstance(exc, StoreUnavailableError | UnhealthyError):
         headers["Retry-After"] = "5"
-    if isinstance(exc, RequestTimeoutError):
+    if isinstance(exc, ServerBusyError):  # refused before the body was read: close
+        headers |= {"Retry-After": str(exc.retry_after), "Connection": "close"}
+        extra = {"retry_after": exc.retry_after, "limit": exc.limit, "setting": exc.setting}
+    if isinstance(exc, RequestTimeoutError | PayloadTooLargeError):
         headers["Connection"] = "close"
+    if isinstance(exc, PayloadTooLargeError):
+        extra = {"limit": exc.limit, "setting": exc.setting}
     if isinstance(exc, StageError):
         extra = {"stage": exc.stage}
     if isinstance(exc, DatasetTooLargeError | DatasetQuotaError):

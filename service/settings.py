@@ -101,6 +101,20 @@ class ServiceSettings(Settings):
     port: int = Field(8000, ge=0, le=65535)
     no_auth: bool = Field(False, description="no bearer tokens; allowed only on loopback")
     max_body_bytes: int = Field(8 * 1024 * 1024, gt=0, description="larger bodies → 413")
+    max_open_body_bytes: int = Field(
+        4 * 1024 * 1024,
+        gt=0,
+        description="largest body of a request without a valid bearer token (POST /verify "
+        "answers anyone); larger → 413. The largest certificate the default limits allow "
+        "(5000 model rows of n = 6) is about 1.5 MiB",
+    )
+    max_large_bodies: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="most request bodies over 64 KiB read and parsed at once (in threads, off "
+        "the event loop); one more → 503 with Retry-After",
+    )
     body_timeout_s: float = Field(
         60.0,
         gt=0,
@@ -169,6 +183,21 @@ class ServiceSettings(Settings):
     )
     database_pool_size: int = Field(
         10, ge=1, le=1000, description="most PostgreSQL connections of the server process"
+    )
+    database_connect_timeout_s: float = Field(
+        3.0,
+        gt=0,
+        le=600,
+        description="PostgreSQL: most time to open a connection, or to wait for a free one of "
+        "the pool; past it the request answers 503 store-unavailable",
+    )
+    database_statement_timeout_s: float = Field(
+        5.0,
+        gt=0,
+        le=3600,
+        description="most time one store statement may take (PostgreSQL: the server's "
+        "statement_timeout, and the client gives up on a server that does not answer; SQLite: "
+        "the busy timeout, how long a write waits for another writer); past it → 503",
     )
     log_level: str = Field("info")
     log_json: bool = Field(True, description="one JSON object per log line")

@@ -33,6 +33,7 @@ EXPECTED = {
     "cancel_latency.py": "worst case per stage (goal <= 2 s)",
     "large_data.py": "verifies from the certificate alone True",
     "low_rank.py": "holds at every node: True",
+    "verify_flood.py": "healthz latency ms",
 }
 
 

@@ -7,7 +7,7 @@ from fastapi.responses import JSONResponse
 
 from certify import __version__
 from service.deps import State
-from service.health import UnhealthyError, check_health
+from service.health import UnhealthyError
 from service.metrics import CONTENT_TYPE
 from service.problems import PROBLEM_JSON
 from service.schemas import HealthPublic, JWKSPublic, ProblemPublic
@@ -27,10 +27,11 @@ def keys(state: State) -> JSONResponse:
     responses={503: {"model": ProblemPublic, "content": {PROBLEM_JSON: {}}}},
     summary="Health: the store can be read and written, and the data directory written",
 )
-def healthz(state: State) -> dict:
+async def healthz(state: State) -> dict:
     """200 when the service can work; 503 (``checks`` says which failed) when the store cannot
-    be read or written or the data directory cannot be written."""
-    report = check_health(state.store, state.settings.data_dir)
+    be read or written or the data directory cannot be written, or does not answer within
+    1.5 s (a hung store). The checks run in a thread of their own, never on the event loop."""
+    report = await state.health.report()
     if not report.ok:
         raise UnhealthyError(report)
     return {

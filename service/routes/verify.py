@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 from fastapi import APIRouter, Request
-from fastapi.concurrency import run_in_threadpool
 
 from certify.base.errors import SignatureError
 from certify.statement.attest import verify_envelope
-from service.deps import State, json_body
-from service.problems import PROBLEM_JSON, InvalidBodyError
+from service.deps import AppState, State, json_body
+from service.errors import OPEN_BODY_SETTING
+from service.problems import PROBLEM_JSON, AuthRequiredError, InvalidBodyError
 from service.schemas import ProblemPublic, VerifyPublic
 
 router = APIRouter(tags=["certificates"])
@@ -35,9 +37,18 @@ def verify(envelope: object, keys: object) -> dict:
     response_model=VerifyPublic,
     responses={
         400: {**_PROBLEM, "description": "the body is not JSON"},
-        413: {**_PROBLEM, "description": "the body is too large"},
+        413: {
+            **_PROBLEM,
+            "description": "the body is too large: over CERTIFY_MAX_OPEN_BODY_BYTES without "
+            "a bearer token, over CERTIFY_MAX_BODY_BYTES with one",
+        },
         415: {**_PROBLEM, "description": "the body is not application/json"},
         422: {**_PROBLEM, "description": "the body is JSON but not an object"},
+        503: {
+            **_PROBLEM,
+            "description": "too many large bodies are being read (CERTIFY_MAX_LARGE_BODIES); "
+            "retry after Retry-After seconds",
+        },
     },
     summary="Verify a certificate",
     openapi_extra={
@@ -61,11 +72,37 @@ async def verify_certificate(request: Request, state: State) -> dict:
     """``valid: true`` with the signer's keyid and the statement, or ``valid: false`` with the
     named reason (e.g. SignatureMismatchError, RevokedKeyError: a certificate signed by a key
     of ``GET /keys`` with ``status: revoked``). Answers 200 for any JSON object; a body that is
-    not an object is refused with 422."""
-    body = await json_body(request)
+    not an object is refused with 422. Anyone may call it: without a bearer token a body may
+    have at most ``CERTIFY_MAX_OPEN_BODY_BYTES`` (4 MiB, well above the largest certificate),
+    with one ``CERTIFY_MAX_BODY_BYTES``; a large body waits for no one: beyond
+    ``CERTIFY_MAX_LARGE_BODIES`` at once it is refused with 503 and Retry-After."""
+    then = partial(verify_object, keys=state.keyring.jwks())
+    if _has_valid_token(request, state):
+        return await json_body(request, then=then)
+    return await json_body(
+        request, state.settings.max_open_body_bytes, setting=OPEN_BODY_SETTING, then=then
+    )
+
+
+def verify_object(body: object, keys: object) -> dict:
+    """:func:`verify` of a parsed body (run in a worker process for a large one): 422 for a
+    body that is not an object."""
     if not isinstance(body, dict):
         # an envelope is an object (EnvelopePublic): an array, a string or a number is a
         # malformed request, not a certificate that fails to verify
         got = _JSON_KINDS.get(type(body), "a number")
         raise InvalidBodyError([("body", f"must be a JSON object (a DSSE envelope), not {got}")])
-    return await run_in_threadpool(verify, body, state.keyring)
+    return verify(body, keys)
+
+
+def _has_valid_token(request: Request, state: AppState) -> bool:
+    """Whether the request carries a configured bearer token (then it may send bodies up to
+    ``max_body_bytes``; without one, up to ``max_open_body_bytes``)."""
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        return state.auth.no_auth
+    try:
+        state.auth.authenticate(token.strip())
+    except AuthRequiredError:
+        return False
+    return True

@@ -21,6 +21,7 @@ from typing import Any
 from service.store.base import Store, StoreUnavailableError
 from service.store.schema import Connection, Cursor, Dialect
 from service.store.urls import StoreConfigError, redact_url
+from service.store.watchdog import Watchdog
 
 try:
     import psycopg
@@ -83,7 +84,8 @@ class PostgresStore(Store):
         url: str,
         *,
         pool_size: int = 10,
-        timeout_s: float = 5.0,
+        timeout_s: float = 3.0,
+        statement_timeout_s: float = 5.0,
         connect_timeout_s: float = 30.0,
         create: bool = True,
     ) -> None:
@@ -94,20 +96,30 @@ class PostgresStore(Store):
             ) from _IMPORT_ERROR
         self.url = url
         self._transient = _transient_errors()
-        # timeout_s: how long a request waits for a connection before it answers 503
+        # timeout_s: how long a request waits for a connection (a new one, or a free one of
+        # the pool) before it answers 503; statement_timeout_s: how long one transaction may
+        # take, on the server (statement_timeout) and on the client (the watchdog, for a
+        # server that hangs and so never times anything out)
+        self.timeout_s, self.statement_timeout_s = timeout_s, statement_timeout_s
+        self._watchdog = Watchdog()
+        ms = max(1, int(statement_timeout_s * 1000))
         self._pool = ConnectionPool(
             url,
             min_size=1,
             max_size=max(1, pool_size),
             timeout=timeout_s,
             open=False,
-            check=ConnectionPool.check_connection,
+            check=self._check,
             # after an outage the pool's reconnection back-off grows without bound (1, 2, 4 ...
             # s): giving a failing slot up after timeout_s lets the next request start afresh,
             # so the store is usable within about a second of the server's return
             reconnect_timeout=timeout_s,
             name="certify-store",
-            kwargs={"application_name": "funnel-certify", "connect_timeout": 5},
+            kwargs={
+                "application_name": "funnel-certify",
+                "connect_timeout": max(2, round(timeout_s)),  # libpq: whole seconds, ≥ 2
+                "options": f"-c statement_timeout={ms}",
+            },
         )
         self._pool.open(wait=False)
         try:
@@ -140,17 +152,27 @@ class PostgresStore(Store):
                     ) from e
                 time.sleep(0.2)
 
+    def _check(self, conn: Any) -> None:
+        """The pool's check of a connection before it is handed out, within ``timeout_s``."""
+        with self._watchdog.deadline(conn.fileno(), self.timeout_s):
+            ConnectionPool.check_connection(conn)
+
     @contextmanager
     def _transaction(self, durable: bool, serialize: bool) -> Iterator[Connection]:
         try:
-            # the block is one transaction: committed on exit, rolled back on an exception
-            with self._pool.connection() as conn:
-                db = _PgConnection(conn)
-                if not durable:
-                    db.execute("SET LOCAL synchronous_commit TO OFF")
-                if serialize:
-                    db.execute("SELECT pg_advisory_xact_lock(?)", (ADVISORY_LOCK_KEY,))
-                yield db
+            conn = self._pool.getconn()
+            try:
+                # one transaction (committed on exit, rolled back on an exception), the
+                # commit included within statement_timeout_s
+                with self._watchdog.deadline(conn.fileno(), self.statement_timeout_s), conn:
+                    db = _PgConnection(conn)
+                    if not durable:
+                        db.execute("SET LOCAL synchronous_commit TO OFF")
+                    if serialize:
+                        db.execute("SELECT pg_advisory_xact_lock(?)", (ADVISORY_LOCK_KEY,))
+                    yield db
+            finally:
+                self._pool.putconn(conn)
         except self._transient as e:
             raise StoreUnavailableError(
                 f"the PostgreSQL store is unavailable: {type(e).__name__}: "

@@ -144,14 +144,22 @@ class SqliteStore(Store):
 
     @contextmanager
     def _write(self, *, durable: bool = True, serialize: bool = False) -> Iterator[Connection]:
-        with self._write_lock, self._connect(durable) as db:
-            db.execute("BEGIN IMMEDIATE")  # the one writer, across processes
-            try:
-                yield db  # type: ignore[misc]
-            except BaseException:
-                db.execute("ROLLBACK")
-                raise
-            db.execute("COMMIT")
+        if not self._write_lock.acquire(timeout=self.busy_timeout_s):
+            raise StoreUnavailableError(
+                f"the SQLite store is busy: no write of this process finished within "
+                f"{self.busy_timeout_s:g} s (CERTIFY_DATABASE_STATEMENT_TIMEOUT_S)"
+            )
+        try:
+            with self._connect(durable) as db:
+                db.execute("BEGIN IMMEDIATE")  # the one writer, across processes
+                try:
+                    yield db  # type: ignore[misc]
+                except BaseException:
+                    db.execute("ROLLBACK")
+                    raise
+                db.execute("COMMIT")
+        finally:
+            self._write_lock.release()
 
     def _schema_version(self, db: Connection) -> int:
         row = db.execute("PRAGMA user_version").fetchone()

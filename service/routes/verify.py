@@ -6,30 +6,14 @@ from functools import partial
 
 from fastapi import APIRouter, Request
 
-from certify.base.errors import SignatureError
-from certify.statement.attest import verify_envelope
 from service.deps import AppState, State, json_body
 from service.errors import OPEN_BODY_SETTING
-from service.problems import PROBLEM_JSON, AuthRequiredError, InvalidBodyError
+from service.problems import PROBLEM_JSON, AuthRequiredError
 from service.schemas import ProblemPublic, VerifyPublic
+from service.verifying import verify_object
 
 router = APIRouter(tags=["certificates"])
 _PROBLEM = {"model": ProblemPublic, "content": {PROBLEM_JSON: {}}}
-_JSON_KINDS = {list: "an array", str: "a string", bool: "a boolean", type(None): "null"}
-
-
-def verify(envelope: object, keys: object) -> dict:
-    try:
-        v = verify_envelope(envelope, keys)  # type: ignore[arg-type]
-    except SignatureError as e:
-        return {
-            "valid": False,
-            "keyid": None,
-            "statement": None,
-            "error": type(e).__name__,
-            "detail": str(e),
-        }
-    return {"valid": True, "keyid": v.keyid, "statement": v.statement}
 
 
 @router.post(
@@ -82,17 +66,6 @@ async def verify_certificate(request: Request, state: State) -> dict:
     return await json_body(
         request, state.settings.max_open_body_bytes, setting=OPEN_BODY_SETTING, then=then
     )
-
-
-def verify_object(body: object, keys: object) -> dict:
-    """:func:`verify` of a parsed body (run in a worker process for a large one): 422 for a
-    body that is not an object."""
-    if not isinstance(body, dict):
-        # an envelope is an object (EnvelopePublic): an array, a string or a number is a
-        # malformed request, not a certificate that fails to verify
-        got = _JSON_KINDS.get(type(body), "a number")
-        raise InvalidBodyError([("body", f"must be a JSON object (a DSSE envelope), not {got}")])
-    return verify(body, keys)
 
 
 def _has_valid_token(request: Request, state: AppState) -> bool:

@@ -23,7 +23,7 @@ import pytest
 from service.process import ServiceProcess
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-from verify_flood import flood, flood_body  # noqa: E402
+from verify_flood import flood, flood_body
 
 TOKEN = "verify-flood-token-000000000"
 MIB = 1024 * 1024
@@ -89,6 +89,7 @@ def test_beyond_the_large_body_slots_the_next_is_503_with_retry_after(server) ->
     for h in holders:
         h.sendall(body[: size // 2])  # half sent: each holds its slot while it reads
     try:
+        time.sleep(1.0)  # let the server read both holders' headers before any probe
         probe = flood_body(100 * 1024)  # large too (over 64 KiB), and sent whole
         deadline = time.monotonic() + 20
         while True:  # the holders are admitted as soon as the server reads their headers

@@ -14,8 +14,14 @@ Retry-After), so neither the loop's time nor the server's memory grows with the 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import ctypes
 import multiprocessing
+import os
+import signal
+import sys
 import threading
+import time
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -29,6 +35,7 @@ __all__ = ["LARGE_BODY_BYTES", "BodyGate", "declared_length", "parse_body", "rea
 
 #: Bodies up to this size are parsed in the server itself (well under 10 ms of work).
 LARGE_BODY_BYTES = 64 * 1024
+_PR_SET_PDEATHSIG = 1
 
 
 def declared_length(headers: Any) -> int | None:
@@ -71,6 +78,21 @@ def _in_worker(raw: bytes, limit: int, then: Callable[[Any], Any] | None) -> tup
         return False, (type(e), e.args, dict(vars(e)))
 
 
+def _die_with(parent: int) -> None:
+    """A worker's initializer: exit when the server ``parent`` is gone, even by SIGKILL (the
+    Linux parent-death signal, and a thread that polls the parent everywhere)."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="certify-orphan", daemon=True).start()
+
+
 def _rebuilt(cls: type[Exception], args: tuple[Any, ...], state: dict[str, Any]) -> Exception:
     exc = cls.__new__(cls)
     exc.args = args
@@ -110,7 +132,10 @@ class BodyGate:
         with self._lock:
             if self._pool is None:
                 self._pool = ProcessPoolExecutor(
-                    self.slots, mp_context=multiprocessing.get_context("spawn")
+                    self.slots,
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_die_with,
+                    initargs=(os.getpid(),),
                 )
             return self._pool
 

@@ -144,3 +144,24 @@ def test_healthz_answers_within_a_second_under_a_flood_of_large_bodies(server) -
     assert with_token[200] >= 1 and anonymous[200] >= 1
     assert statuses == Counter({200: len(latencies)})
     assert max(latencies) < 1.0, sorted(latencies)[-5:]
+
+
+@pytest.mark.slow
+def test_the_body_workers_exit_when_the_server_is_killed(tmp_path) -> None:
+    from service.process import session_processes
+
+    svc = ServiceProcess(tmp_path, tokens=f"submit:{TOKEN}").start()
+    try:
+        probe = flood_body(100 * 1024)
+        sock = _connect(svc.url, len(probe))
+        sock.sendall(probe)
+        assert _answer(sock)[0] == 200  # parsed in a body worker: the pool is running
+        assert svc.proc is not None
+        session = svc.proc.pid
+        svc.kill()  # SIGKILL of the server alone
+        deadline = time.monotonic() + 10
+        while session_processes(session) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert session_processes(session) == []
+    finally:
+        svc.stop()

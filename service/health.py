@@ -60,6 +60,8 @@ def _data_dir_write(data_dir: Path) -> None:
 #: Most time ``/healthz`` waits for its checks: a store that does not answer within it is
 #: reported as failing (the store's own timeouts end the call later, in the background).
 HEALTH_TIMEOUT_S = 1.5
+#: The checks of the store, in the order they run.
+STORE_CHECKS = ("store_read", "store_write")
 
 
 def check_health(
@@ -113,10 +115,13 @@ class HealthChecker:
         run = self._current()
         try:
             return await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(run)), self.timeout_s)
-        except TimeoutError:
+        except TimeoutError:  # the check running failed, and so does every later store check
             check = self._progress.get("check", "store_read")
-            why = " (the store hangs)" if check.startswith("store") else ""
-            return HealthReport({check: f"no answer within {self.timeout_s:g} s{why}"})
+            later = STORE_CHECKS[STORE_CHECKS.index(check) :] if check in STORE_CHECKS else ()
+            why = f"no answer within {self.timeout_s:g} s"
+            if later:
+                return HealthReport({c: f"{why} (the store does not answer)" for c in later})
+            return HealthReport({check: why})
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)

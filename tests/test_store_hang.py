@@ -69,7 +69,7 @@ def test_a_hung_postgres_answers_503_within_seconds_and_work_resumes(tmp_path, p
         assert again.status_code == 503 and again_s < 6.0, (again.status_code, again_s)
         assert health.status_code == 503, health.text
         assert health.json()["type"].endswith("/unhealthy")
-        assert set(health.json()["checks"]) & {"store_read", "store_write"}
+        assert {"store_read", "store_write"} <= set(health.json()["checks"])
         assert health_s < 2.5, health_s  # the checks' budget is 1.5 s
         deadline = time.monotonic() + 20  # back: the pool reconnects by itself
         while time.monotonic() < deadline:

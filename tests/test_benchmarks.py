@@ -35,6 +35,7 @@ EXPECTED = {
     "low_rank.py": "holds at every node: True",
     "export.py": "u at the data points (t = 0.1), C vs library",
     "fit.py": "ratio direct / coarse-to-fine",
+    "verify_flood.py": "healthz latency ms",
 }
 
 

@@ -40,7 +40,7 @@ def cmd_export(args: argparse.Namespace, console: Console) -> int:
         print(dump_json({**doc, "files": paths}))
     else:
         law = result.law
-        print(f"certificate sha256:{doc['certificate_sha256']} (keyid {doc['keyid']})")
+        print(f"statement sha256:{doc['statement_sha256']} (keyid {doc['keyid']})")
         print(
             f"controller  n = {law.n}, m = {law.m}, N = {law.N} points; "
             f"{law.flops_per_call} flops a call, {law.embedded_doubles * 8} bytes of data"

@@ -181,7 +181,7 @@ class ControllerPublic(BaseModel):
     """``GET /certificates/{id}/controller``: the certificate's controller as source files."""
 
     lang: str = Field(examples=["c", "python"])
-    certificate_sha256: str = Field(
+    statement_sha256: str = Field(
         description="SHA-256 of the signed statement (the DSSE payload), embedded in the code"
     )
     keyid: str = Field(description="the key the certificate was verified against")

@@ -189,8 +189,8 @@ def test_the_c_compiles_strictly_with_math_h_only_and_embeds_the_digest(signed, 
     assert "double fc_margin(double t, const double x[FC_N]);" in header
     payload = base64.b64decode(signed["envelope"]["payload"])
     digest = hashlib.sha256(payload).hexdigest()
-    assert f'#define FC_CERTIFICATE_SHA256 "{digest}"' in header
-    assert exported["py"].CERTIFICATE_SHA256 == digest
+    assert f'#define FC_STATEMENT_SHA256 "{digest}"' in header
+    assert exported["py"].STATEMENT_SHA256 == digest
     # the embedded doubles are what the law says they are
     law = exported["c"].law
     bodies = re.findall(r"static const double \w+(?:\[\w+\])+ = (\{.*?\});", source, re.S)
@@ -564,7 +564,7 @@ def test_rest_controller_endpoint(signed, tmp_path) -> None:
         doc = r.json()
         envelope = client.get(f"/certificates/{cert_id}", headers=h).json()
         payload = base64.b64decode(envelope["payload"])
-        assert doc["certificate_sha256"] == hashlib.sha256(payload).hexdigest()
+        assert doc["statement_sha256"] == hashlib.sha256(payload).hexdigest()
         assert list(doc["files"]) == ["fc_controller.py"] and doc["points"] == 15
         namespace: dict[str, Any] = {}
         exec(compile(doc["files"]["fc_controller.py"], "fc_controller.py", "exec"), namespace)
@@ -602,7 +602,7 @@ def test_sdk_controller_from_a_running_service_compiles(signed, tmp_path) -> Non
         cert_id = done.certificate_url.rsplit("/", 1)[1]
         doc = client.controller(cert_id, "c")
     payload = base64.b64decode(done.envelope["payload"])
-    assert doc["certificate_sha256"] == hashlib.sha256(payload).hexdigest()
+    assert doc["statement_sha256"] == hashlib.sha256(payload).hexdigest()
     for name, text in doc["files"].items():
         (tmp_path / name).write_text(text)
     subprocess.run(["cc", *STRICT, "-c", "fc_controller.c"], cwd=tmp_path, check=True)

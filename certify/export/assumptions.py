@@ -34,7 +34,7 @@ def identity_lines(law: ControlLaw) -> list[str]:
     """Which certificate, signed by whom, for which spec and data."""
     p = law.provenance
     return [
-        f"Certificate: sha256:{p.certificate_sha256}",
+        f"Signed statement: sha256:{p.statement_sha256}",
         "  (SHA-256 of the signed in-toto statement, the DSSE payload of the certificate),",
         f"  verified against the signing key {p.keyid}",
         "  before this code was generated.",

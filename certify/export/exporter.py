@@ -55,7 +55,7 @@ class Export:
         law, p = self.law, self.law.provenance
         return {
             "lang": self.lang,
-            "certificate_sha256": p.certificate_sha256,
+            "statement_sha256": p.statement_sha256,
             "keyid": p.keyid,
             "spec_digest": p.spec_digest,
             "n": law.n,

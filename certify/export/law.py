@@ -55,7 +55,7 @@ class OutputPosterior:
 class Provenance:
     """Which certificate the law comes from and what it guarantees (the header comment)."""
 
-    certificate_sha256: str  # SHA-256 of the signed statement (the DSSE payload bytes)
+    statement_sha256: str  # SHA-256 of the signed statement (the DSSE payload bytes)
     keyid: str
     spec_digest: str
     dataset_sha256: str
@@ -137,7 +137,7 @@ def _floats(v: Any) -> Array:
 
 
 def provenance(
-    predicate: Mapping[str, Any], subject: Any, certificate_sha256: str, keyid: str
+    predicate: Mapping[str, Any], subject: Any, statement_sha256: str, keyid: str
 ) -> Provenance:
     """The certificate's identity and its headline guarantee."""
     pb = predicate.get("probabilistic_bound") or {}
@@ -148,7 +148,7 @@ def provenance(
         if isinstance(s, Mapping) and s.get("name") == "dataset":
             dataset = str((s.get("digest") or {}).get("sha256", ""))
     return Provenance(
-        certificate_sha256=certificate_sha256,
+        statement_sha256=statement_sha256,
         keyid=keyid,
         spec_digest=str(predicate.get("spec_digest", "")),
         dataset_sha256=dataset,

@@ -34,7 +34,7 @@ def _data(law: ControlLaw) -> str:
         ("N", str(law.n)),
         ("M", str(law.m)),
         ("NDATA", str(law.N)),
-        ("CERTIFICATE_SHA256", repr(p.certificate_sha256)),
+        ("STATEMENT_SHA256", repr(p.statement_sha256)),
         ("KEYID", repr(p.keyid)),
         ("INSIDE", "0"),
         ("OUTSIDE_FUNNEL", "1"),

@@ -165,6 +165,7 @@ def _verify_vsa_parser(sub: Any) -> None:
     s.add_argument("vsa")
     s.add_argument("--key", help="public key PEM or JWKS .json (default: configured key)")
     s.add_argument("--cert", help="the certificate: its SHA-256 must be the VSA's subject")
+    _revoked_option(s)
     _common(s)
     s.set_defaults(func=cmd_verify_vsa)
 

@@ -317,7 +317,7 @@ def cmd_verify_vsa(args: argparse.Namespace, console: Console) -> int:
 
     raw = _read_certificate(args.vsa)
     cert = _read_certificate(args.cert) if args.cert else None
-    v = verify_vsa(raw, _verification_keys(args.key), certificate=cert)
+    v = verify_vsa(raw, _verification_keys(args.key, args.revoked), certificate=cert)
     code = EXIT_OK
     if v.result != "PASSED":
         checks = v.statement["predicate"].get("checks", [])

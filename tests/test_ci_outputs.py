@@ -27,7 +27,7 @@ from securesystemslib.exceptions import VerificationError
 from securesystemslib.signer import SSlibKey
 
 from certify.base.canonical import canonical_json
-from certify.base.errors import SignatureMismatchError
+from certify.base.errors import RevokedKeyError, SignatureMismatchError
 from certify.cli import main
 from certify.statement import attest, keys
 from certify.statement.checks import (
@@ -334,6 +334,12 @@ def test_tampered_vsa_is_rejected_everywhere(signed, vsa, tmp_path, capsys) -> N
                  "--cert", str(signed["cert"]), "--json"])  # fmt: skip
     doc = json.loads(capsys.readouterr().out)
     assert code == 0 and doc["verificationResult"] == "PASSED" and doc["certificate_checked"]
+    # a key the caller holds revoked does not verify a VSA either, whatever its source
+    with pytest.raises(RevokedKeyError):
+        verify_vsa(env, [key.public_key()], revoked=[keys.keyid(key.public_key())])
+    code = main(["verify-vsa", str(vsa["path"]), "--key", str(signed["pub"]),
+                 "--revoked", str(signed["pub"])])  # fmt: skip
+    assert code == 3
 
 
 def test_a_failed_verification_gives_a_failed_vsa_and_exit_1(signed, tmp_path) -> None:

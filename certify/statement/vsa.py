@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any, Literal
@@ -175,11 +175,14 @@ def verify_vsa(
     envelope: str | bytes | Mapping[str, Any],
     public_keys: attest.KeySource,
     certificate: bytes | None = None,
+    *,
+    revoked: Iterable[str] = (),
 ) -> VerifiedVSA:
-    """Verify a VSA's DSSE signature (the errors of :func:`attest.verify_payload`), then its
-    statement (InvalidStatementError) and, given ``certificate`` (its bytes), that the subject is
-    that certificate (:class:`SubjectMismatchError`)."""
-    verified = attest.verify_payload(envelope, public_keys, what="VSA")
+    """Verify a VSA's DSSE signature (the errors of :func:`attest.verify_payload`; ``revoked``:
+    key ids the caller holds revoked, as for a certificate), then its statement
+    (InvalidStatementError) and, given ``certificate`` (its bytes), that the subject is that
+    certificate (:class:`SubjectMismatchError`)."""
+    verified = attest.verify_payload(envelope, public_keys, what="VSA", revoked=revoked)
     try:
         statement = jsonio.loads(verified.payload)
     except (ValueError, UnicodeDecodeError) as exc:

@@ -128,9 +128,12 @@ def test_verify_gate_includes_the_confidence(certified, keypair, workdir):
     key = ("--key", str(keypair[1]))
     r = run("verify", str(weak), *key, "--min-probability", str(lo), "--json")
     assert r.returncode == 1, r.stderr
-    assert "confidence 4.94066e-324 is below --min-confidence 0.5" in r.stderr
+    assert "confidence 4.94065645841e-324 is below --min-confidence 0.5" in r.stderr
     doc = json.loads(r.stdout)
-    assert doc["valid"] is True and doc["meets_min_probability"] is False
+    # the lower bound meets the threshold; the confidence check fails the gate
+    assert doc["valid"] is True and doc["meets_min_probability"] is True
+    assert doc["verdict"] == "FAILED" and doc["exit_code"] == 1
+    assert {c["name"]: c["status"] for c in doc["checks"]}["confidence"] == "failed"
     assert run("verify", str(weak), *key).returncode == 0  # no gate: the signature is good
     good = str(certified / "certificate.dsse.json")
     conf = json.loads(base64.b64decode(env["payload"]))["predicate"]["probabilistic_bound"]

@@ -59,9 +59,15 @@ def test_payload_is_sent_once_per_worker_not_per_task(cluster, model, monkeypatc
     assert 1 <= len(pickled) <= 2  # ... one payload per worker (2), or one shared copy
 
 
-def test_certification_on_cluster_equals_local(cluster, paper_data):
+@pytest.fixture(scope="module")
+def local(paper_data):
+    """The certification of fixed_hyperparameter_spec in this process (no cluster), made once:
+    the reference of both cluster runs below."""
+    return certify(fixed_hyperparameter_spec(*paper_data))
+
+
+def test_certification_on_cluster_equals_local(cluster, paper_data, local):
     spec = fixed_hyperparameter_spec(*paper_data)
-    local = certify(spec)
     with dask_backend(cluster.scheduler_address) as client:
         worker_pids = set(client.run(os.getpid).values())
         with distributed.get_task_stream(client) as stream:
@@ -103,7 +109,7 @@ def test_killed_worker_loses_and_doubles_nothing(cluster, model):
     np.testing.assert_array_equal(result.T, reference.T)
 
 
-def test_cli_run_with_dask_flag_equals_local(cluster, paper_data, tmp_path):
+def test_cli_run_with_dask_flag_equals_local(cluster, paper_data, local, tmp_path):
     import json
     import subprocess
     import sys
@@ -119,9 +125,8 @@ def test_cli_run_with_dask_flag_equals_local(cluster, paper_data, tmp_path):
                        text=True, env=env, timeout=300)  # fmt: skip
     assert r.returncode == 0, r.stderr
     remote = json.loads((tmp_path / "o" / "statement.json").read_text())["predicate"]
-    local = certify(spec).predicate
     for k in ("successes", "interval", "per_dimension", "scenario_beta"):
-        assert remote["probabilistic_bound"][k] == local["probabilistic_bound"][k], k
+        assert remote["probabilistic_bound"][k] == local.predicate["probabilistic_bound"][k], k
     assert remote["probabilistic_bound"]["sampler"]["workers"] == 2  # it ran on the cluster
 
 

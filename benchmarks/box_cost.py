@@ -8,7 +8,7 @@ whole-run ratio also carries the machine's load changes between runs), and the t
 Then the 0.99 and 0.999 levels (probability mode) in both domains.
 
     .venv/bin/python benchmarks/box_cost.py                 # 10⁶ × 101², the issue's size
-    .venv/bin/python benchmarks/box_cost.py --quick         # 3·10⁴ × 21², p = 0.99 only
+    .venv/bin/python benchmarks/box_cost.py --quick         # 10⁴ × 21², p = 0.99 only
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
-    S, G = (30_000, 21) if a.quick else (1_000_000, 101)
+    S, G = (10_000, 21) if a.quick else (1_000_000, 101)
     print(f"paper case, beta 4.2735, {S} realizations on {G}x{G}, confidence 1 - 1e-10")
     t_grid, pg = run(S, G, "grid", {"beta": [4.2735, 4.2735]})
     t_box, pb, timings = run(S, G, "box", {"beta": [4.2735, 4.2735]}, with_timings=True)

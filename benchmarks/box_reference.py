@@ -893,7 +893,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.quick:  # the 1-D issue cases and the 2-D lattice on a coarser grid
         cases = [c for c in issue_cases() if c.n == 1 or c.name == "issue-2d-lattice6"]
         cases = [dataclasses.replace(c, grid=min(c.grid, 61 if c.n > 1 else 2001)) for c in cases]
-        S = a.realizations or 5_000
+        S = a.realizations or 2_000  # a smoke run: the Kac–Rice side dominates, not the sample
     else:
         cases = []
         if a.cases in ("all", "issue"):

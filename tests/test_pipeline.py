@@ -160,8 +160,10 @@ def test_infeasible_funnel_is_refused_before_any_work(monkeypatch):
 
 
 def test_montecarlo_seed_does_not_change_the_fit():
-    a = certify(spec(bound={"beta": [3.0, 3.0]}))
-    s = spec(bound={"beta": [3.0, 3.0]})
+    # on the grid domain: the box bound's Kac-Rice stage is the same for both seeds and
+    # plays no part in the fit or in T
+    a = certify(spec(bound={"beta": [3.0, 3.0]}, montecarlo=GRID))
+    s = spec(bound={"beta": [3.0, 3.0]}, montecarlo=GRID)
     s["montecarlo"]["seed"] = 99
     b = certify(s)
     assert a.predicate["gp"] == b.predicate["gp"]

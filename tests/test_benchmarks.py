@@ -50,7 +50,7 @@ def test_quick_run(script: str, tmp_path: Path) -> None:
         [sys.executable, str(ROOT / "benchmarks" / script), "--quick"],
         capture_output=True,
         text=True,
-        timeout=480,  # a hang guard: under `-n 2` a run shares the two cores with another test
+        timeout=480,  # a hang guard: large_data.py ran out of 240 s on 2 cores at load ≈ 10
         cwd=tmp_path,
         env=env,
     )

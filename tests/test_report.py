@@ -389,7 +389,9 @@ def test_three_dimensions_draw_the_chosen_slices() -> None:
         seed=1,
         gp={"restarts": 1},
         bound={"beta": [3.5] * 3},
-        montecarlo={"realizations": 256, "grid": [7, 7, 7], "seed": 0},
+        # the grid domain: the slices and figures are this test's point; the 3-D box bound
+        # (minutes: tests/test_kacrice.py and tests/test_box_*.py test it) is not
+        montecarlo={"realizations": 256, "grid": [7, 7, 7], "seed": 0, "domain": "grid"},
         validation={"starts": 0},
     )
     statement = certify(spec).statement

@@ -57,6 +57,16 @@ def _gate_option(s: argparse.ArgumentParser) -> None:
     )
 
 
+def _calibrated_option(s: argparse.ArgumentParser) -> None:
+    s.add_argument(
+        "--require-calibrated",
+        action="store_true",
+        dest="require_calibrated",
+        help="exit 1 unless the certificate has a calibration section (spec "
+        "validation.holdout) whose coverage is not clearly below its nominal level",
+    )
+
+
 def _junit_option(s: argparse.ArgumentParser) -> None:
     s.add_argument(
         "--junit",
@@ -106,6 +116,7 @@ def _run_parser(sub: Any) -> None:
         help="stop with an error (exit 2) when the run takes longer (default: no limit)",
     )
     _gate_option(s)
+    _calibrated_option(s)
     _junit_option(s)
     _common(s)
     s.set_defaults(func=cmd_run)
@@ -138,6 +149,7 @@ def _verify_parser(sub: Any) -> None:
         dest="min_confidence",
         help="exit 1 unless the interval's confidence is >= this (default with a gate: 0.5)",
     )
+    _calibrated_option(s)
     _junit_option(s)
     s.add_argument(
         "--vsa",
@@ -233,6 +245,7 @@ def _submit_parser(sub: Any) -> None:
     s.add_argument("--out", default="out")
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
     _gate_option(s)
+    _calibrated_option(s)
     _junit_option(s)
     _common(s)
     s.set_defaults(func=cmd_submit)

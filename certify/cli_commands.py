@@ -148,7 +148,9 @@ def _gate_exit(
     from certify.statement.attest import envelope_to_json
     from certify.statement.checks import certificate_checks
 
-    checks = certificate_checks(statement, signature)
+    checks = certificate_checks(
+        statement, signature, require_calibrated=getattr(args, "require_calibrated", False)
+    )
     # the bytes of certificate.dsse.json, as written
     cert = None if envelope is None else envelope_to_json(envelope).encode("utf-8")
     ci_outputs(args, command, checks, statement, cert, console)
@@ -261,6 +263,7 @@ def _verify_checks(args: argparse.Namespace, raw: bytes, console: Console) -> tu
         verified.statement,
         SignatureStatus(True, keyid=verified.keyid, against=against),
         check_decision=False,  # as before: without --min-probability the decision is not gated
+        require_calibrated=args.require_calibrated,
         **limits,
     )
     ci_outputs(args, "verify", checks, verified.statement, raw, console)

@@ -28,6 +28,7 @@ from certify.statement.lowerbase import LowerBound, LowerResult, Prepared, fixed
 from certify.statement.spec import Limits, Problem, parse_spec
 
 if TYPE_CHECKING:
+    from certify.bounds.calibration import Calibration
     from certify.bounds.montecarlo import MonteCarloResult
     from certify.bounds.stats import ProbabilisticBound
     from certify.control.funnel import Controller, FunnelParameters
@@ -55,6 +56,7 @@ STAGES = (
     "sigma_bar",
     "montecarlo",
     "box_bound",
+    "calibration",
     "controller",
     "simulate",
     "sign",
@@ -98,6 +100,8 @@ class CertificationResult:
     stages: tuple[StageRun, ...] = ()
     #: What the lower-bound method of montecarlo.domain computed (certify.statement.lower).
     lower_bound: LowerResult | None = None
+    #: validation.holdout: the held-out calibration (None: holdout off).
+    calibration: Calibration | None = None
 
     @property
     def predicate(self) -> dict[str, Any]:
@@ -267,6 +271,10 @@ def _certify(
     gate = _gate(problem, model, sb, member, on_sequential, run, options)
     mc = _montecarlo(problem, model, gate, run, options)
     lower_result, seq = _lower_bound(problem, model, sb, mc, member, gate, run, options)
+    calibration = _calibration(problem, lower_result.probabilistic.beta, run)
+    if calibration is not None and calibration.warnings():
+        notes += calibration.warnings()
+        warn_all(calibration.warnings(), stacklevel=4)
     controller = _controller(problem, model, lower_result.probabilistic, run)
     validation = _simulate(problem, controller, model, truth, run)
     with run.stage("sign") as st:
@@ -283,6 +291,7 @@ def _certify(
             sequential=seq,
             build=built,
             lower_bound=lower_result,
+            calibration=calibration,
         )
         statement, envelope = _sign(problem, predicate.to_json(), signer, run, st)
     return CertificationResult(
@@ -304,6 +313,7 @@ def _certify(
         build=built,
         stages=tuple(run.stages),
         lower_bound=lower_result,
+        calibration=calibration,
     )
 
 
@@ -322,16 +332,46 @@ def _validate(
 
 def _fit(problem: Problem, run: StageRunner) -> ModelBuild:
     with run.stage("fit", problem.n) as st:
-        return build_model(
+        return _build(problem, problem.data.x, problem.data.y, st.check)
+
+
+def _build(problem: Problem, x: np.ndarray, y: np.ndarray, check: Poll | None) -> ModelBuild:
+    """The model of rows ``x``, ``y`` with the spec's gp options (the fit stage's build)."""
+    return build_model(
+        x,
+        y,
+        None if problem.noise_std == "fit" else problem.noise_std,
+        problem.gp.hyperparameters,
+        restarts=problem.gp.restarts,
+        seed=problem.gp.seed,
+        box_width=problem.sets.state[:, 1] - problem.sets.state[:, 0],
+        fit_points=problem.gp.fit_points,
+        max_points=problem.data.max_points,
+        check=check,
+    )
+
+
+def _calibration(problem: Problem, beta: tuple[float, ...], run: StageRunner) -> Calibration | None:
+    """validation.holdout: refit without the held-out rows (the fit stage's options), and the
+    band's coverage at them (certify.bounds.calibration); None when holdout is off."""
+    from certify.bounds.calibration import calibrate
+
+    fraction = problem.validation.holdout
+    if fraction is None:
+        return None
+    with run.stage("calibration", problem.n) as st:
+        st.used(1)
+
+        def refit(x: np.ndarray, y: np.ndarray) -> GPModel:
+            return _build(problem, x, y, st.check).model
+
+        return calibrate(
             problem.data.x,
             problem.data.y,
-            None if problem.noise_std == "fit" else problem.noise_std,
-            problem.gp.hyperparameters,
-            restarts=problem.gp.restarts,
-            seed=problem.gp.seed,
-            box_width=problem.sets.state[:, 1] - problem.sets.state[:, 0],
-            fit_points=problem.gp.fit_points,
-            max_points=problem.data.max_points,
+            beta,
+            fraction,
+            problem.validation.seed,
+            refit,
             check=st.check,
         )
 

@@ -396,6 +396,25 @@ def box_lower_curve(model: GPModel, pb: Mapping[str, Any], state: Array) -> BoxC
     )
 
 
+def calibration_figures(predicate: Mapping[str, Any], out: Path) -> list[Figure]:
+    """The QQ plot of the held-out standardized residuals (none without ``calibration``)."""
+    from certify.report.calibration_part import figure_qq
+
+    c = predicate.get("calibration")
+    if not isinstance(c, Mapping):
+        return []
+    path = figure_qq(out / "fig_calibration_qq.svg", c)
+    return [
+        Figure(
+            key="calibration",
+            title="QQ plot — held-out standardized residuals",
+            alt="Quantiles of z = (y − μ)/√(σ² + σ_n²) at the held-out rows against the "
+            "standard normal's, per output; on the dashed line z is N(0, 1).",
+            svg=_read_svg(path),
+        )
+    ]
+
+
 def report_figures(
     predicate: Mapping[str, Any],
     *,
@@ -431,4 +450,5 @@ def report_figures(
         T, resample = resample_sup_statistics(model, pb, state, resample_limit)
         curve = box_lower_curve(model, pb, state) if box_curve else None
         figures.append(probability_figure(T, pb, resample, out, curve))
+        figures += calibration_figures(predicate, out)
     return ReportFigures(tuple(figures), resample, run, curve)

@@ -28,6 +28,7 @@ from typing import Any
 from certify.base.errors import CertifyError
 from certify.report.blocks import code
 from certify.report.bound_sections import bounds_section, montecarlo_section
+from certify.report.calibration_part import calibration_block
 from certify.report.fields import (
     ReportError,
     Signature,
@@ -225,6 +226,7 @@ def render_report(
         bounds_section(pred),
         controller_section(pred, by_key.get("trajectories", []) + by_key.get("funnel", [])),
         validation_section(pred, made.validation if made else None),
+        calibration_block(pred, by_key.get("calibration", [])),
         montecarlo_section(
             pred,
             by_key.get("probability", []),

@@ -27,6 +27,8 @@ from certify.statement.schema import (
     PREDICATE_TYPE,
     SCHEMA_PATH,
     STATEMENT_TYPE,
+    CalibrationOutput,
+    CalibrationSection,
     ControllerSection,
     DataRecordSection,
     DerivativeSection,
@@ -42,6 +44,7 @@ from certify.statement.schema import (
     Predicate,
     ProbabilisticBoundSection,
     ProbabilitySearchSection,
+    ResidualSummary,
     RowChoiceSection,
     SamplerSection,
     SetsSection,
@@ -55,6 +58,7 @@ from certify.statement.schema import (
 
 if TYPE_CHECKING:  # the builder reads these results; the schema itself needs none of them
     from certify.bounds.boxstatement import BoxStatement
+    from certify.bounds.calibration import Calibration
     from certify.bounds.correlation import FactorInfo
     from certify.bounds.montecarlo import MonteCarloResult
     from certify.bounds.rkhs import DeterministicBound, SigmaBar
@@ -507,6 +511,46 @@ def _sequential_guarantee(
     return member.sequential_guarantee(problem, result, seq, sample, verdict, shown)
 
 
+def calibration_section(c: Calibration) -> CalibrationSection:
+    """``validation.holdout``: the held-out calibration (certify.bounds.calibration)."""
+    from certify.bounds.calibration import SPLIT_RULE, quantile_levels
+    from certify.model.subsets import indices_digest
+
+    levels = list(quantile_levels())
+    outputs = [
+        CalibrationOutput(
+            beta=b,
+            nominal=o.nominal,
+            covered=o.covered,
+            n=o.n,
+            coverage=o.coverage,
+            interval=list(o.interval),
+            ok=o.ok,
+            z=ResidualSummary(
+                mean=o.z_mean,
+                sd=o.z_sd,
+                max_abs=o.z_max_abs,
+                levels=levels,
+                quantiles=list(o.z_quantiles),
+            ),
+        )
+        for b, o in zip(c.beta, c.outputs, strict=True)
+    ]
+    return CalibrationSection(
+        holdout=c.holdout,
+        seed=c.seed,
+        rule=SPLIT_RULE,
+        rows_in=c.rows_total,
+        held_out=len(c.rows),
+        indices=list(c.rows),
+        indices_sha256=indices_digest(c.rows),
+        confidence=c.confidence,
+        outputs=outputs,
+        ok=c.ok,
+        warnings=list(c.warnings()),
+    )
+
+
 def build_predicate(
     problem: Problem,
     *,
@@ -522,6 +566,7 @@ def build_predicate(
     sequential: SequentialBound | None = None,
     build: ModelBuild | None = None,
     lower_bound: LowerResult | None = None,
+    calibration: Calibration | None = None,
 ) -> Predicate:
     """The certificate's predicate from the pipeline's results: the one place it is written.
 
@@ -529,7 +574,7 @@ def build_predicate(
     statement (:meth:`certify.statement.sequential.SequentialBound.grid_bound`). ``build``: how the
     model's rows were chosen (fit subset, reduction; certify.model.subsets). ``lower_bound``:
     the lower-bound method's result (certify.statement.lower); without it, ``box`` (a box
-    statement) or the grid statement."""
+    statement) or the grid statement. ``calibration``: the held-out calibration (holdout)."""
     params = controller.params
     learned = any(r.noise_fitted for r in fit)
     result = lower_bound or _lower_result(probabilistic, box, search)
@@ -551,4 +596,5 @@ def build_predicate(
             problem, probabilistic, params.reach_time, seq=sequential, result=result
         ),
         data=data_record_section(problem),
+        calibration=None if calibration is None else calibration_section(calibration),
     )

@@ -10,8 +10,9 @@ The checks, in this order (:data:`CHECK_NAMES`):
 - ``confidence``: the interval's confidence is ≥ ``--min-confidence`` (with a
   ``--min-probability`` and no ``--min-confidence``: ≥ 0.5, the spec's floor; skipped without
   either);
-- ``calibration``: the certificate's held-out calibration section; skipped, saying so, while
-  the certificate has none;
+- ``calibration``: the certificate's held-out calibration section (spec ``validation.holdout``);
+  skipped, saying so, while the certificate has none; with ``--require-calibrated`` it gates
+  (exit 1), and a missing section then fails;
 - ``validation``: the closed-loop simulation reached X_b from every start without leaving the
   funnel;
 - ``fields``: the predicate carries every section the contract requires (:data:`REQUIRED_FIELDS`);
@@ -48,8 +49,12 @@ REQUIRED_FIELDS = (
 )
 
 CALIBRATION_MISSING = (
-    "the certificate has no calibration section yet (held-out calibration, spec "
-    "validation.holdout, is added by a later issue): not checked"
+    "the certificate has no calibration section (held-out calibration, spec "
+    "validation.holdout): not checked"
+)
+CALIBRATION_REQUIRED = (
+    "--require-calibrated: the certificate has no calibration section; fix: certify with the "
+    "spec's validation.holdout set (e.g. 0.2)"
 )
 
 
@@ -60,10 +65,12 @@ class Check:
     name: str
     status: Status
     message: str
+    #: gates although not in GATING_CHECKS (``calibration`` with ``--require-calibrated``)
+    required: bool = False
 
     @property
     def gating(self) -> bool:
-        return self.name in GATING_CHECKS
+        return self.required or self.name in GATING_CHECKS
 
     def to_json(self) -> dict[str, str]:
         return {"name": self.name, "status": self.status, "message": self.message}
@@ -171,20 +178,30 @@ def confidence_check(statement: Mapping[str, Any], min_confidence: float | None)
     return Check("confidence", "passed", f"confidence {confidence:.12g} >= {min_confidence:.12g}")
 
 
-def calibration_check(statement: Mapping[str, Any]) -> Check:
-    """The calibration section's own verdict (``ok``); skipped while there is none."""
+def calibration_check(statement: Mapping[str, Any], required: bool = False) -> Check:
+    """The calibration section's own verdict (``ok``); skipped while there is none, failed
+    then when ``required`` (``--require-calibrated``, which makes the check gate)."""
     section = statement["predicate"].get("calibration")
     if not isinstance(section, Mapping):
+        if required:
+            return Check("calibration", "failed", CALIBRATION_REQUIRED, required)
         return Check("calibration", "skipped", CALIBRATION_MISSING)
     ok = section.get("ok")
     if not isinstance(ok, bool):
+        status: Status = "failed" if required else "skipped"
         return Check(
-            "calibration", "skipped", "the calibration section carries no verdict (ok): not checked"
+            "calibration", status, "the calibration section carries no verdict (ok)", required
         )
-    detail = ", ".join(
-        f"{k} {section[k]}" for k in ("coverage", "interval", "nominal") if k in section
+    outputs = section.get("outputs") or []
+    detail = "; ".join(
+        f"output {i}: {o.get('covered')}/{o.get('n')} held-out points in the band, interval "
+        f"[{o['interval'][0]:.3g}, {o['interval'][1]:.3g}] vs nominal {o.get('nominal', 0):.4g}"
+        for i, o in enumerate(outputs)
+        if isinstance(o, Mapping) and isinstance(o.get("interval"), list)
     )
-    return Check("calibration", "passed" if ok else "failed", detail or f"ok {ok}")
+    if not ok:
+        detail = f"coverage clearly below the nominal level: {detail}"
+    return Check("calibration", "passed" if ok else "failed", detail or f"ok {ok}", required)
 
 
 def validation_check(statement: Mapping[str, Any]) -> Check:
@@ -232,12 +249,14 @@ def certificate_checks(
     min_probability: float | None = None,
     min_confidence: float | None = None,
     check_decision: bool = True,
+    require_calibrated: bool = False,
 ) -> Checks:
     """Every check of :data:`CHECK_NAMES` on ``statement`` (None: its signature did not verify,
     so nothing it says is checked and the other checks are skipped). ``check_decision``: see
     :func:`probability_check`. With a ``min_probability`` and no ``min_confidence`` the
     confidence must still reach the spec's floor (CONFIDENCE_FLOOR, 0.5): a lower bound that
-    holds with a probability below it proves nothing, however high (issue 23 §6)."""
+    holds with a probability below it proves nothing, however high (issue 23 §6).
+    ``require_calibrated``: the calibration check gates (a missing section fails it)."""
     from certify.statement.spec_ranges import CONFIDENCE_FLOOR
 
     if min_confidence is None and min_probability is not None:
@@ -252,7 +271,7 @@ def certificate_checks(
         checks = (
             probability_check(statement, min_probability, check_decision=check_decision),
             confidence_check(statement, min_confidence),
-            calibration_check(statement),
+            calibration_check(statement, require_calibrated),
             validation_check(statement),
             fields_check(statement),
             signature_check(signature),

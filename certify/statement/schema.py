@@ -35,6 +35,8 @@ __all__ = [
     "SCHEMA_PATH",
     "STATEMENT_TYPE",
     "BlasLibrarySection",
+    "CalibrationOutput",
+    "CalibrationSection",
     "ControllerSection",
     "DataRecordSection",
     "DerivativeSection",
@@ -51,6 +53,7 @@ __all__ = [
     "Predicate",
     "ProbabilisticBoundSection",
     "ProbabilitySearchSection",
+    "ResidualSummary",
     "RowChoiceSection",
     "SamplerSection",
     "SetsSection",
@@ -444,6 +447,44 @@ class ValidationSection(PlantSection):
     )
 
 
+class ResidualSummary(Section):
+    """The standardized residuals z = (y − μ)/√(σ² + σ_n²) at the held-out points."""
+
+    mean: float
+    sd: float
+    max_abs: float
+    levels: Vector = Field(description="plotting positions (k + 1/2)/K of `quantiles`")
+    quantiles: Vector = Field(description="z's empirical quantiles at `levels` (QQ plot)")
+
+
+class CalibrationOutput(Section):
+    beta: float
+    nominal: float = Field(description="2Φ(β) − 1, the pointwise level the band must reach")
+    covered: int = Field(description="held-out points with |y − μ| ≤ β √(σ² + σ_n²)")
+    n: int
+    coverage: float
+    interval: Interval = Field(description="exact two-sided Clopper–Pearson interval")
+    ok: bool = Field(description="the interval's upper end ≥ nominal")
+    z: ResidualSummary
+
+
+class CalibrationSection(Section):
+    """``validation.holdout``: the band's coverage at held-out rows after a refit without them
+    (certify/bounds/calibration.py); absent when holdout is off."""
+
+    holdout: float
+    seed: int
+    rule: str
+    rows_in: int
+    held_out: int
+    indices: list[int] = Field(description="sorted held-out row indices into the data as given")
+    indices_sha256: str = Field(description="SHA-256 of the canonical JSON of `indices`")
+    confidence: float = Field(description="confidence of the Clopper–Pearson intervals")
+    outputs: list[CalibrationOutput]
+    ok: bool = Field(description="every output's coverage is not clearly below its nominal")
+    warnings: list[str]
+
+
 class SetsSection(Section):
     state: Matrix
     initial: Matrix
@@ -516,6 +557,7 @@ class Predicate(Section):
     sets: SetsSection
     guarantee: str
     data: DataRecordSection | None = OMIT_IF_NONE
+    calibration: CalibrationSection | None = OMIT_IF_NONE
     # Added by attest.build_statement when the statement is made:
     spec_digest: str | None = OMIT_IF_NONE
     software: Software | None = OMIT_IF_NONE

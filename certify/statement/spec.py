@@ -49,7 +49,7 @@ from certify.statement.spec_data import (
     parse_inputs,
     plain_arrays,
 )
-from certify.statement.spec_problem import Limits, Problem, ValidationSection
+from certify.statement.spec_problem import Limits, Problem
 from certify.statement.spec_schema import Spec, check_signable, problems_from
 from certify.statement.spec_sections import (
     computable_problems,
@@ -61,6 +61,7 @@ from certify.statement.spec_sections import (
     parse_rkhs,
     parse_sets,
     parse_system,
+    parse_validation,
     stop_problems,
 )
 from certify.statement.spec_tables import is_trajectory_csv, parse_csv, trajectory_table
@@ -102,7 +103,7 @@ def parse_spec(obj: Any, limits: Limits | None = None) -> Problem:
     montecarlo = parse_montecarlo(spec.montecarlo, n, problems)
     rkhs = parse_rkhs(spec.rkhs, n, problems)
     funnel = parse_funnel(spec.funnel, sets.target, problems)
-    validation = ValidationSection(spec.validation.starts, spec.validation.seed)
+    validation = parse_validation(spec.validation, N, problems)
     problems.extend(stop_problems(spec))
     for rule in limit_rules(spec, n, N, system.g.shape[1], montecarlo.grid, parsed.field):
         problem = rule.check(limits)

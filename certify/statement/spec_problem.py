@@ -256,10 +256,12 @@ class FunnelSection:
 
 @dataclass(frozen=True)
 class ValidationSection:
-    """``validation``: random closed-loop starts in X_a and their seed."""
+    """``validation``: random closed-loop starts in X_a and their seed; ``holdout`` (None: off)
+    the fraction of rows held out for the calibration (certify.bounds.calibration)."""
 
     starts: int
     seed: int
+    holdout: float | None = None
 
 
 @dataclass(frozen=True, eq=False)

@@ -248,6 +248,15 @@ RANGES: tuple[NumberRange, ...] = (
     ),
     _count("validation.starts", 0, "max_validation_starts", "each start is simulated 3 times"),
     NumberRange("validation.seed", 0, SAFE_INTEGER, _SEED, "use a smaller seed"),
+    NumberRange(
+        "validation.holdout",
+        0.0,
+        0.5,
+        "the fraction of rows held out for the calibration; the GP is refitted on the rest, "
+        "which must stay at least half of the data",
+        "give a fraction > 0 and ≤ 0.5, e.g. 0.2, or leave it out (no calibration)",
+        lo_open=True,
+    ),
 )
 
 

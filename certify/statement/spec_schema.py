@@ -308,7 +308,16 @@ class FunnelSpec(_Model):
 
 class ValidationSpec(_Model):
     starts: int = Field(DEFAULT_VALIDATION_STARTS, ge=0)
-    seed: Seed = 0
+    seed: Seed = Field(
+        0, description="seed of the random starts and of the held-out rows (holdout)"
+    )
+    holdout: float | None = Field(
+        None,
+        allow_inf_nan=False,
+        description="held-out calibration: this fraction in (0, 0.5] of the rows (chosen with "
+        "validation.seed) is held out, the GP refitted on the rest and the coverage of "
+        "beta*sqrt(sigma^2 + noise_std^2) checked there; absent: off",
+    )
 
 
 class Spec(_Model):

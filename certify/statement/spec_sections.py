@@ -32,6 +32,7 @@ from certify.statement.spec_problem import (
     RKHSSection,
     SetsSection,
     SystemSection,
+    ValidationSection,
     default_grid,
     domain_problem,
 )
@@ -44,6 +45,7 @@ from certify.statement.spec_schema import (
     SetsSpec,
     Spec,
     SystemSpec,
+    ValidationSpec,
     matrix,
 )
 
@@ -58,6 +60,7 @@ __all__ = [
     "parse_rkhs",
     "parse_sets",
     "parse_system",
+    "parse_validation",
     "stop_problems",
 ]
 
@@ -358,3 +361,16 @@ def stop_problems(spec: Spec) -> list[FieldProblem]:
             )
         )
     return out
+
+
+def parse_validation(v: ValidationSpec, N: int, problems: list[FieldProblem]) -> ValidationSection:
+    """``validation``; a ``holdout`` must hold out at least one row (⌊holdout · N⌋ ≥ 1)."""
+    if v.holdout is not None and 0 < v.holdout <= 0.5 and math.floor(v.holdout * N) < 1:
+        problems.append(
+            FieldProblem(
+                "validation.holdout",
+                f"{v.holdout:g} of the {N} data rows holds out no row (floor(holdout * N) = 0); "
+                "fix: give a larger fraction (≤ 0.5) or more data, or leave holdout out",
+            )
+        )
+    return ValidationSection(v.starts, v.seed, v.holdout)

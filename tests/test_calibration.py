@@ -192,4 +192,3 @@ def test_bad_holdout_names_the_field_and_the_fix(holdout, words):
         parse_spec(calibration_spec(holdout=holdout))
     text = str(e.value) + " ".join(str(p) for p in getattr(e.value, "problems", []))
     assert "validation.holdout" in text and words in text and "fix" in text
-

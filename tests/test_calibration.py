@@ -192,3 +192,17 @@ def test_bad_holdout_names_the_field_and_the_fix(holdout, words):
         parse_spec(calibration_spec(holdout=holdout))
     text = str(e.value) + " ".join(str(p) for p in getattr(e.value, "problems", []))
     assert "validation.holdout" in text and words in text and "fix" in text
+
+
+def test_report_has_the_qq_plot_and_the_table(good, bad, tmp_path):
+    from certify.report.calibration_part import calibration_block
+    from certify.report.figures import calibration_figures
+
+    pred = bad[1]["statement"]["predicate"]
+    figs = calibration_figures(pred, tmp_path)
+    assert [f.key for f in figs] == ["calibration"] and figs[0].svg.lstrip().startswith(b"<")
+    html = str(calibration_block(pred, figs))
+    assert "Held-out calibration" in html and "clearly below" in html and "fig-calibration" in html
+    assert "not below" in str(calibration_block(good[1]["statement"]["predicate"], []))
+    plain = {k: v for k, v in pred.items() if k != "calibration"}
+    assert calibration_figures(plain, tmp_path) == [] and calibration_block(plain, []) is None

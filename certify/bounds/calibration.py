@@ -26,9 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.special
-import scipy.stats
 from numpy.typing import NDArray
 
+from certify.bounds import stats
 from certify.model.gp import Check, GPModel
 
 __all__ = [
@@ -129,11 +129,9 @@ def nominal_level(beta: float) -> float:
 
 
 def clopper_pearson(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
-    """The exact two-sided interval of a binomial proportion (k successes of n)."""
-    a = 1.0 - confidence
-    lo = 0.0 if k == 0 else float(scipy.stats.beta.ppf(a / 2, k, n - k + 1))
-    hi = 1.0 if k == n else float(scipy.stats.beta.ppf(1 - a / 2, k + 1, n - k))
-    return lo, hi
+    """The exact two-sided interval of a binomial proportion (certify.bounds.stats)."""
+    ci = stats.clopper_pearson(k, n, confidence)
+    return ci.lo, ci.hi
 
 
 def quantile_levels() -> tuple[float, ...]:

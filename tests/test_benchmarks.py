@@ -36,6 +36,7 @@ EXPECTED = {
     "export.py": "u at the data points (t = 0.1), C vs library",
     "fit.py": "ratio direct / coarse-to-fine",
     "verify_flood.py": "healthz latency ms",
+    "calibration.py": "noise understated 10x",
 }
 
 

@@ -206,3 +206,21 @@ def test_report_has_the_qq_plot_and_the_table(good, bad, tmp_path):
     assert "not below" in str(calibration_block(good[1]["statement"]["predicate"], []))
     plain = {k: v for k, v in pred.items() if k != "calibration"}
     assert calibration_figures(plain, tmp_path) == [] and calibration_block(plain, []) is None
+
+
+def test_a_cancel_in_the_calibration_stage_names_it():
+    """The stage polls the run's checkpoint like every other: a cancel requested when it
+    starts ends the run with CanceledError naming ``calibration``."""
+    from certify.base.deadline import Checkpoint
+    from certify.base.errors import CanceledError
+    from certify.pipeline import RunOptions, certify
+
+    seen: list[str] = []
+    with pytest.raises(CanceledError) as e:
+        certify(
+            calibration_spec(),
+            progress=lambda stage, done, total: seen.append(stage),
+            options=RunOptions(n_jobs=1),
+            checkpoint=Checkpoint(cancel=lambda: "calibration" in seen),
+        )
+    assert e.value.stage == "calibration" and "controller" not in seen

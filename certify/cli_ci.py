@@ -60,7 +60,11 @@ def write_vsa(
     from certify.statement.attest import envelope_to_json
     from certify.statement.vsa import Policy, build_vsa, sign_vsa
 
-    policy = Policy(min_probability=args.min_probability, min_confidence=args.min_confidence)
+    policy = Policy(
+        min_probability=args.min_probability,
+        min_confidence=args.min_confidence,
+        require_calibrated=bool(getattr(args, "require_calibrated", False)),
+    )
     statement = build_vsa(
         certificate=certificate,
         resource_uri=args.resource_uri or Path(args.cert).name,

@@ -224,3 +224,19 @@ def test_a_cancel_in_the_calibration_stage_names_it():
             checkpoint=Checkpoint(cancel=lambda: "calibration" in seen),
         )
     assert e.value.stage == "calibration" and "controller" not in seen
+
+
+def test_the_vsa_records_the_calibration_policy(bad, keys, tmp_path):
+    import base64
+
+    cert = str(bad[2] / "certificate.dsse.json")
+    vsa = tmp_path / "vsa.json"
+    base = ["verify", cert, "--key", keys[1], "--vsa", str(vsa), "--vsa-key", keys[0]]
+    assert cli.main([*base, "--require-calibrated"]) == 1
+    payload = json.loads(base64.b64decode(json.loads(vsa.read_text())["payload"]))
+    pred = payload["predicate"]
+    assert pred["policy"]["content"]["require_calibrated"] is True
+    assert pred["verificationResult"] == "FAILED"
+    assert cli.main(base) == 0  # report-only: the policy does not name it
+    payload = json.loads(base64.b64decode(json.loads(vsa.read_text())["payload"]))
+    assert "require_calibrated" not in payload["predicate"]["policy"]["content"]

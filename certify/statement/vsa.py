@@ -56,15 +56,20 @@ class Policy:
     min_confidence: float | None = None
     required_fields: tuple[str, ...] = REQUIRED_FIELDS
     checks: tuple[str, ...] = CHECK_NAMES
+    #: ``--require-calibrated``: recorded only when given (the policy is otherwise unchanged)
+    require_calibrated: bool = False
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        doc: dict[str, Any] = {
             "uri": POLICY_URI,
             "min_probability": self.min_probability,
             "min_confidence": self.min_confidence,
             "required_fields": list(self.required_fields),
             "checks": list(self.checks),
         }
+        if self.require_calibrated:
+            doc["require_calibrated"] = True
+        return doc
 
     def digest(self) -> str:
         """Hex SHA-256 of the RFC 8785 canonical JSON of :meth:`to_json`."""

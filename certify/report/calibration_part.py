@@ -26,14 +26,15 @@ _BELOW_TEXT = "coverage clearly below the nominal level: the model may be misspe
 def figure_qq(path: Path, section: Mapping[str, Any]) -> Path:
     """The recorded quantiles of z per output against the N(0, 1) quantiles at their levels."""
     fig, ax = plt.subplots(figsize=(4.6, 4.2))
-    lim = 3.0
+    reach = 2.0
     for i, o in enumerate(list_of(section, "outputs")):
         z = section_of(o, "z")
         q = np.asarray(z.get("quantiles", []), dtype=float)
         ref = scipy.stats.norm.ppf(np.asarray(z.get("levels", []), dtype=float))
-        ax.plot(ref, q, "o-", ms=3.5, lw=1, label=f"output {i + 1}")
-        lim = max(lim, float(np.max(np.abs(q), initial=0.0)), float(np.max(np.abs(ref))))
-    ax.plot([-lim, lim], [-lim, lim], "k--", lw=0.8, label="N(0, 1)")
+        ax.plot(ref, q, "o-", ms=3.5, lw=1, label=f"f{i + 1}")
+        reach = max(reach, float(np.max(np.abs(ref), initial=0.0)) + 0.25)
+    ax.plot([-reach, reach], [-reach, reach], "k--", lw=0.8, label="N(0, 1)")
+    ax.set_xlim(-reach, reach)
     ax.set_xlabel("standard normal quantile")
     ax.set_ylabel("quantile of z = (y − μ)/√(σ² + σₙ²)")
     ax.legend(fontsize=8)

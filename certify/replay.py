@@ -57,7 +57,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from certify.base import stack
-from certify.base.errors import ConvergenceWarning, FieldProblem, SpecMismatchError
+from certify.base.errors import ConvergenceWarning
 from certify.statement import attest
 
 __all__ = [
@@ -228,17 +228,7 @@ def replay(
 
     verified = attest.verify_envelope(envelope, keys)
     original = verified.statement["predicate"]
-    expected = str(original.get("spec_digest"))
-    got = attest.spec_digest(spec)
-    if got != expected:
-        raise SpecMismatchError(
-            FieldProblem(
-                "spec",
-                f"its digest sha256:{got[:16]}… is not the certificate's spec_digest "
-                f"sha256:{expected[:16]}…: this is not the spec the certificate was computed "
-                "from (a changed datum, setting or seed changes the digest); give that spec",
-            )
-        )
+    attest.check_spec_digest(original, spec)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)  # the certificate has them too
         result = certify(spec, options=options, limits=limits, checkpoint=checkpoint, truth=truth)
@@ -260,7 +250,7 @@ def replay(
     return Replay(
         reproduced=all(c.ok for c in comparisons),
         keyid=verified.keyid,
-        spec_digest=expected,
+        spec_digest=str(original.get("spec_digest")),
         same_stack=not moved,
         stack_differences=moved,
         original_stack=old_sw,

@@ -24,9 +24,7 @@ import numpy as np
 
 from certify.base.errors import (
     ArgumentError,
-    FieldProblem,
     InvalidStatementError,
-    SpecMismatchError,
 )
 from certify.export import c_source, py_source
 from certify.export.law import ControlLaw, control_law, provenance
@@ -65,19 +63,6 @@ class Export:
             "embedded_doubles": law.embedded_doubles,
             "files": dict(self.files),
         }
-
-
-def _check_spec(predicate: Mapping[str, Any], spec: Mapping[str, Any]) -> None:
-    expected = str(predicate.get("spec_digest"))
-    got = attest.spec_digest(spec)
-    if got != expected:
-        raise SpecMismatchError(
-            FieldProblem(
-                "spec",
-                f"its digest sha256:{got[:16]}… is not the certificate's spec_digest "
-                f"sha256:{expected[:16]}…: give the spec the certificate was computed from",
-            )
-        )
 
 
 def model_from_spec(predicate: Mapping[str, Any], spec: Mapping[str, Any]) -> dict[str, Any]:
@@ -125,7 +110,7 @@ def law_of(
     verified = attest.verify_envelope(envelope, keys)
     predicate = dict(verified.statement["predicate"])
     if spec is not None:
-        _check_spec(predicate, spec)
+        attest.check_spec_digest(predicate, spec)
     if "model" not in predicate:
         if spec is None:
             raise InvalidStatementError(

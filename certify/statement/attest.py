@@ -41,6 +41,7 @@ from certify.base import jsonio
 from certify.base import stack as _stack
 from certify.base.canonical import canonical_json
 from certify.base.errors import (
+    FieldProblem,
     InvalidStatementError,
     KeyLoadError,
     MalformedEnvelopeError,
@@ -49,6 +50,7 @@ from certify.base.errors import (
     PayloadTypeError,
     RevokedKeyError,
     SignatureMismatchError,
+    SpecMismatchError,
 )
 from certify.statement import keys as _keys
 from certify.statement.keys import KeyRing, PrivateKey, PublicKey, TrustedKeys
@@ -91,6 +93,22 @@ def dataset_digest(data: Mapping[str, Any]) -> str:
 def spec_digest(spec: Mapping[str, Any]) -> str:
     """Hex SHA-256 of the RFC 8785 canonical JSON of the whole spec."""
     return _sha256_hex(canonical_json(spec))
+
+
+def check_spec_digest(predicate: Mapping[str, Any], spec: Mapping[str, Any]) -> None:
+    """SpecMismatchError (field ``spec``) unless ``spec`` is the one the certificate with this
+    predicate was computed from (its ``spec_digest``): replay and export read the spec's data."""
+    expected = str(predicate.get("spec_digest"))
+    got = spec_digest(spec)
+    if got != expected:
+        raise SpecMismatchError(
+            FieldProblem(
+                "spec",
+                f"its digest sha256:{got[:16]}… is not the certificate's spec_digest "
+                f"sha256:{expected[:16]}…: this is not the spec the certificate was computed "
+                "from (a changed datum, setting or seed changes the digest); give that spec",
+            )
+        )
 
 
 # ----------------------------------------------------------------------------------------------

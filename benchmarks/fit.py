@@ -3,7 +3,10 @@ one run: the paper plant's rows (noise learned, ``noise_std: "fit"``), both outp
 starts (data-driven + ``--restarts`` log-uniform) and seed. Prints per output and in total the
 wall and CPU seconds, the evaluations of the LML on all rows and on the coarse subset, the LML
 reached on all rows, L-BFGS-B's verdict, and the largest difference in θ (log space) between
-the two fits.
+the two fits. Then, at each output's fitted θ, why the direct fit ended ABNORMAL: the spread of
+the LML value over θ's perturbed by 10⁻⁹ (its rounding) against :func:`gp.lml_rounding`'s
+estimate, and the analytic ∂LML/∂log s against the exact identity yᵀα − N (noise learned, so
+scaling s scales the whole K + σ_f² I).
 
     .venv/bin/python benchmarks/fit.py                 # 1000 rows, 1 and 5 restarts (minutes)
     .venv/bin/python benchmarks/fit.py --quick         # 520 rows, 1 restart (seconds)
@@ -51,6 +54,24 @@ def fit(x: np.ndarray, y: np.ndarray, restarts: int, seed: int, coarse: bool) ->
     return {"report": r, "wall": wall, "cpu": cpu, **counts}
 
 
+def rounding(x: np.ndarray, y: np.ndarray, r: gp.FitReport) -> None:
+    """The LML's rounding at the fit and the gradient against yᵀα − N (module docstring)."""
+    theta = theta_of(r)
+    rng = np.random.default_rng(0)
+    values = [
+        gp.log_marginal_likelihood(theta + 1e-9 * rng.standard_normal(theta.shape), x, y, None)[0]
+        for _ in range(6)
+    ]
+    _, grad = gp.log_marginal_likelihood(theta, x, y, None)
+    post = gp.GPPosterior.condition(x, y, r.hyper, r.noise_std)
+    identity = float(y @ post.alpha) - len(x)
+    print(
+        f"           at the fit: LML spread over 1e-9 perturbations {np.ptp(values):.1e} "
+        f"(estimate {gp.lml_rounding(theta, x, y, None):.1e}); dLML/dlog s {grad[0]:+.6f} "
+        f"against y'alpha - N {identity:+.6f}"
+    )
+
+
 def compare(rows: int, restarts: int) -> tuple[float, float]:
     x, Y = PAPER.generate_dataset(rows, seed=1)
     print(f"{rows} rows, noise learned, {restarts} restart(s) per output")
@@ -77,6 +98,7 @@ def compare(rows: int, restarts: int) -> tuple[float, float]:
             - runs[False]["report"].log_marginal_likelihood
         )
         print(f"           LML coarse - direct {dlml:+.2e}, largest |Δθ| (log) {gap:.2e}")
+        rounding(x, Y[:, i], runs[False]["report"])
     print(
         f"   both outputs, CPU s: direct {total[False]:.1f}, coarse-to-fine {total[True]:.1f}, "
         f"ratio direct / coarse-to-fine {total[False] / total[True]:.2f}"

@@ -187,7 +187,11 @@ def test_a_large_fit_starts_coarse_and_reaches_the_direct_optimum(monkeypatch):
     monkeypatch.setattr(gp, "COARSE_FIT_ROWS", 10**9)
     full_rows.clear()
     direct = gp.fit_hyperparameters(X, y, None, restarts=2, seed=1, box_width=width)
-    print(f"evaluations on all rows: coarse-to-fine {coarse_evals}, direct {len(full_rows)}")
+    gap = direct.log_marginal_likelihood - coarse.log_marginal_likelihood
+    print(
+        f"evaluations on all rows: coarse-to-fine {coarse_evals}, direct {len(full_rows)}; "
+        f"LML direct - coarse-to-fine {gap:.3f}"
+    )
     assert coarse.coarse_points == 250 and direct.coarse_points is None
     assert coarse.log_marginal_likelihood >= direct.log_marginal_likelihood - 0.05
     assert coarse.converged, coarse.message
